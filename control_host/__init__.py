@@ -1,0 +1,1 @@
+"""Control host: kinematics, planner, device drivers, control loop, safety supervisor."""

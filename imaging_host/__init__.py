@@ -1,0 +1,1 @@
+"""Imaging host: camera and probe sources, surface extraction, arc fitting, thickness, scan record."""

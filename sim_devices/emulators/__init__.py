@@ -1,0 +1,1 @@
+"""One emulator per device, each on its real wire protocol."""

@@ -1,0 +1,1 @@
+"""The physical world of the simulated rig: mechanism, phantom, contact, faults."""
