@@ -1,0 +1,1 @@
+"""Depth camera sources behind one interface."""

@@ -1,0 +1,1 @@
+"""Ultrasound probe sources (OpenIGTLink)."""
