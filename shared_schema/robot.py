@@ -46,7 +46,7 @@ class JointSpec:
 
     def to_counts(self, value: float) -> int:
         """Joint position (mm or deg) → drive increments, rounded to the nearest increment."""
-        return int(round(value * self.counts_per_unit))
+        return round(value * self.counts_per_unit)
 
     def from_counts(self, counts: int) -> float:
         """Drive increments → joint position (mm or deg)."""

@@ -1,0 +1,64 @@
+"""The robot description and the key builder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from shared_schema.errors import ConfigError
+from shared_schema.keys import Keys, replay_rig_id
+from shared_schema.robot import JOINT_NAMES, load_robot
+
+
+def test_shipped_robot_matches_the_paper() -> None:
+    robot = load_robot()
+    assert set(robot.joints) == set(JOINT_NAMES)
+    z, theta, r, psi = (robot.joint(n) for n in JOINT_NAMES)
+    assert z.max - z.min == pytest.approx(190.0)        # 190 mm linear stroke
+    assert (theta.min, theta.max) == (20.0, 160.0)      # ±70° about the vertical
+    assert r.max - r.min == pytest.approx(40.0)         # 40 mm radial stroke
+    assert (psi.min, psi.max) == (-30.0, 30.0)          # ±30° roll
+    assert [j.resolution for j in (z, theta, r, psi)] == [0.1, 0.1, 0.1, 0.9]
+    assert robot.arch_radius_mm == 77.5
+    assert robot.camera.position_mm == (0.0, 456.0, 0.0)
+    assert len({j.node_id for j in robot.joints.values()}) == 4
+
+
+def test_counts_round_trip_within_one_increment() -> None:
+    for spec in load_robot().joints.values():
+        for value in (spec.min, spec.home, spec.max, (spec.min + spec.max) / 3):
+            assert abs(spec.from_counts(spec.to_counts(value)) - value) <= 0.5 / spec.counts_per_unit + 1e-12
+        assert spec.counts_per_unit * spec.resolution > 10, "encoder must resolve the control resolution"
+
+
+def test_camera_intrinsics_from_fov() -> None:
+    cam = load_robot().camera
+    assert cam.fx_px == pytest.approx(554.26, abs=0.01)   # 320 / tan(30°)
+    assert cam.fy_px == pytest.approx(520.6, abs=0.1)     # 240 / tan(24.75°)
+    t = cam.robot_from_camera()
+    assert [row[2] for row in t[:3]] == [0.0, -1.0, 0.0]  # optical axis looks down −Y
+
+
+def test_bad_robot_files_are_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_robot(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("this is = = not toml")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_robot(bad)
+    partial = tmp_path / "partial.toml"
+    partial.write_text("[geometry]\narch_radius_mm = 1\n")
+    with pytest.raises(ConfigError, match="missing"):
+        load_robot(partial)
+
+
+def test_keys_are_built_in_one_place() -> None:
+    k = Keys("rig7")
+    assert k.scan == "sarco/rig7/control/scan"
+    assert k.alive("imaging") == "sarco/rig7/alive/imaging"
+    assert k.sim_fault == "sim/rig7/fault"
+    assert replay_rig_id("rig7") == "rig7-replay" and replay_rig_id("rig7-replay") == "rig7-replay"
+    for bad in ("", "a/b", "a*", "x" * 65, "sp ace"):
+        with pytest.raises(ConfigError):
+            Keys(bad)
