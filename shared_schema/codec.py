@@ -212,7 +212,7 @@ _HEADER_KEYS = frozenset({"type", "schema_version"})
 def _decode_fields(cls: type[M], value: Any, where: str, header: bool = False) -> M:
     if not isinstance(value, Mapping):
         raise SchemaError(f"{where}: expected a map, got {type(value).__name__}")
-    decoders = _field_decoders(cls)
+    decoders = _field_decoders(cls)  # type: ignore[arg-type]  # classes are hashable
     known = {name for name, _, _ in decoders} | (_HEADER_KEYS if header else set())
     extra = [k for k in value if k not in known]
     if extra:

@@ -67,7 +67,7 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
 def close_session(session: zenoh.Session) -> None:
     """Close a session; a peer that hangs can make close time out, which is logged, not raised."""
     try:
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]
     except Exception as exc:
         log.warning("zenoh session close: %s", exc)
 
