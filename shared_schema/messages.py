@@ -266,6 +266,12 @@ class ScanStatus(Message):
     slice_index: int
     message: str = ""
     request: ScanRequest | None = None
+    slice_z_mm: float | None = None
+    theta_range_deg: tuple[float, float] | None = None
+    n_steps: int = 0
+    # On the final status (complete/aborted): the control side of the summary — force, ψ tracking,
+    # loop timing, per-slice steps — as a JSON-compatible object (DESIGN §6 scan summary).
+    stats: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, kw_only=True)

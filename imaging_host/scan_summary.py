@@ -1,0 +1,60 @@
+"""Thickness statistics of a scan: per angle (binned like the paper's Table 4) and per slice.
+
+Inputs are the accepted/rejected per-frame measurements with the θ and Z they were tagged
+with. ``mean_mm``/``std_mm`` are over every accepted frame (sample SD); ``per_angle`` gives
+the mean in each θ bin (default 10° wide, centred on multiples of 10° like Table 4).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class FrameThickness:
+    """One frame's outcome."""
+
+    theta_deg: float | None
+    z_mm: float | None
+    accepted: bool
+    thickness_mm: float | None
+    in_contact: bool = True
+
+
+def _mean_sd(values: Sequence[float]) -> tuple[float | None, float | None]:
+    if not values:
+        return None, None
+    mean = math.fsum(values) / len(values)
+    if len(values) < 2:
+        return mean, 0.0
+    var = math.fsum((v - mean) ** 2 for v in values) / (len(values) - 1)
+    return mean, math.sqrt(var)
+
+
+def thickness_stats(frames: Iterable[FrameThickness], bin_deg: float = 10.0) -> dict[str, Any]:
+    """The ``thickness`` object of the scan summary for these frames."""
+    rows = list(frames)
+    measured = [f for f in rows if f.accepted and f.thickness_mm is not None]
+    rejected = [f for f in rows if not f.accepted and f.in_contact]
+    bins: dict[float, list[float]] = {}
+    for f in measured:
+        if f.theta_deg is None or f.thickness_mm is None:
+            continue
+        centre = round(f.theta_deg / bin_deg) * bin_deg
+        bins.setdefault(centre, []).append(f.thickness_mm)
+    per_angle = []
+    for centre in sorted(bins):
+        mean, sd = _mean_sd(bins[centre])
+        per_angle.append({"theta_deg": centre, "thickness_mm": mean, "std_mm": sd, "n": len(bins[centre])})
+    mean, sd = _mean_sd([f.thickness_mm for f in measured if f.thickness_mm is not None])
+    return {
+        "per_angle": per_angle,
+        "mean_mm": mean,
+        "std_mm": sd,
+        "n_frames_measured": len(measured),
+        "n_frames_rejected": len(rejected),
+        "n_frames_no_contact": sum(1 for f in rows if not f.in_contact),
+    }
