@@ -1,0 +1,94 @@
+"""Typed endpoints over a real Zenoh session pair on loopback."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+
+import pytest
+import zenoh
+
+from shared_schema import messages as m
+from shared_schema.errors import DeviceTimeoutError
+from shared_schema.node import DecodeCounter, ServiceError, TypedPublisher, call, serve, subscribe, wait_for_tokens
+from shared_schema.transport import close_session, listen_endpoints, make_config, open_session
+
+
+@pytest.fixture(scope="module")
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    a = open_session(make_config())
+    b = open_session(make_config(connect=listen_endpoints(a)))
+    try:
+        yield a, b
+    finally:
+        close_session(b)
+        close_session(a)
+
+
+@pytest.mark.timeout(60)
+def test_publisher_numbers_and_stamps_and_bad_payloads_are_counted(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    a, b = pair
+    got: list[m.Fault] = []
+    done = threading.Event()
+    counter = DecodeCounter()
+
+    def on_fault(msg: m.Fault) -> None:
+        got.append(msg)
+        if len(got) == 3:
+            done.set()
+
+    sub = subscribe(b, "test/node/fault", m.Fault, on_fault, counter)
+    try:
+        pub = TypedPublisher(a, "test/node/fault")
+        for _ in range(100):  # the subscription needs a moment to propagate
+            pub.put(m.Fault(rig_id="r", sender="t", source="s", code="c", text="x"))
+            a.put("test/node/fault", b"not msgpack at all")
+            if done.wait(0.1):
+                break
+        assert done.is_set()
+        assert [g.seq for g in got[:3]] == sorted(g.seq for g in got[:3])
+        assert all(g.stamp_ns > 0 for g in got)
+        assert counter.count >= 1 and "MessagePack" in counter.last_error
+    finally:
+        sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+@pytest.mark.timeout(60)
+def test_service_replies_and_errors(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    a, b = pair
+
+    def handler(req: m.ScanAbort) -> m.Ack:
+        if req.reason == "boom":
+            raise ServiceError("refused: boom")
+        return m.Ack(rig_id="r", sender="svc", ok=True, text=req.reason)
+
+    q = serve(a, "test/node/svc", m.ScanAbort, handler)
+    try:
+        assert wait_for_tokens(b, [], 1.0) == []
+        reply = None
+        for _ in range(50):
+            try:
+                reply = call(b, "test/node/svc", m.ScanAbort(rig_id="r", sender="c", reason="hi"), m.Ack, 2.0)
+                break
+            except DeviceTimeoutError:
+                continue
+        assert reply is not None and reply.ok and reply.text == "hi"
+        with pytest.raises(ServiceError, match="boom"):
+            call(b, "test/node/svc", m.ScanAbort(rig_id="r", sender="c", reason="boom"), m.Ack, 2.0)
+        with pytest.raises(ServiceError, match="expected a ScanAbort"):
+            call(b, "test/node/svc", m.EStop(rig_id="r", sender="c"), m.Ack, 2.0)
+        with pytest.raises(DeviceTimeoutError):
+            call(b, "test/node/nobody", m.EStop(rig_id="r", sender="c"), m.Ack, 0.5)
+    finally:
+        q.undeclare()  # type: ignore[no-untyped-call]
+
+
+@pytest.mark.timeout(60)
+def test_liveliness_wait(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    a, b = pair
+    assert wait_for_tokens(b, ["test/node/alive/x"], 0.5) == ["test/node/alive/x"]
+    tok = a.liveliness().declare_token("test/node/alive/x")
+    try:
+        assert wait_for_tokens(b, ["test/node/alive/x"], 10.0) == []
+    finally:
+        tok.undeclare()  # type: ignore[no-untyped-call]
