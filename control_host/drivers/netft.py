@@ -1,0 +1,296 @@
+"""ATI Net F/T driver: configuration from ``netftapi2.xml``, samples over UDP RDT.
+
+The same code talks to a real Net F/T box and to the rig's emulator (PROTOCOLS.md §1). A
+receiver thread keeps only the newest sample; the control loop reads it with :meth:`latest`
+without ever blocking, and asks :meth:`stale` whether the stream still lives.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import socket
+import struct
+import threading
+import time
+import urllib.error
+import urllib.request
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+from shared_schema.endpoints import NetFtEndpoint
+from shared_schema.errors import DeviceConnectionError, DeviceTimeoutError
+
+RDT_HEADER = 0x1234
+RDT_REQUEST = struct.Struct(">HHI")
+RDT_RECORD = struct.Struct(">3I6i")
+RDT_PORT = 49152
+HTTP_PORT = 80
+CONFIG_PATH = "/netftapi2.xml"
+FORCE_UNIT = "N"
+TORQUE_UNIT = "N-m"
+RDT_ENABLED = "Enabled"
+UINT32_MODULUS = 1 << 32
+RECV_POLL_S = 0.05          # receiver wakes this often to notice close()
+RECV_BUFFER_BYTES = 65536   # a buffered datagram of 40 records is 1440 bytes; be generous
+
+
+class RdtCommand(enum.IntEnum):
+    """RDT request commands the driver sends."""
+
+    STOP = 0x0000
+    START_REALTIME = 0x0002
+    SET_BIAS = 0x0042
+
+
+@dataclass(frozen=True)
+class NetFtConfig:
+    """What ``netftapi2.xml`` says about the active configuration."""
+
+    counts_per_force: float     # counts per N
+    counts_per_torque: float    # counts per N·m
+    force_unit: str
+    torque_unit: str
+    rdt_enabled: bool
+    rdt_rate_hz: float | None
+    rdt_buffer_size: int | None
+    max_rated: tuple[float, ...]  # Fx Fy Fz (N) Tx Ty Tz (N·m); empty if not given
+
+
+@dataclass(frozen=True)
+class FtSample:
+    """One RDT record in SI units, with the host's receive time."""
+
+    fx_n: float
+    fy_n: float
+    fz_n: float
+    tx_nm: float
+    ty_nm: float
+    tz_nm: float
+    rdt_sequence: int
+    ft_sequence: int
+    status: int
+    recv_monotonic_ns: int      # time.monotonic_ns() at receipt (for staleness)
+    recv_epoch_ns: int          # time.time_ns() at receipt (the clock of stamp_ns)
+
+    @property
+    def wrench(self) -> tuple[float, float, float, float, float, float]:
+        """(fx, fy, fz) in N and (tx, ty, tz) in N·m."""
+        return self.fx_n, self.fy_n, self.fz_n, self.tx_nm, self.ty_nm, self.tz_nm
+
+
+@dataclass(frozen=True)
+class NetFtStats:
+    """Receiver counters since the driver opened."""
+
+    records: int          # records accepted
+    lost: int             # rdt_sequence gaps (records that never arrived)
+    out_of_order: int     # records older than one already seen (discarded)
+    malformed: int        # datagrams whose length is not a whole number of records
+    recv_errors: int      # socket errors (e.g. ICMP port unreachable while the box is down)
+
+
+class SequenceTracker:
+    """Counts lost and out-of-order records from rdt_sequence (32-bit, wrapping).
+
+    A record is new when it is ahead of the last one by less than half the sequence space;
+    the records skipped in between are lost. Anything else is late or repeated.
+    """
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.lost = 0
+        self.out_of_order = 0
+
+    def accept(self, rdt_sequence: int) -> bool:
+        """Record ``rdt_sequence``; True if it is newer than every record seen so far."""
+        if self.last is None:
+            self.last = rdt_sequence
+            return True
+        ahead = (rdt_sequence - self.last) % UINT32_MODULUS
+        if ahead == 0 or ahead >= UINT32_MODULUS // 2:
+            self.out_of_order += 1
+            return False
+        self.lost += ahead - 1
+        self.last = rdt_sequence
+        return True
+
+
+def parse_config_xml(text: str) -> NetFtConfig:
+    """Parse the ``netftapi2.xml`` body; DeviceConnectionError if required tags are missing."""
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} is not XML ({exc})") from None
+    tags = {el.tag: (el.text or "").strip() for el in root.iter()}
+    missing = [t for t in ("cfgcpf", "cfgcpt", "scfgfu", "scfgtu", "comrdte") if t not in tags]
+    if missing:
+        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} lacks {', '.join(missing)}; is this a Net F/T box?")
+    try:
+        cpf, cpt = float(tags["cfgcpf"]), float(tags["cfgcpt"])
+        rate = float(tags["comrdtrate"]) if tags.get("comrdtrate") else None
+        bsiz = int(tags["comrdtbsiz"]) if tags.get("comrdtbsiz") else None
+        rated = tuple(float(v) for v in tags.get("cfgmr", "").split(";") if v.strip())
+    except ValueError as exc:
+        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} has a bad number ({exc})") from None
+    if not (cpf > 0 and cpt > 0):
+        raise DeviceConnectionError(f"Net F/T counts per unit must be positive, got cfgcpf={cpf} cfgcpt={cpt}")
+    return NetFtConfig(counts_per_force=cpf, counts_per_torque=cpt, force_unit=tags["scfgfu"],
+                       torque_unit=tags["scfgtu"], rdt_enabled=tags["comrdte"] == RDT_ENABLED,
+                       rdt_rate_hz=rate, rdt_buffer_size=bsiz, max_rated=rated)
+
+
+def fetch_config(host: str, http_port: int = HTTP_PORT, timeout_s: float = 2.0) -> NetFtConfig:
+    """GET ``http://host:port/netftapi2.xml`` and parse it; DeviceConnectionError if unreachable."""
+    netloc = f"[{host}]:{http_port}" if ":" in host else f"{host}:{http_port}"
+    url = f"http://{netloc}{CONFIG_PATH}"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout_s) as resp:
+            text = resp.read().decode("utf-8", errors="replace")
+    except (urllib.error.URLError, OSError) as exc:
+        raise DeviceConnectionError(f"cannot read Net F/T configuration at {url}: {exc}; "
+                                    "check the box's address and that it is powered") from None
+    return parse_config_xml(text)
+
+
+class NetFtDriver:
+    """A connection to one Net F/T box: reads its configuration, then streams in real time.
+
+    Raises DeviceConnectionError when the box cannot be reached, its units are not N / N-m,
+    or RDT output is disabled.
+    """
+
+    def __init__(self, host: str, rdt_port: int = RDT_PORT, http_port: int = HTTP_PORT,
+                 timeout_s: float = 2.0) -> None:
+        self.config = fetch_config(host, http_port, timeout_s)
+        if self.config.force_unit != FORCE_UNIT or self.config.torque_unit != TORQUE_UNIT:
+            raise DeviceConnectionError(
+                f"Net F/T at {host} reports units {self.config.force_unit!r} / {self.config.torque_unit!r}; "
+                f"set the active configuration to {FORCE_UNIT} / {TORQUE_UNIT} in its web page")
+        if not self.config.rdt_enabled:
+            raise DeviceConnectionError(f"Net F/T at {host} has RDT output disabled; enable it (comrdte)")
+        self.host = host
+        self.rdt_port = rdt_port
+        self._lock = threading.Lock()
+        self._latest: FtSample | None = None
+        self._tracker = SequenceTracker()
+        self._records = 0
+        self._malformed = 0
+        self._recv_errors = 0
+        self._closed = False
+        self._stop = threading.Event()
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            # connect(): the kernel then delivers only the box's datagrams to us.
+            self._sock.connect((host, rdt_port))
+            self._sock.settimeout(RECV_POLL_S)
+            self._send(RdtCommand.START_REALTIME, 0)
+        except OSError as exc:
+            self._sock.close()
+            raise DeviceConnectionError(f"cannot start RDT streaming from {host}:{rdt_port}: {exc}") from None
+        self._thread = threading.Thread(target=self._receive_loop, name="netft-rx", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def from_endpoint(cls, endpoint: NetFtEndpoint, timeout_s: float = 2.0) -> NetFtDriver:
+        """Open the box named by a rig endpoints entry."""
+        return cls(endpoint.host, endpoint.rdt_port, endpoint.http_port, timeout_s)
+
+    # ------------------------------------------------------------------ commands
+
+    def _send(self, command: RdtCommand, count: int) -> None:
+        self._sock.send(RDT_REQUEST.pack(RDT_HEADER, command, count))
+
+    def bias(self) -> None:
+        """Tare the sensor (RDT 0x0042): the box subtracts its current load from what follows."""
+        try:
+            self._send(RdtCommand.SET_BIAS, 0)
+        except OSError as exc:
+            raise DeviceConnectionError(f"cannot send bias to Net F/T {self.host}: {exc}") from None
+
+    def close(self) -> None:
+        """Stop streaming, end the receiver and close the socket; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        with contextlib.suppress(OSError):  # the box is gone: nothing left to stop
+            self._send(RdtCommand.STOP, 0)
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._sock.close()
+
+    def __enter__(self) -> NetFtDriver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ readings
+
+    def latest(self) -> FtSample | None:
+        """The newest sample, or None before the first one; never blocks."""
+        return self._latest
+
+    def stale(self, max_age_s: float) -> bool:
+        """True if no sample arrived within the last ``max_age_s`` seconds (or none ever)."""
+        sample = self._latest
+        if sample is None:
+            return True
+        return (time.monotonic_ns() - sample.recv_monotonic_ns) > max_age_s * 1e9
+
+    def wait_for_sample(self, timeout_s: float = 2.0) -> FtSample:
+        """Block until a sample newer than the call arrives (s); DeviceTimeoutError otherwise.
+
+        For start-up and tools, not for the control loop.
+        """
+        start_ns = time.monotonic_ns()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            sample = self._latest
+            if sample is not None and sample.recv_monotonic_ns >= start_ns:
+                return sample
+            time.sleep(0.001)
+        raise DeviceTimeoutError(f"no Net F/T record from {self.host}:{self.rdt_port} within {timeout_s} s")
+
+    @property
+    def stats(self) -> NetFtStats:
+        """Receiver counters."""
+        with self._lock:
+            return NetFtStats(records=self._records, lost=self._tracker.lost,
+                              out_of_order=self._tracker.out_of_order, malformed=self._malformed,
+                              recv_errors=self._recv_errors)
+
+    # ------------------------------------------------------------------ receiver
+
+    def _receive_loop(self) -> None:
+        cpf, cpt = self.config.counts_per_force, self.config.counts_per_torque
+        size = RDT_RECORD.size
+        while not self._stop.is_set():
+            try:
+                data = self._sock.recv(RECV_BUFFER_BYTES)
+            except TimeoutError:
+                continue
+            except OSError:
+                # ICMP "port unreachable" from a box that is not (yet) listening; keep waiting.
+                with self._lock:
+                    self._recv_errors += 1
+                if self._stop.wait(RECV_POLL_S):
+                    return
+                continue
+            mono_ns, epoch_ns = time.monotonic_ns(), time.time_ns()
+            if not data or len(data) % size:
+                with self._lock:
+                    self._malformed += 1
+                continue
+            newest: FtSample | None = None
+            with self._lock:
+                for offset in range(0, len(data), size):
+                    rdt_seq, ft_seq, status, fx, fy, fz, tx, ty, tz = RDT_RECORD.unpack_from(data, offset)
+                    if not self._tracker.accept(rdt_seq):
+                        continue
+                    self._records += 1
+                    newest = FtSample(fx / cpf, fy / cpf, fz / cpf, tx / cpt, ty / cpt, tz / cpt,
+                                      rdt_seq, ft_seq, status, mono_ns, epoch_ns)
+                if newest is not None:
+                    self._latest = newest

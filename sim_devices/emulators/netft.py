@@ -1,0 +1,476 @@
+"""ATI Net F/T emulator: RDT over UDP and ``netftapi2.xml`` over HTTP, on loopback.
+
+Speaks the box's wire protocol (PROTOCOLS.md §1): 8-byte ``>HHI`` requests with header 0x1234,
+36-byte ``>3I6i`` records back to the address that sent the request. The load it reports is the
+world's ``sensor_force_n`` / ``sensor_torque_nm`` (sensor frame, z along the probe axis), with
+white noise and quantised to the Nano17's resolution (1/320 N, 1/64 N·mm), then scaled by the
+counts-per-unit it advertises in ``netftapi2.xml``.
+
+Choices where the sources are silent (documented so a reader knows what is emulated):
+
+- The sample count N of a request counts *records*, in buffered mode as in real-time mode; the
+  last datagram of a buffered request may hold fewer than ``comrdtbsiz`` records.
+- Bias (0x0042) does not interrupt a running stream; it tares on the noise-free load, which
+  stands in for the box's filtered reading.
+- ``comm.cgi`` rate / buffer-size changes apply from the next streaming request.
+- Forces and torques saturate at the rated range (``cfgmr``); the status word stays 0 (its bit
+  meanings are not public).
+- Extended (14-byte) requests and any datagram that is not an 8-byte request with header
+  0x1234 and a known command are ignored and counted as malformed.
+"""
+
+from __future__ import annotations
+
+import enum
+import random
+import select
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+from xml.sax.saxutils import escape
+
+from shared_schema.endpoints import NetFtEndpoint
+from shared_schema.robot import Robot
+from sim_devices.world.interfaces import WorldView
+
+RDT_HEADER = 0x1234
+RDT_REQUEST = struct.Struct(">HHI")
+RDT_RECORD = struct.Struct(">3I6i")
+UINT32_MASK = 0xFFFFFFFF
+
+FT_INTERNAL_RATE_HZ = 7000          # ft_sequence ticks at the box's internal sample rate
+MAX_RDT_RATE_HZ = 7000
+TORQUE_RESOLUTION_NM = 1.0 / 64000.0  # Nano17 SI-12-0.12: 1/64 N·mm
+TORQUE_RANGE_NM = 0.12              # ±120 N·mm
+DEFAULT_BUFFER_SIZE = 10            # comrdtbsiz (chosen; the box's default is not documented)
+MAX_BUFFER_SIZE = 40                # third-party clients' cap (PROTOCOLS.md §1.3, unverified)
+IDLE_POLL_S = 0.05                  # how long the loop sleeps with no stream (bounds stop() latency)
+MAX_CATCHUP_S = 0.05                # when later than this, skip slots instead of bursting them all
+RECV_BUFFER_BYTES = 2048
+
+
+class RdtCommand(enum.IntEnum):
+    """RDT request command codes (Net F/T manual Table 10.1; 0x0001 from ATI's Java demo)."""
+
+    STOP = 0x0000
+    START_SINGLE = 0x0001
+    START_REALTIME = 0x0002
+    START_BUFFERED = 0x0003
+    START_MULTI_UNIT = 0x0004
+    RESET_LATCH = 0x0041
+    SET_BIAS = 0x0042
+
+
+_STREAM_COMMANDS = {RdtCommand.START_SINGLE, RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED,
+                    RdtCommand.START_MULTI_UNIT}
+
+
+@dataclass(frozen=True)
+class NetFtCounters:
+    """What the emulator has seen and sent since start (all counts)."""
+
+    requests: int            # valid RDT requests received
+    malformed: int           # datagrams ignored: wrong length, header or command
+    records_sent: int
+    datagrams_sent: int
+    records_dropped: int     # records not sent because of the ``drop`` fault (rdt_sequence still advanced)
+    slots_skipped: int       # record slots given up because the loop was more than MAX_CATCHUP_S late
+    send_errors: int
+
+
+@dataclass
+class _Stream:
+    """One streaming request: where to, how many records are left, which sequence number is next."""
+
+    addr: Any
+    records_per_datagram: int
+    remaining: int | None    # None = until a stop command
+    period_s: float
+    next_deadline_s: float
+    next_rdt_sequence: int = 1
+
+
+def _family(host: str) -> socket.AddressFamily:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+def _quantize(value: float, resolution: float, limit: float) -> float:
+    return round(max(-limit, min(limit, value)) / resolution) * resolution
+
+
+class NetFtEmulator:
+    """A Net F/T box on loopback: RDT server on ``rdt_port`` (UDP), config XML on ``http_port`` (TCP).
+
+    ``rate_hz`` overrides the robot description's ``comrdtrate`` (Hz). Ports 0 pick free ones;
+    :meth:`endpoint` tells which after :meth:`start`.
+    """
+
+    def __init__(self, world: WorldView, robot: Robot, host: str = "127.0.0.1", rdt_port: int = 0,
+                 http_port: int = 0, rate_hz: float | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
+                 noise: bool = True, seed: int | None = None, force_unit: str = "N",
+                 torque_unit: str = "N-m", rdt_enabled: bool = True) -> None:
+        self._world = world
+        self._spec = robot.netft
+        self._host = host
+        self._rdt_port_req = rdt_port
+        self._http_port_req = http_port
+        self._rate_hz = float(rate_hz if rate_hz is not None else robot.netft.rdt_rate_hz)
+        if not 0 < self._rate_hz <= MAX_RDT_RATE_HZ:
+            raise ValueError(f"RDT rate must be in (0, {MAX_RDT_RATE_HZ}] Hz, got {self._rate_hz}")
+        if not 1 <= buffer_size <= MAX_BUFFER_SIZE:
+            raise ValueError(f"RDT buffer size must be 1..{MAX_BUFFER_SIZE}, got {buffer_size}")
+        self._buffer_size = buffer_size
+        # Units and RDT switch as the box's web page would show them (to test clients that check).
+        self._force_unit = force_unit
+        self._torque_unit = torque_unit
+        self._rdt_enabled = rdt_enabled
+        self._force_noise_n = robot.netft.force_resolution_n if noise else 0.0
+        self._torque_noise_nm = TORQUE_RESOLUTION_NM if noise else 0.0
+        self._rng = random.Random(seed)
+        self._lock = threading.Lock()
+        self._bias_counts = (0, 0, 0, 0, 0, 0)
+        self._stalled = False
+        self._drop_pending = 0
+        self._counts = dict.fromkeys(NetFtCounters.__dataclass_fields__, 0)
+        self._stop = threading.Event()
+        self._sock: socket.socket | None = None
+        self._http: ThreadingHTTPServer | None = None
+        self._threads: list[threading.Thread] = []
+        self._t0_s = time.monotonic()
+        self._started = False
+        self._stopped = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Bind the UDP and HTTP sockets and start serving (returns at once)."""
+        if self._started:
+            raise RuntimeError("NetFtEmulator already started")
+        self._started = True
+        sock = socket.socket(_family(self._host), socket.SOCK_DGRAM)
+        sock.bind((self._host, self._rdt_port_req))
+        sock.setblocking(False)
+        self._sock = sock
+        self._http = _make_http_server(self, self._host, self._http_port_req)
+        self._threads = [
+            threading.Thread(target=self._rdt_loop, name="netft-rdt", daemon=True),
+            threading.Thread(target=self._http.serve_forever, kwargs={"poll_interval": IDLE_POLL_S},
+                             name="netft-http", daemon=True),
+        ]
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        """Stop serving and close both sockets; safe to call twice or before start()."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._stop.set()
+        if self._http is not None:
+            self._http.shutdown()
+            self._http.server_close()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        if self._sock is not None:
+            self._sock.close()
+
+    def __enter__(self) -> NetFtEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def endpoint(self) -> NetFtEndpoint:
+        """Where this box listens (host, RDT UDP port, HTTP port); only after start()."""
+        if self._sock is None or self._http is None:
+            raise RuntimeError("NetFtEmulator not started")
+        return NetFtEndpoint(host=self._host, rdt_port=int(self._sock.getsockname()[1]),
+                             http_port=int(self._http.server_address[1]))
+
+    # ------------------------------------------------------------------ faults
+
+    def stall(self, on: bool) -> None:
+        """``ft_stall``: stop sending records (socket kept, requests still read) while ``on``."""
+        with self._lock:
+            self._stalled = on
+
+    def drop(self, n_records: int) -> None:
+        """Lose the next ``n_records`` records on the wire: their rdt_sequence numbers are skipped."""
+        with self._lock:
+            self._drop_pending += max(0, n_records)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def counters(self) -> NetFtCounters:
+        """A snapshot of the counters."""
+        with self._lock:
+            return NetFtCounters(**self._counts)
+
+    @property
+    def counts_per_force(self) -> int:
+        """cfgcpf: counts per N."""
+        return self._spec.counts_per_force
+
+    @property
+    def counts_per_torque(self) -> int:
+        """cfgcpt: counts per N·m."""
+        return self._spec.counts_per_torque
+
+    def set_rate(self, rate_hz: float) -> None:
+        """comrdtrate (Hz), from the next streaming request on."""
+        if not 0 < rate_hz <= MAX_RDT_RATE_HZ:
+            raise ValueError(f"RDT rate must be in (0, {MAX_RDT_RATE_HZ}] Hz, got {rate_hz}")
+        with self._lock:
+            self._rate_hz = float(rate_hz)
+
+    def set_buffer_size(self, n_records: int) -> None:
+        """comrdtbsiz (records per buffered datagram), from the next streaming request on."""
+        if not 1 <= n_records <= MAX_BUFFER_SIZE:
+            raise ValueError(f"RDT buffer size must be 1..{MAX_BUFFER_SIZE}, got {n_records}")
+        with self._lock:
+            self._buffer_size = n_records
+
+    def config_xml(self) -> str:
+        """The body of ``/netftapi2.xml`` (tags after PROTOCOLS.md §1.4)."""
+        with self._lock:
+            rate, bsiz, bias = self._rate_hz, self._buffer_size, self._bias_counts
+        rated = [self._spec.force_range_n] * 3 + [TORQUE_RANGE_NM] * 3
+        fields = {
+            "netip": self._host,
+            "cfgcpf": str(self._spec.counts_per_force),
+            "cfgcpt": str(self._spec.counts_per_torque),
+            "scfgfu": self._force_unit,
+            "scfgtu": self._torque_unit,
+            "comrdte": "Enabled" if self._rdt_enabled else "Disabled",
+            "comrdtrate": f"{rate:g}",
+            "comrdtbsiz": str(bsiz),
+            "runstat": "0x00000000",
+            "cfgmr": ";".join(f"{v:g}" for v in rated),
+            "setbias": ";".join(str(c) for c in bias),
+            "runft": ";".join(str(c) for c in self._measure_counts(with_noise=True)),
+        }
+        body = "".join(f"<{k}>{escape(v)}</{k}>" for k, v in fields.items())
+        return f'<?xml version="1.0" encoding="utf-8"?>\n<netft>{body}</netft>\n'
+
+    # ------------------------------------------------------------------ the load
+
+    def _load_counts(self, noise: bool) -> tuple[int, int, int, int, int, int]:
+        """Current load in counts (before bias): noise, saturation and quantisation applied."""
+        snap = self._world.snapshot()
+        spec = self._spec
+        gauss = self._rng.gauss
+        f_noise = self._force_noise_n if noise else 0.0
+        t_noise = self._torque_noise_nm if noise else 0.0
+        force = [_quantize(f + (gauss(0.0, f_noise) if f_noise else 0.0), spec.force_resolution_n,
+                           spec.force_range_n) for f in snap.sensor_force_n]
+        torque = [_quantize(t + (gauss(0.0, t_noise) if t_noise else 0.0), TORQUE_RESOLUTION_NM,
+                            TORQUE_RANGE_NM) for t in snap.sensor_torque_nm]
+        fx, fy, fz = (round(f * spec.counts_per_force) for f in force)
+        tx, ty, tz = (round(t * spec.counts_per_torque) for t in torque)
+        return fx, fy, fz, tx, ty, tz
+
+    def _measure_counts(self, with_noise: bool) -> tuple[int, ...]:
+        raw = self._load_counts(with_noise)
+        with self._lock:
+            bias = self._bias_counts
+        return tuple(r - b for r, b in zip(raw, bias, strict=True))
+
+    def _ft_sequence(self, now_s: float) -> int:
+        return int((now_s - self._t0_s) * FT_INTERNAL_RATE_HZ) & UINT32_MASK
+
+    # ------------------------------------------------------------------ RDT loop
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[name] += n
+
+    def _rdt_loop(self) -> None:
+        """One thread: read requests and send records on absolute deadlines (never busy-waits)."""
+        assert self._sock is not None
+        sock = self._sock
+        stream: _Stream | None = None
+        pending = bytearray()      # buffered mode: records waiting for a full datagram
+        pending_n = 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            timeout = IDLE_POLL_S if stream is None else max(0.0, stream.next_deadline_s - now)
+            readable, _, _ = select.select([sock], [], [], min(timeout, IDLE_POLL_S))
+            if readable:
+                new_stream = self._drain_requests(sock, stream)
+                if new_stream is not stream:
+                    stream, pending, pending_n = new_stream, bytearray(), 0
+            if stream is None:
+                continue
+            now = time.monotonic()
+            if now < stream.next_deadline_s:
+                continue
+            due = int((now - stream.next_deadline_s) / stream.period_s) + 1
+            max_due = max(1, int(MAX_CATCHUP_S / stream.period_s))
+            if due > max_due:
+                self._count("slots_skipped", due - max_due)
+                stream.next_deadline_s += (due - max_due) * stream.period_s
+                due = max_due
+            stream.next_deadline_s += due * stream.period_s
+            with self._lock:
+                stalled = self._stalled
+            if stalled:
+                continue
+            if stream.remaining is not None:
+                due = min(due, stream.remaining)
+            counts = self._measure_counts(with_noise=False) if due > 1 else None
+            for _ in range(due):
+                record = self._next_record(stream, now, counts)
+                if record is None:
+                    continue
+                if stream.records_per_datagram == 1:
+                    self._send(sock, record, 1, stream.addr)
+                else:
+                    pending += record
+                    pending_n += 1
+            if stream.remaining is not None:
+                stream.remaining -= due
+            done = stream.remaining is not None and stream.remaining <= 0
+            if pending_n and (pending_n >= stream.records_per_datagram or done):
+                self._send(sock, bytes(pending), pending_n, stream.addr)
+                pending, pending_n = bytearray(), 0
+            if done:
+                stream = None
+
+    def _next_record(self, stream: _Stream, now_s: float, batch_counts: tuple[int, ...] | None) -> bytes | None:
+        """Pack the next record of ``stream``, or None when the ``drop`` fault swallows it."""
+        seq = stream.next_rdt_sequence
+        stream.next_rdt_sequence = (seq + 1) & UINT32_MASK
+        with self._lock:
+            if self._drop_pending > 0:
+                self._drop_pending -= 1
+                self._counts["records_dropped"] += 1
+                return None
+        if batch_counts is None:
+            counts = self._measure_counts(with_noise=True)
+        else:
+            # A late batch shares one snapshot; noise is still drawn per record.
+            counts = tuple(c + self._noise_counts(i) for i, c in enumerate(batch_counts))
+        return RDT_RECORD.pack(seq, self._ft_sequence(now_s), 0, *counts)
+
+    def _noise_counts(self, axis: int) -> int:
+        if axis < 3:
+            sigma, res, cpu = self._force_noise_n, self._spec.force_resolution_n, self._spec.counts_per_force
+        else:
+            sigma, res, cpu = self._torque_noise_nm, TORQUE_RESOLUTION_NM, self._spec.counts_per_torque
+        if not sigma:
+            return 0
+        return round(round(self._rng.gauss(0.0, sigma) / res) * res * cpu)
+
+    def _send(self, sock: socket.socket, payload: bytes, n_records: int, addr: Any) -> None:
+        try:
+            sock.sendto(payload, addr)
+        except OSError:
+            # The client went away (or its buffer is full): a real box does not notice either.
+            self._count("send_errors")
+            return
+        with self._lock:
+            self._counts["datagrams_sent"] += 1
+            self._counts["records_sent"] += n_records
+
+    def _drain_requests(self, sock: socket.socket, stream: _Stream | None) -> _Stream | None:
+        """Handle every request waiting on the socket; returns the stream now in force."""
+        while True:
+            try:
+                data, addr = sock.recvfrom(RECV_BUFFER_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return stream
+            except OSError:
+                # e.g. an ICMP error surfaced on the socket; nothing to read.
+                return stream
+            stream = self._handle_request(data, addr, stream)
+
+    def _handle_request(self, data: bytes, addr: Any, stream: _Stream | None) -> _Stream | None:
+        if len(data) != RDT_REQUEST.size:
+            self._count("malformed")
+            return stream
+        header, command, count = RDT_REQUEST.unpack(data)
+        if header != RDT_HEADER or command not in RdtCommand._value2member_map_:
+            self._count("malformed")
+            return stream
+        self._count("requests")
+        cmd = RdtCommand(command)
+        if cmd == RdtCommand.STOP:
+            return None
+        if cmd == RdtCommand.SET_BIAS:
+            raw = self._load_counts(noise=False)
+            with self._lock:
+                self._bias_counts = raw
+            return stream
+        if cmd == RdtCommand.RESET_LATCH:
+            return stream
+        assert cmd in _STREAM_COMMANDS
+        if not self._rdt_enabled:
+            return stream  # RDT switched off in the web page: the box does not stream
+        with self._lock:
+            rate, bsiz = self._rate_hz, self._buffer_size
+        return _Stream(addr=addr, records_per_datagram=bsiz if cmd == RdtCommand.START_BUFFERED else 1,
+                       remaining=count if count > 0 else None, period_s=1.0 / rate,
+                       next_deadline_s=time.monotonic())
+
+
+class _NetFtHttpServer(ThreadingHTTPServer):
+    daemon_threads = True
+    emulator: NetFtEmulator
+
+
+class _NetFtHttpServer6(_NetFtHttpServer):
+    address_family = socket.AF_INET6
+
+
+class _Handler(BaseHTTPRequestHandler):
+    """Serves ``/netftapi2.xml`` and the ``comm.cgi`` setters for rate and buffer size."""
+
+    server: _NetFtHttpServer
+
+    def do_GET(self) -> None:
+        url = urlsplit(self.path)
+        emu = self.server.emulator
+        if url.path == "/netftapi2.xml":
+            self._reply(200, emu.config_xml())
+        elif url.path == "/comm.cgi":
+            try:
+                for key, values in parse_qs(url.query).items():
+                    if key == "comrdtrate":
+                        emu.set_rate(float(values[-1]))
+                    elif key == "comrdtbsiz":
+                        emu.set_buffer_size(int(values[-1]))
+            except ValueError as exc:
+                self._reply(400, f"{exc}\n", "text/plain")
+                return
+            self._reply(200, emu.config_xml())
+        else:
+            self._reply(404, "not found\n", "text/plain")
+
+    def _reply(self, status: int, body: str, content_type: str = "text/xml") -> None:
+        data = body.encode("utf-8")
+        self.send_response(status)
+        self.send_header("Content-Type", content_type)
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        self.wfile.write(data)
+
+    def log_message(self, format: str, *args: Any) -> None:
+        # Quiet: the rig's stderr is for faults, not for every config read.
+        return
+
+
+def _make_http_server(emulator: NetFtEmulator, host: str, port: int) -> _NetFtHttpServer:
+    cls = _NetFtHttpServer6 if _family(host) == socket.AF_INET6 else _NetFtHttpServer
+    server = cls((host, port), _Handler)
+    server.emulator = emulator
+    return server
+
+
+__all__ = ["RDT_HEADER", "RDT_RECORD", "RDT_REQUEST", "NetFtCounters", "NetFtEmulator", "RdtCommand"]
