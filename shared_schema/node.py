@@ -102,29 +102,35 @@ def serve(session: zenoh.Session, key: str, request_type: type[M], handler: Call
     """A queryable on ``key``: decode the request, reply with ``handler``'s message or an error text."""
 
     def on_query(query: zenoh.Query) -> None:
-        with query:
-            payload = query.payload
-            try:
-                if payload is None:
-                    raise SchemaError(f"{key}: the request carries no payload")
-                request = decode(payload.to_bytes(), request_type)
-            except SchemaError as exc:
-                if counter is not None:
-                    counter.record(key, exc)
-                query.reply_err(str(exc).encode(), encoding="text/plain")
-                return
-            try:
-                reply = handler(request)
-            except SarcoscanError as exc:
-                query.reply_err(str(exc).encode(), encoding="text/plain")
-                return
-            except Exception as exc:
-                log.exception("service %s failed", key)
-                query.reply_err(f"internal error: {type(exc).__name__}: {exc}".encode(), encoding="text/plain")
-                return
-            query.reply(key, encode(reply), encoding=ENCODING)
+        _answer(query, key, request_type, handler, counter)
 
     return session.declare_queryable(key, on_query)
+
+
+def _answer(query: zenoh.Query, key: str, request_type: type[M], handler: Callable[[M], Message],
+            counter: DecodeCounter | None) -> None:
+    """Decode one query, run the handler, reply (message or error text), and drop the query."""
+    with query:
+        payload = query.payload
+        try:
+            if payload is None:
+                raise SchemaError(f"{key}: the request carries no payload")
+            request = decode(payload.to_bytes(), request_type)
+        except SchemaError as exc:
+            if counter is not None:
+                counter.record(key, exc)
+            query.reply_err(str(exc).encode(), encoding="text/plain")
+            return
+        try:
+            reply = handler(request)
+        except SarcoscanError as exc:
+            query.reply_err(str(exc).encode(), encoding="text/plain")
+            return
+        except Exception as exc:
+            log.exception("service %s failed", key)
+            query.reply_err(f"internal error: {type(exc).__name__}: {exc}".encode(), encoding="text/plain")
+            return
+        query.reply(key, encode(reply), encoding=ENCODING)
 
 
 class ServiceError(SarcoscanError):
@@ -160,3 +166,19 @@ def wait_for_tokens(session: zenoh.Session, keys: list[str], timeout_s: float) -
         if not missing or time.monotonic() >= deadline:
             return missing
         time.sleep(0.2)
+
+
+def serve_in_thread(session: zenoh.Session, key: str, request_type: type[M], handler: Callable[[M], Message],
+                    counter: DecodeCounter | None = None, name: str = "service") -> zenoh.Queryable[Any]:
+    """Like :func:`serve`, but each query is handled on a worker thread (for slow handlers).
+
+    The Zenoh callback only hands the query over, so Zenoh's own threads never wait on the
+    handler (which may itself wait for data arriving through Zenoh).
+    """
+    def reply_to(query: zenoh.Query) -> None:
+        _answer(query, key, request_type, handler, counter)
+
+    def on_query(query: zenoh.Query) -> None:
+        threading.Thread(target=reply_to, args=(query,), name=f"{name}-query", daemon=True).start()
+
+    return session.declare_queryable(key, on_query)

@@ -10,7 +10,16 @@ import zenoh
 
 from shared_schema import messages as m
 from shared_schema.errors import DeviceTimeoutError
-from shared_schema.node import DecodeCounter, ServiceError, TypedPublisher, call, serve, subscribe, wait_for_tokens
+from shared_schema.node import (
+    DecodeCounter,
+    ServiceError,
+    TypedPublisher,
+    call,
+    serve,
+    serve_in_thread,
+    subscribe,
+    wait_for_tokens,
+)
 from shared_schema.transport import close_session, listen_endpoints, make_config, open_session
 
 
@@ -54,7 +63,8 @@ def test_publisher_numbers_and_stamps_and_bad_payloads_are_counted(pair: tuple[z
 
 
 @pytest.mark.timeout(60)
-def test_service_replies_and_errors(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+@pytest.mark.parametrize("threaded", [False, True])
+def test_service_replies_and_errors(pair: tuple[zenoh.Session, zenoh.Session], threaded: bool) -> None:
     a, b = pair
 
     def handler(req: m.ScanAbort) -> m.Ack:
@@ -62,7 +72,7 @@ def test_service_replies_and_errors(pair: tuple[zenoh.Session, zenoh.Session]) -
             raise ServiceError("refused: boom")
         return m.Ack(rig_id="r", sender="svc", ok=True, text=req.reason)
 
-    q = serve(a, "test/node/svc", m.ScanAbort, handler)
+    q = (serve_in_thread if threaded else serve)(a, "test/node/svc", m.ScanAbort, handler)
     try:
         assert wait_for_tokens(b, [], 1.0) == []
         reply = None
