@@ -126,17 +126,16 @@ class _ArcGeom:
 
 
 def _ccw_end_rad(arc: Arc) -> float:
-    # from/to are polar angles about the arc's own centre of its first/last point; points may run
-    # either way, and a camera-seen arc spans < 180°, so the CCW end is the one reached by the
-    # shorter turn from the other.
+    # from/to are the polar angles about the arc's own centre of its first/last point, with
+    # to_deg − from_deg the signed sweep through the points (CCW positive; imaging_host.arcfit's
+    # polar_span_deg), so the counter-clockwise end is whichever the sign says.
     a, b = math.radians(arc.from_deg), math.radians(arc.to_deg)
-    return b if float(kin.wrap_angle(b - a)) >= 0.0 else a
+    return b if b >= a else a
 
 
 def _arc_sort_key(arc: Arc) -> float:
     # Arcs ordered by where their middle point sits as seen from O: the joint θ that reaches it.
-    a = math.radians(arc.from_deg)
-    mid = a + 0.5 * float(kin.wrap_angle(math.radians(arc.to_deg) - a))
+    mid = math.radians(0.5 * (arc.from_deg + arc.to_deg))
     return math.atan2(arc.center_y_mm + arc.radius_mm * math.sin(mid),
                       arc.center_x_mm + arc.radius_mm * math.cos(mid))
 
@@ -262,12 +261,15 @@ def _check_joint(robot: Robot, name: str, values: np.ndarray[Any, Any], theta_de
     i = int(bad[0])
     limit = spec.min if low[i] else spec.max
     side = "lower" if low[i] else "upper"
-    worst = float(values.min() if low[i] else values.max())
-    raise PlanningError(
-        f"{symbol} would reach {values[i]:.2f} {spec.unit} at θ = {theta_deg[i]:.2f}°, beyond the "
-        f"{side} {name} limit {limit:g} {spec.unit} (worst {worst:.2f} {spec.unit}); "
-        f"narrow the θ range or change the probe offset",
-        joint=name, limit=limit, theta_deg=float(theta_deg[i]))
+    if name == "theta":
+        message = (f"θ = {theta_deg[i]:.2f}° is beyond the {side} theta limit {limit:g}°; "
+                   f"the θ joint spans {spec.min:g}°…{spec.max:g}°")
+    else:
+        worst = float(values.min() if low[i] else values.max())
+        message = (f"{symbol} would reach {values[i]:.2f} {spec.unit} at θ = {theta_deg[i]:.2f}°, beyond "
+                   f"the {side} {name} limit {limit:g} {spec.unit} (worst {worst:.2f} {spec.unit}); "
+                   f"narrow the θ range or change the probe offset")
+    raise PlanningError(message, joint=name, limit=limit, theta_deg=float(theta_deg[i]))
 
 
 def check_limits(theta_deg: np.ndarray[Any, Any], r_mm: np.ndarray[Any, Any], psi_deg: np.ndarray[Any, Any],
