@@ -30,7 +30,8 @@ _HOMOGENEOUS_ROW = (0.0, 0.0, 0.0, 1.0)
 _ROTATION_TOL = 1e-3  # how far from orthonormal a calibrated rotation may be (rounding in a TOML file)
 
 
-def _as_matrix4(value: Sequence[Sequence[float]] | npt.NDArray[np.float64], where: str) -> Matrix4:
+def as_matrix4(value: Sequence[Sequence[float]] | npt.NDArray[np.float64], where: str) -> Matrix4:
+    """A validated 4×4 rigid transform (mm) as nested tuples; ConfigError naming ``where`` if it is not one."""
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (4, 4) or not np.all(np.isfinite(arr)):
         raise ConfigError(f"{where}: robot_from_camera must be a finite 4x4 matrix, got shape {arr.shape}")
@@ -70,14 +71,14 @@ class CameraModel:
         for name in ("cx_px", "cy_px"):
             if not math.isfinite(getattr(self, name)):
                 raise ConfigError(f"camera {name} must be finite")
-        object.__setattr__(self, "robot_from_camera", _as_matrix4(self.robot_from_camera, "CameraModel"))
+        object.__setattr__(self, "robot_from_camera", as_matrix4(self.robot_from_camera, "CameraModel"))
 
     @classmethod
     def from_spec(cls, spec: CameraSpec) -> CameraModel:
         """The model the robot description declares (its ``[camera]`` table)."""
         return cls(width_px=spec.width_px, height_px=spec.height_px, fx_px=spec.fx_px, fy_px=spec.fy_px,
                    cx_px=spec.cx_px, cy_px=spec.cy_px,
-                   robot_from_camera=_as_matrix4(spec.robot_from_camera(), "robot description [camera]"))
+                   robot_from_camera=as_matrix4(spec.robot_from_camera(), "robot description [camera]"))
 
     def with_intrinsics(self, fx_px: float, fy_px: float, cx_px: float, cy_px: float,
                         width_px: int | None = None, height_px: int | None = None) -> CameraModel:
