@@ -1,0 +1,433 @@
+"""The imaging host's Zenoh node: arcs on request, ultrasound frames tagged and measured, the record.
+
+Threads: Zenoh callbacks only decode and hand over; a frame worker tags, publishes, measures and
+records each ultrasound frame; the arc-fit service runs on its own worker (it waits for depth
+frames that arrive through Zenoh). The scan record follows the control host's ScanStatus: it
+opens on the first status of a new scan id and closes on ``complete``/``aborted`` — or as
+``aborted`` when the control host's liveliness token disappears mid-scan.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from imaging_host.arcfit import fit_arcs, parse_arc_count
+from imaging_host.camera.base import CameraModel, DepthCamera, read_frames
+from imaging_host.camera.rig_stream import RigDepthStream
+from imaging_host.config import ImagingConfig
+from imaging_host.pose_tagger import PoseTagger
+from imaging_host.probe.igtl import IgtlProbeClient, ProbeFrame
+from imaging_host.record import STATUS_ABORTED, STATUS_COMPLETE, ScanRecordWriter, write_json_atomic
+from imaging_host.scan_summary import FrameThickness, thickness_stats
+from imaging_host.screening import load_criteria, screen
+from imaging_host.surface import extract_surface
+from imaging_host.thickness import measure_thickness
+from shared_schema import messages as m
+from shared_schema.errors import ConfigError, DeviceConnectionError, InputError
+from shared_schema.keys import Keys
+from shared_schema.node import DecodeCounter, TypedPublisher, now_ns, serve_in_thread, subscribe
+from shared_schema.robot import Robot, load_robot
+from shared_schema.transport import close_session, make_config, open_session
+
+log = logging.getLogger(__name__)
+
+SENDER = "imaging"
+TERMINAL = (m.ScanPhase.COMPLETE, m.ScanPhase.ABORTED)
+
+
+@dataclass
+class _Scan:
+    """What the node knows of the running scan."""
+
+    scan_id: str
+    request: m.ScanRequest | None
+    writer: ScanRecordWriter
+    started_ns: int
+    slice_index: int = 0
+    slices: dict[int, dict[str, Any]] = field(default_factory=dict)
+    frames: list[tuple[int, FrameThickness]] = field(default_factory=list)  # (slice, outcome)
+
+
+class ImagingNode:
+    """The imaging host. ``start()`` opens everything; ``stop()`` closes it (safe twice)."""
+
+    def __init__(self, config: ImagingConfig, robot: Robot | None = None,
+                 camera_factory: Callable[[zenoh.Session], DepthCamera] | None = None) -> None:
+        self.config = config
+        self.robot = robot or load_robot()
+        self.keys = Keys(config.rig_id)
+        self.decode_errors = DecodeCounter()
+        self._camera_factory = camera_factory
+        criteria = load_criteria(config.screening_file or None)
+        if config.screening_criterion not in criteria:
+            raise ConfigError(f"unknown screening criterion {config.screening_criterion!r}; "
+                              f"known: {', '.join(sorted(criteria))}")
+        self.criterion = criteria[config.screening_criterion]
+        self.tagger = PoseTagger(max_gap_s=config.frame_pose_max_gap_s)
+        self._lock = threading.RLock()
+        self._scan: _Scan | None = None
+        self._last_fits: dict[float, m.ArcFit] = {}
+        self._frames: queue.Queue[ProbeFrame] = queue.Queue(maxsize=256)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._session: zenoh.Session | None = None
+        self._decls: list[Any] = []
+        self._probe: IgtlProbeClient | None = None
+        self.camera: DepthCamera | None = None
+        self.frames_received = 0
+        self.frames_dropped = 0
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Open the Zenoh session, the camera, the probe client and every declaration."""
+        zc = self.config.zenoh
+        self._session = open_session(make_config(listen=zc.listen, connect=zc.connect,
+                                                 config_file=zc.config_file or None))
+        s = self._session
+        self.camera = self._open_camera(s)
+        k = self.keys
+        self._pub_surface = TypedPublisher(s, k.surface)
+        self._pub_depth = TypedPublisher(s, k.depth)
+        self._pub_frame = TypedPublisher(s, k.us_frame)
+        self._pub_thickness = TypedPublisher(s, k.thickness)
+        self._pub_result = TypedPublisher(s, k.scan_result)
+        self._pub_fault = TypedPublisher(s, k.fault)
+        self._decls += [
+            serve_in_thread(s, k.arcfit, m.ArcFitRequest, self._on_arcfit, self.decode_errors, name="arcfit"),
+            subscribe(s, k.state, m.ControlState, self._on_state, self.decode_errors),
+            subscribe(s, k.scan_status, m.ScanStatus, self._on_status, self.decode_errors),
+            s.liveliness().declare_subscriber(k.alive("control"), self._on_control_alive),
+            s.liveliness().declare_token(k.alive("imaging")),
+        ]
+        self._start_thread(self._frame_worker, "us-frames")
+        self._start_thread(self._preview_worker, "depth-preview")
+        self._probe = self._open_probe()
+
+    def _start_thread(self, target: Callable[[], None], name: str) -> None:
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _open_camera(self, session: zenoh.Session) -> DepthCamera:
+        if self._camera_factory is not None:
+            return self._camera_factory(session)
+        if self.config.camera_source == "astra":
+            from imaging_host.camera.astra_openni2 import AstraOpenNI2  # optional extra, imported on use
+
+            return AstraOpenNI2(CameraModel.from_spec(self.robot.camera))
+        return RigDepthStream(session, self.config.rig_id, fallback=CameraModel.from_spec(self.robot.camera))
+
+    def _open_probe(self) -> IgtlProbeClient:
+        client = IgtlProbeClient(self.config.probe_host, self.config.probe_port, on_frame=self._on_probe_frame)
+
+        def connect() -> None:
+            # The probe server (PlusServer, or the rig) may come up after us: keep trying.
+            while not self._stop.is_set():
+                try:
+                    client.start()
+                    return
+                except DeviceConnectionError as exc:
+                    log.warning("ultrasound probe: %s; retrying", exc)
+                    self._stop.wait(1.0)
+
+        self._start_thread(connect, "probe-connect")
+        return client
+
+    def stop(self) -> None:
+        """Close the record (aborted if a scan runs), the probe, the camera and the session."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        with self._lock:
+            if self._scan is not None:
+                self._finish(m.ScanPhase.ABORTED, "imaging host stopped", {})
+        if self._probe is not None:
+            self._probe.close()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        if self.camera is not None:
+            self.camera.close()
+        for d in reversed(self._decls):
+            try:
+                d.undeclare()
+            except Exception as exc:  # already gone with the session
+                log.debug("undeclare: %s", exc)
+        if self._session is not None:
+            close_session(self._session)
+
+    # ------------------------------------------------------------------ arcs
+
+    def _on_arcfit(self, req: m.ArcFitRequest) -> m.ArcFit:
+        if self.camera is None:
+            raise InputError("the camera is not open")
+        arcs = parse_arc_count(req.arcs)
+        frames = read_frames(self.camera, max(1, req.n_frames or self.config.camera_frames_per_fit))
+        surface = extract_surface(frames, req.z_mm, band_mm=req.band_mm or self.config.band_mm)
+        result = fit_arcs(surface.points_mm(), arcs=arcs, method=req.method or self.config.fit_method)
+        fit = m.ArcFit(rig_id=self.config.rig_id, sender=SENDER, z_mm=req.z_mm, method=str(result.method),
+                       arcs=result.arcs, total_error_mm=result.total_error_mm,
+                       average_error_mm=result.average_error_mm, points_x_mm=surface.x_mm,
+                       points_y_mm=surface.y_mm, n_frames=len(frames))
+        with self._lock:
+            self._last_fits[round(req.z_mm, 3)] = fit
+        self._pub_surface.put(m.SurfaceSlice(rig_id=self.config.rig_id, sender=SENDER, z_mm=req.z_mm,
+                                             x_mm=surface.x_mm, y_mm=surface.y_mm))
+        return fit
+
+    def _preview_worker(self) -> None:
+        period = 1.0 / self.config.depth_preview_hz
+        while not self._stop.wait(period):
+            cam = self.camera
+            if cam is None:
+                continue
+            try:
+                frame = cam.read(timeout_s=1.0)
+            except Exception as exc:  # a camera timeout is not fatal for the preview
+                log.debug("depth preview: %s", exc)
+                continue
+            small = np.ascontiguousarray(frame.depth_mm[::2, ::2])
+            c = frame.camera
+            self._pub_depth.put(m.DepthFrame(rig_id=self.config.rig_id, sender=SENDER, frame_seq=frame.frame_seq,
+                                             depth_mm=small, fx_px=c.fx_px / 2, fy_px=c.fy_px / 2,
+                                             cx_px=c.cx_px / 2, cy_px=c.cy_px / 2, stamp_ns=frame.stamp_ns))
+
+    # ------------------------------------------------------------------ control host
+
+    def _on_state(self, state: m.ControlState) -> None:
+        self.tagger.add(state)
+        with self._lock:
+            scan = self._scan
+            if scan is not None and state.scan_id == scan.scan_id:
+                scan.writer.add_control(_state_line(state))
+
+    def _on_status(self, status: m.ScanStatus) -> None:
+        with self._lock:
+            scan = self._scan
+            if scan is not None and status.scan_id != scan.scan_id:
+                self._finish(m.ScanPhase.ABORTED, "a new scan started before this one ended", {})
+                scan = None
+            if scan is None:
+                if status.phase in TERMINAL or not status.scan_id:
+                    return
+                scan = self._open_scan(status)
+            if status.slice_z_mm is not None:
+                sl = scan.slices.setdefault(status.slice_index, {"z_mm": status.slice_z_mm})
+                if status.theta_range_deg is not None:
+                    sl["theta_range_deg"] = list(status.theta_range_deg)
+                if status.n_steps:
+                    sl["n_steps"] = status.n_steps
+            scan.slice_index = status.slice_index
+            if status.phase in TERMINAL:
+                self._finish(status.phase, status.message, status.stats)
+
+    def _open_scan(self, status: m.ScanStatus) -> _Scan:
+        req = status.request
+        header: dict[str, Any] = {
+            "scan_id": status.scan_id,
+            "started_ns": now_ns(),
+            "phantom": self.config.phantom or None,
+            "subject_id": req.subject_id if req else "",
+            "sex": str(req.sex) if req else "unknown",
+            "settings": _request_json(req) if req else {},
+            "hosts": {"imaging": {"pid": os.getpid()}},
+        }
+        writer = ScanRecordWriter(self.config.records_dir, status.scan_id, header)
+        self._scan = _Scan(status.scan_id, req, writer, header["started_ns"])
+        log.info("scan %s: recording to %s", status.scan_id, writer.path)
+        return self._scan
+
+    def _on_control_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            with self._lock:
+                if self._scan is not None:
+                    log.warning("control host gone mid-scan %s", self._scan.scan_id)
+                    self._finish(m.ScanPhase.ABORTED, "control host lost (liveliness token gone)", {})
+
+    def _finish(self, phase: m.ScanPhase, reason: str, stats: dict[str, Any]) -> None:
+        """Close the record with the summary and publish ScanResult (lock held)."""
+        scan = self._scan
+        if scan is None:
+            return
+        self._scan = None
+        status = STATUS_COMPLETE if phase is m.ScanPhase.COMPLETE else STATUS_ABORTED
+        summary = self._summary(scan, status, reason, stats)
+        path = scan.writer.close(status, reason, summary)
+        summary["files"] = {"record": str(path), "scan_json": str(path / "scan.json"),
+                            "frames": str(path / "frames.jsonl"), "control": str(path / "control.jsonl")}
+        try:
+            from imaging_host.report import write_report
+
+            summary["files"]["report"] = str(write_report(path))
+        except Exception as exc:  # the record is complete without its report; say why
+            log.error("report for %s failed: %s", scan.scan_id, exc)
+        final = {**summary, "status": status, "reason": reason}
+        write_json_atomic(path / "scan.json", {**_read_header(path), **final})
+        self._pub_result.put(m.ScanResult(rig_id=self.config.rig_id, sender=SENDER, scan_id=scan.scan_id,
+                                          status=status, reason=reason, record_dir=str(path), summary=final))
+
+    def _summary(self, scan: _Scan, status: str, reason: str, stats: dict[str, Any]) -> dict[str, Any]:
+        sex = scan.request.sex if scan.request else m.Sex.UNKNOWN
+        slices = []
+        for idx in sorted(scan.slices):
+            info = scan.slices[idx]
+            fit = self._fit_near(float(info["z_mm"]))
+            slices.append({
+                "z_mm": info["z_mm"],
+                "arcs": [_arc_json(a) for a in fit.arcs] if fit else [],
+                "theta_range_deg": info.get("theta_range_deg"),
+                "n_steps": info.get("n_steps", 0),
+                "thickness": thickness_stats(f for i, f in scan.frames if i == idx),
+            })
+        overall = thickness_stats(f for _, f in scan.frames)
+        verdict = screen(overall["mean_mm"], sex, self.criterion)
+        hosts = dict(stats.get("hosts", {}))
+        hosts["imaging"] = {"pid": os.getpid()}
+        return {
+            "scan_id": scan.scan_id,
+            "status": status,
+            "reason": reason,
+            "phantom": self.config.phantom or None,
+            "subject_id": scan.request.subject_id if scan.request else "",
+            "sex": str(sex),
+            "slices": slices,
+            "force": stats.get("force", {}),
+            "psi_tracking_error_deg": stats.get("psi_tracking_error_deg", {}),
+            "thickness": overall,
+            "screening": verdict.to_json(),
+            "loop": stats.get("loop", {}),
+            "hosts": hosts,
+            "duration_s": (now_ns() - scan.started_ns) / 1e9,
+        }
+
+    def _fit_near(self, z_mm: float) -> m.ArcFit | None:
+        fits = self._last_fits
+        if not fits:
+            return None
+        z = min(fits, key=lambda k: abs(k - z_mm))
+        return fits[z] if abs(z - z_mm) < 0.5 else None
+
+    # ------------------------------------------------------------------ ultrasound
+
+    def _on_probe_frame(self, frame: ProbeFrame) -> None:
+        """Called by the probe client's thread for each new IMAGE: hand over, never block."""
+        self.frames_received += 1
+        try:
+            self._frames.put_nowait(frame)
+        except queue.Full:
+            self.frames_dropped += 1
+
+    def _frame_worker(self) -> None:
+        while not self._stop.is_set():
+            try:
+                frame = self._frames.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                self._process_frame(frame)
+            except Exception:
+                log.exception("ultrasound frame processing failed")
+
+    def _process_frame(self, frame: ProbeFrame) -> None:
+        tag = self.tagger.tag(frame.stamp_ns)
+        with self._lock:
+            scan = self._scan
+            slice_index = scan.slice_index if scan else 0
+        scan_id = scan.scan_id if scan else ""
+        image = np.ascontiguousarray(frame.image, dtype=np.uint8)
+        us = m.UsFrame(rig_id=self.config.rig_id, sender=SENDER, stamp_ns=frame.stamp_ns, scan_id=scan_id,
+                       frame_seq=frame.seq, image=image, axial_spacing_mm=frame.axial_spacing_mm,
+                       lateral_spacing_mm=frame.lateral_spacing_mm, pose=tag.pose if tag else None,
+                       force_n=tag.force_n if tag else None, frames_missed=frame.frames_missed)
+        self._pub_frame.put(us)
+        est = measure_thickness(image, frame.axial_spacing_mm, frame.lateral_spacing_mm)
+        theta = tag.pose.theta_deg if tag else None
+        z = tag.pose.z_mm if tag else None
+        self._pub_thickness.put(m.ThicknessMeasurement(
+            rig_id=self.config.rig_id, sender=SENDER, stamp_ns=frame.stamp_ns, scan_id=scan_id,
+            frame_seq=frame.seq, theta_deg=theta, z_mm=z, accepted=est.accepted,
+            thickness_mm=est.thickness_mm, superficial_depth_mm=est.superficial_depth_mm,
+            deep_depth_mm=est.deep_depth_mm, confidence=est.confidence, reason=est.reason))
+        if scan is None:
+            return
+        in_sweep = tag is not None and tag.phase is m.ScanPhase.SWEEP and tag.scan_id == scan_id
+        in_contact = tag is not None and tag.force_n is not None and tag.force_n > 0.5
+        line = {
+            "stamp_ns": frame.stamp_ns,
+            "frame_seq": frame.seq,
+            "slice": slice_index,
+            "phase": str(tag.phase) if tag else None,
+            "pose": _pose_json(tag.pose) if tag else None,
+            "force_n": tag.force_n if tag else None,
+            "axial_spacing_mm": frame.axial_spacing_mm,
+            "lateral_spacing_mm": frame.lateral_spacing_mm,
+            "frames_missed": frame.frames_missed,
+            "thickness": {"accepted": est.accepted, "thickness_mm": est.thickness_mm,
+                          "superficial_depth_mm": est.superficial_depth_mm, "deep_depth_mm": est.deep_depth_mm,
+                          "confidence": est.confidence, "reason": est.reason},
+        }
+        scan.writer.add_frame(frame.seq, image, line)
+        if in_sweep:
+            with self._lock:
+                if self._scan is scan:
+                    scan.frames.append((slice_index, FrameThickness(theta, z, est.accepted, est.thickness_mm,
+                                                                    in_contact)))
+
+
+def _pose_json(p: m.JointPose) -> dict[str, float]:
+    return {"z_mm": p.z_mm, "theta_deg": p.theta_deg, "r_mm": p.r_mm, "psi_deg": p.psi_deg}
+
+
+def _arc_json(a: m.Arc) -> dict[str, Any]:
+    return {"center_x_mm": a.center_x_mm, "center_y_mm": a.center_y_mm, "radius_mm": a.radius_mm,
+            "n_points": a.n_points, "first_index": a.first_index, "last_index": a.last_index,
+            "from_deg": a.from_deg, "to_deg": a.to_deg}
+
+
+def _request_json(r: m.ScanRequest) -> dict[str, Any]:
+    return {"z_mm": list(r.z_mm), "theta_from_deg": r.theta_from_deg, "theta_to_deg": r.theta_to_deg,
+            "dtheta_deg": r.dtheta_deg, "force_ref_n": r.force_ref_n, "theta_speed_deg_s": r.theta_speed_deg_s,
+            "arcs": r.arcs, "fit_method": r.fit_method, "plan_method": r.plan_method}
+
+
+def _state_line(s: m.ControlState) -> dict[str, Any]:
+    return {
+        "stamp_ns": s.stamp_ns, "cycle": s.cycle, "phase": str(s.phase),
+        "commanded": _pose_json(s.commanded), "measured": _pose_json(s.measured),
+        "planned": _pose_json(s.planned) if s.planned else None,
+        "psi_ahrs_deg": s.psi_ahrs_deg, "force_raw_n": s.force_raw_n, "force_comp_n": s.force_comp_n,
+        "force_ref_n": s.force_ref_n, "loop_period_ms": s.loop_period_ms, "overruns": s.overruns,
+        "safety": str(s.safety), "safety_reason": s.safety_reason,
+    }
+
+
+def _read_header(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads((path / "scan.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def run_imaging_host(config: ImagingConfig, stop: threading.Event) -> None:
+    """Run the node until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
+    node = ImagingNode(config)
+    try:
+        node.start()
+        log.info("imaging host up (rig %s)", config.rig_id)
+        while not stop.wait(0.5):
+            pass
+    finally:
+        node.stop()
+

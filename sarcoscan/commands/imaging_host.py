@@ -1,0 +1,29 @@
+"""``sarcoscan imaging-host``: run the imaging host until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+from imaging_host.config import load_imaging_config
+from imaging_host.node import run_imaging_host
+from sarcoscan.service import run_until_signal
+from shared_schema.endpoints import load_endpoints
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="imaging host config (TOML)")
+    p.add_argument("--endpoints", help="the rig's endpoints file (simulated rig)")
+    p.add_argument("--records", help="folder for scan records (default: scans/)")
+    p.add_argument("--phantom", help="name of the phantom being scanned, for the record")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_imaging_config(args.config)
+    if args.endpoints:
+        config = config.with_endpoints(load_endpoints(args.endpoints))
+    if args.records:
+        config = replace(config, records_dir=args.records)
+    if args.phantom:
+        config = replace(config, phantom=args.phantom)
+    return run_until_signal(lambda stop: run_imaging_host(config, stop))
