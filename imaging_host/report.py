@@ -1,0 +1,209 @@
+"""The clinician-readable report of a scan record: one self-contained HTML file.
+
+Figures like the paper's Fig. 17 (radial force, r and ψ against θ, planned and measured),
+thickness against θ, the fitted arcs with the surface points, a table like Table 4, the
+screening line — and the paper's own numbers beside this scan's where they compare.
+A record left ``running`` by a crash is shown as incomplete.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display: render to PNG in memory
+import matplotlib.pyplot as plt
+
+from imaging_host.record import ScanRecord, read_record
+
+# The paper's phantom results (Kim, Kim & Choi 2020, §3.2.2, Table 4): for side-by-side comparison.
+PAPER_TABLE4 = {70: 27.62, 80: 26.72, 90: 24.72, 100: 24.84, 110: 26.05, 120: 26.08}
+PAPER_THICKNESS = (26.01, 1.00)   # mean ± SD over operators and angles, mm
+PAPER_FORCE_N = (2.51, 0.1)       # mean radial force and its band, N
+PAPER_PSI_ERROR_DEG = 0.11        # mean |ψ_measured − ψ_calculated|
+
+STATUS_TEXT = {
+    "complete": ("Complete", "#1b7a35"),
+    "aborted": ("Aborted", "#b3261e"),
+    "running": ("Incomplete — the record was left running (the scan did not finish)", "#9a6700"),
+}
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _sweep_rows(record: ScanRecord) -> list[dict[str, Any]]:
+    return [c for c in record.control if c.get("phase") == "sweep" and c.get("measured")]
+
+
+def _fig17(rows: Sequence[dict[str, Any]]) -> str | None:
+    if not rows:
+        return None
+    theta = [r["measured"]["theta_deg"] for r in rows]
+    fig, axes = plt.subplots(3, 1, figsize=(7.5, 8.0), sharex=True)
+    force = [r.get("force_comp_n") for r in rows]
+    ref = [r.get("force_ref_n") for r in rows]
+    axes[0].plot(theta, [f if f is not None else math.nan for f in force], lw=1, label="measured (gravity-comp.)")
+    axes[0].plot(theta, [f if f is not None else math.nan for f in ref], "k--", lw=1, label="reference")
+    axes[0].set_ylabel("radial force (N)")
+    axes[0].set_title("(a) radial force")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[1].plot(theta, [r["measured"]["r_mm"] for r in rows], lw=1, label="r measured")
+    axes[1].plot(theta, [r["planned"]["r_mm"] if r.get("planned") else math.nan for r in rows], "--", lw=1,
+                 label="r planned")
+    axes[1].set_ylabel("r (mm)")
+    axes[1].set_title("(b) r")
+    axes[1].legend(loc="best", fontsize=8)
+    axes[2].plot(theta, [r["psi_ahrs_deg"] if r.get("psi_ahrs_deg") is not None else math.nan for r in rows], lw=1,
+                 label="ψ measured (AHRS)")
+    axes[2].plot(theta, [r["planned"]["psi_deg"] if r.get("planned") else math.nan for r in rows], "--", lw=1,
+                 label="ψ planned")
+    axes[2].set_ylabel("ψ (deg)")
+    axes[2].set_xlabel("θ (deg)")
+    axes[2].set_title("(c) ψ")
+    axes[2].legend(loc="best", fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def _thickness_fig(record: ScanRecord) -> str | None:
+    pts = [(f["pose"]["theta_deg"], f["thickness"]["thickness_mm"]) for f in record.frames
+           if f.get("pose") and f.get("thickness", {}).get("accepted") and f.get("phase") == "sweep"]
+    if not pts:
+        return None
+    fig, ax = plt.subplots(figsize=(7.5, 3.2))
+    ax.plot([p[0] for p in pts], [p[1] for p in pts], ".", ms=3, alpha=0.5, label="this scan, per frame")
+    per_angle = record.summary.get("thickness", {}).get("per_angle", [])
+    if per_angle:
+        ax.plot([a["theta_deg"] for a in per_angle], [a["thickness_mm"] for a in per_angle], "o-", label="this scan, "
+                "per 10° bin")
+    ax.plot(list(PAPER_TABLE4), list(PAPER_TABLE4.values()), "s--", color="gray", label="paper Table 4 (phantom)")
+    ax.set_xlabel("θ (deg)")
+    ax.set_ylabel("muscle thickness (mm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def _arcs_fig(summary: dict[str, Any]) -> str | None:
+    slices = summary.get("slices") or []
+    if not any(s.get("arcs") for s in slices):
+        return None
+    fig, ax = plt.subplots(figsize=(5.0, 4.5))
+    for s in slices:
+        for i, a in enumerate(s.get("arcs", [])):
+            t0, t1 = math.radians(a["from_deg"]), math.radians(a["to_deg"])
+            n = 60
+            ts = [t0 + (t1 - t0) * k / (n - 1) for k in range(n)]
+            ax.plot([a["center_x_mm"] + a["radius_mm"] * math.cos(t) for t in ts],
+                    [a["center_y_mm"] + a["radius_mm"] * math.sin(t) for t in ts],
+                    label=f"z {s['z_mm']:.1f} mm, arc {i + 1}: R {a['radius_mm']:.1f}")
+    ax.plot([0], [0], "k+", ms=10)
+    ax.set_aspect("equal")
+    ax.set_xlabel("X (mm)")
+    ax.set_ylabel("Y (mm)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("fitted surface arcs (robot X-Y; + is O)")
+    return _png(fig)
+
+
+def _fmt(v: Any, digits: int = 2) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return html.escape(str(v))
+
+
+def _table4(summary: dict[str, Any]) -> str:
+    per_angle = {round(a["theta_deg"]): a for a in summary.get("thickness", {}).get("per_angle", [])}
+    angles = sorted(set(per_angle) | set(PAPER_TABLE4))
+    head = "".join(f"<th>{a}°</th>" for a in angles)
+    ours = "".join(f"<td>{_fmt(per_angle[a]['thickness_mm']) if a in per_angle else '—'}</td>" for a in angles)
+    counts = "".join(f"<td>{per_angle[a]['n'] if a in per_angle else '—'}</td>" for a in angles)
+    paper = "".join(f"<td>{_fmt(PAPER_TABLE4.get(a))}</td>" for a in angles)
+    t = summary.get("thickness", {})
+    return (f"<table><tr><th>θ</th>{head}<th>mean</th><th>SD</th></tr>"
+            f"<tr><td>this scan (mm)</td>{ours}<td>{_fmt(t.get('mean_mm'))}</td><td>{_fmt(t.get('std_mm'))}</td></tr>"
+            f"<tr><td>frames</td>{counts}<td colspan=2>{t.get('n_frames_measured', 0)} measured, "
+            f"{t.get('n_frames_rejected', 0)} rejected</td></tr>"
+            f"<tr><td>paper Table 4 (mm)</td>{paper}<td>{PAPER_THICKNESS[0]:.2f}</td><td>{PAPER_THICKNESS[1]:.2f}</td>"
+            "</tr></table>")
+
+
+def render_report(record: ScanRecord) -> str:
+    """The report of ``record`` as one HTML document (figures embedded as PNG data URIs)."""
+    s = record.summary
+    status = record.status
+    label, colour = STATUS_TEXT.get(status, (status, "#444"))
+    started = s.get("started_ns")
+    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(started / 1e9)) if started else "unknown"
+    screening = s.get("screening") or {}
+    force = s.get("force") or {}
+    psi = s.get("psi_tracking_error_deg") or {}
+    settings = s.get("settings") or {}
+    figs = [("Force, r and ψ against θ (like the paper's Fig. 17)", _fig17(_sweep_rows(record))),
+            ("Muscle thickness against θ", _thickness_fig(record)),
+            ("Surface arcs", _arcs_fig(s))]
+    fig_html = "".join(f"<h2>{html.escape(t)}</h2><img src='{src}' alt='{html.escape(t)}'>" for t, src in figs if src)
+    missing = [t for t, src in figs if not src]
+    reason = f" — {html.escape(str(s.get('reason')))}" if s.get("reason") else ""
+    truncated = (f"<p class=warn>{record.truncated_lines} partly written line(s) were skipped.</p>"
+                 if record.truncated_lines else "")
+    return f"""<!doctype html><html lang=en><head><meta charset=utf-8>
+<title>sarcoscan report {html.escape(str(s.get('scan_id', '')))}</title>
+<style>body{{font-family:sans-serif;max-width:900px;margin:2em auto;color:#222}}
+table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #bbb;padding:3px 7px;text-align:right}}
+.status{{color:#fff;background:{colour};padding:4px 10px;border-radius:4px;display:inline-block}}
+.verdict{{border-left:5px solid #555;padding:6px 12px;background:#f4f4f4}} .warn{{color:#9a6700}}
+img{{max-width:100%}}</style></head><body>
+<h1>Thigh muscle ultrasound scan</h1>
+<p class=status>{html.escape(label)}{reason}</p>
+<table>
+<tr><th>scan id</th><td>{_fmt(s.get('scan_id'))}</td><th>date</th><td>{when}</td></tr>
+<tr><th>subject (pseudonym)</th><td>{_fmt(s.get('subject_id') or '—')}</td>
+<th>sex</th><td>{_fmt(s.get('sex'))}</td></tr>
+<tr><th>phantom</th><td>{_fmt(s.get('phantom') or '—')}</td><th>slices (Z, mm)</th>
+<td>{_fmt(', '.join(str(z) for z in settings.get('z_mm', [])) or '—')}</td></tr>
+<tr><th>θ range</th><td>{_fmt(settings.get('theta_from_deg'))}° → {_fmt(settings.get('theta_to_deg'))}°</td>
+<th>δθ / F_ref</th><td>{_fmt(settings.get('dtheta_deg'))}° / {_fmt(settings.get('force_ref_n'))} N</td></tr>
+</table>
+<h2>Screening</h2>
+<p class=verdict>{_fmt(screening.get('text') or 'No screening result (scan incomplete).')}</p>
+<p><small>Criterion: {_fmt(screening.get('citation') or screening.get('criterion'))}</small></p>
+<h2>Muscle thickness (like the paper's Table 4)</h2>{_table4(s)}
+<h2>Scan quality</h2>
+<table><tr><th></th><th>this scan</th><th>paper (phantom)</th></tr>
+<tr><td>radial force mean ± SD (N)</td><td>{_fmt(force.get('mean_n'))} ± {_fmt(force.get('std_n'))}
+ (max {_fmt(force.get('max_n'))})</td><td>{PAPER_FORCE_N[0]:.2f} ± {PAPER_FORCE_N[1]:.1f}</td></tr>
+<tr><td>ψ tracking error mean / max (deg)</td><td>{_fmt(psi.get('mean'))} / {_fmt(psi.get('max'))}</td>
+<td>{PAPER_PSI_ERROR_DEG:.2f} (mean)</td></tr></table>
+{truncated}{fig_html}
+{"<p class=warn>Not available for this record: " + html.escape(", ".join(missing)) + ".</p>" if missing else ""}
+<p><small>sarcoscan — a research rig. This report is a screening indication, not a diagnosis.</small></p>
+</body></html>
+"""
+
+
+def write_report(record_dir: str | Path) -> Path:
+    """Render and write ``report.html`` into the record folder; returns its path."""
+    record = read_record(record_dir)
+    out = record.path / "report.html"
+    tmp = out.with_suffix(".html.tmp")
+    tmp.write_text(render_report(record), encoding="utf-8")
+    tmp.replace(out)
+    return out
