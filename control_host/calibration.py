@@ -1,0 +1,165 @@
+"""Probe-mass and sensor-bias calibration, and the per-rig calibration file.
+
+Routine: with the probe in air (r fully retracted), visit a few orientations α = θ + ψ, average
+the axial F/T reading at each, and fit ``reading = b − m·g·sin(α)`` by linear least squares
+for m and b. The result goes into the ``gravity`` section of the per-rig calibration file
+(JSON; other routines own other sections, which are kept), read at start-up.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from control_host.clock import Clock
+from control_host.config import ControlConfig
+from control_host.gravity import STANDARD_GRAVITY_M_S2, GravityModel, axial_reading_n, probe_axis_deg
+from control_host.rig_io import JointSpeeds, RigIO, pose_with
+from shared_schema.errors import ConfigError, DeviceTimeoutError, InputError
+from shared_schema.robot import Robot
+
+GRAVITY_SECTION = "gravity"
+MIN_SIN_SPREAD = 0.3       # the orientations must span at least this much of sin(α)
+DEFAULT_ORIENTATIONS_DEG: tuple[tuple[float, float], ...] = (
+    (90.0, 0.0), (60.0, -25.0), (45.0, 0.0), (120.0, 25.0), (135.0, 0.0), (90.0, 30.0),
+)
+"""(θ, ψ) pairs visited by the routine: α from 35° to 145° (sin α 0.57 … 1)."""
+
+
+@dataclass(frozen=True)
+class GravityCalibration:
+    """The fitted probe mass (kg), sensor bias (N) and the fit's RMS residual (N)."""
+
+    probe_mass_kg: float
+    bias_n: float
+    residual_rms_n: float
+    n_orientations: int
+
+    def model(self) -> GravityModel:
+        """The gravity model this calibration describes."""
+        return GravityModel(probe_mass_kg=self.probe_mass_kg, bias_n=self.bias_n)
+
+
+def fit_gravity(samples: Sequence[tuple[float, float]]) -> GravityCalibration:
+    """Least-squares m (kg) and b (N) from (α deg, mean axial reading N) pairs taken in air."""
+    if len(samples) < 2:
+        raise InputError(f"gravity calibration needs at least 2 orientations, got {len(samples)}")
+    alpha = np.radians(np.array([s[0] for s in samples], dtype=np.float64))
+    reading = np.array([s[1] for s in samples], dtype=np.float64)
+    if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(reading))):
+        raise InputError("gravity calibration samples must be finite")
+    sin_a = np.sin(alpha)
+    if float(np.ptp(sin_a)) < MIN_SIN_SPREAD:
+        raise InputError(f"gravity calibration orientations too alike: sin(α) spans {np.ptp(sin_a):.2f}, "
+                         f"need ≥ {MIN_SIN_SPREAD}; add orientations far from the vertical")
+    design = np.column_stack([np.ones_like(sin_a), -STANDARD_GRAVITY_M_S2 * sin_a])
+    (bias, mass), *_ = np.linalg.lstsq(design, reading, rcond=None)
+    residual = reading - design @ np.array([bias, mass])
+    return GravityCalibration(probe_mass_kg=float(mass), bias_n=float(bias),
+                              residual_rms_n=float(np.sqrt(np.mean(residual ** 2))),
+                              n_orientations=len(samples))
+
+
+def _average_axial_n(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float) -> float:
+    """Mean axial F/T reading (N) over ``duration_s`` seconds of loop cycles."""
+    values: list[float] = []
+    t_end = clock.now_s() + duration_s
+    t_next = clock.now_s()
+    while clock.now_s() < t_end:
+        meas = rig.read()
+        if meas.ft is None or meas.ft_age_s > config.ft_stale_s:
+            raise DeviceTimeoutError(f"F/T data stale ({meas.ft_age_s * 1e3:.0f} ms) during calibration")
+        values.append(axial_reading_n(meas.ft, config.ft_axis, config.ft_axis_sign))
+        t_next += config.period_s
+        clock.sleep_until(t_next)
+    if not values:
+        raise DeviceTimeoutError("no F/T data during calibration")
+    return float(np.mean(values))
+
+
+def run_gravity_calibration(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
+                            orientations_deg: Sequence[tuple[float, float]] = DEFAULT_ORIENTATIONS_DEG,
+                            settle_s: float = 0.5, average_s: float = 0.5) -> GravityCalibration:
+    """Visit (θ, ψ) orientations in air with r retracted and fit the probe mass and sensor bias.
+
+    The sensor must not be tared between orientations (it is not, here). Leaves r retracted.
+    """
+    speeds = JointSpeeds(config.move_z_speed_mm_s, config.move_theta_speed_deg_s,
+                         config.move_r_speed_mm_s, config.move_psi_speed_deg_s)
+    meas = rig.read()
+    if meas.joints is None:
+        raise DeviceTimeoutError("no joint positions: cannot calibrate")
+    r_air = robot.joint("r").max
+    pose = rig.move_to(pose_with(meas.joints, r_mm=r_air), speeds, config.move_timeout_s)
+    samples: list[tuple[float, float]] = []
+    for theta_deg, psi_deg in orientations_deg:
+        target = pose_with(pose, theta_deg=robot.joint("theta").clamp(theta_deg),
+                           psi_deg=robot.joint("psi").clamp(psi_deg))
+        pose = rig.move_to(target, speeds, config.move_timeout_s)
+        clock.sleep_until(clock.now_s() + settle_s)
+        reading = _average_axial_n(rig, clock, config, average_s)
+        samples.append((probe_axis_deg(pose.theta_deg, pose.psi_deg), reading))
+    return fit_gravity(samples)
+
+
+def read_calibration_file(path: str | Path) -> dict[str, Any]:
+    """The whole calibration file as a dict ({} if it does not exist)."""
+    p = Path(path)
+    if not p.exists():
+        return {}
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"calibration file {p} unreadable: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"calibration file {p}: expected a JSON object")
+    return data
+
+
+def write_gravity_calibration(path: str | Path, calibration: GravityCalibration) -> None:
+    """Store ``calibration`` in the ``gravity`` section of the file, atomically, keeping the rest."""
+    p = Path(path)
+    data = read_calibration_file(p)
+    data[GRAVITY_SECTION] = {
+        "probe_mass_kg": calibration.probe_mass_kg,
+        "bias_n": calibration.bias_n,
+        "residual_rms_n": calibration.residual_rms_n,
+        "n_orientations": calibration.n_orientations,
+        "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2)
+            fh.write("\n")
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_gravity_model(config: ControlConfig, robot: Robot) -> GravityModel:
+    """The gravity model for start-up: the calibration file's, else the robot description's mass."""
+    if config.calibration_file is not None:
+        section = read_calibration_file(config.calibration_file).get(GRAVITY_SECTION)
+        if section is not None:
+            try:
+                mass = float(section["probe_mass_kg"])
+                bias = float(section["bias_n"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ConfigError(f"calibration file {config.calibration_file}: bad gravity section "
+                                  f"({exc})") from None
+            if not (math.isfinite(mass) and math.isfinite(bias) and mass >= 0):
+                raise ConfigError(f"calibration file {config.calibration_file}: gravity values out of range")
+            return GravityModel(probe_mass_kg=mass, bias_n=bias)
+    return GravityModel(probe_mass_kg=robot.probe_mass_kg, bias_n=0.0)

@@ -1,0 +1,126 @@
+"""The rig as the control loop, the sequencer and the stiffness routine see it: ``RigIO``.
+
+One small protocol between the control logic and the drivers. The Zenoh control-host node
+implements it over the EPOS4, Net F/T and myAHRS+ drivers; unit tests implement it with a
+plain physics plant. ``read`` and ``command_csp`` never block (latest values / one
+non-blocking set-point), so a control cycle waits only on the clock.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from shared_schema.messages import JointPose
+from shared_schema.robot import JOINT_NAMES
+
+FT_AXES: tuple[str, ...] = ("fx", "fy", "fz", "tx", "ty", "tz")
+"""Order of the six F/T components in :attr:`Measurements.ft`."""
+
+NEVER_S = math.inf
+"""The age of a stream that never delivered anything, seconds."""
+
+
+@dataclass(frozen=True)
+class DriveHealth:
+    """One drive as the master sees it right now."""
+
+    joint: str
+    enabled: bool                 # CiA 402 OPERATION ENABLED
+    fault_code: int | None        # last EMCY / 0x603F error code while in fault, else None
+    heartbeat_age_s: float        # since the drive's last heartbeat, s (inf: never heard)
+
+
+@dataclass(frozen=True)
+class JointSpeeds:
+    """Profile-position speeds per joint (mm/s, deg/s)."""
+
+    z_mm_s: float
+    theta_deg_s: float
+    r_mm_s: float
+    psi_deg_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("z_mm_s", "theta_deg_s", "r_mm_s", "psi_deg_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"JointSpeeds.{name} must be a positive speed, got {value}")
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """Everything one control cycle reads from the rig, taken at one instant.
+
+    Ages are seconds since the newest sample of each stream arrived (``NEVER_S`` if none).
+    ``ft`` is (fx, fy, fz N, tx, ty, tz N·m) in the sensor frame, as the Net F/T box reports it.
+    ``ahrs_roll_deg`` is the roll of the ψ frame against gravity (θ + ψ − 90° when level).
+    """
+
+    joints: JointPose | None                     # measured joint positions (encoders)
+    positions_valid: bool                        # drives referenced (homed) since power-up
+    ft: tuple[float, float, float, float, float, float] | None
+    ft_age_s: float
+    ahrs_roll_deg: float | None
+    ahrs_age_s: float
+    drives: Mapping[str, DriveHealth] = field(default_factory=dict)
+
+    def drive(self, joint: str) -> DriveHealth | None:
+        """The health of ``joint``'s drive, or None if the rig did not report it."""
+        return self.drives.get(joint)
+
+
+class RigIO(Protocol):
+    """What the control logic drives. Joint units: mm and degrees; positions as JointPose."""
+
+    def read(self) -> Measurements:
+        """The newest measurements; never blocks."""
+        ...
+
+    def command_csp(self, pose: JointPose) -> JointPose:
+        """Send one cyclic-synchronous set-point to all four drives (non-blocking).
+
+        Returns the pose actually sent (after the driver's quantisation).
+        """
+        ...
+
+    def enter_csp(self) -> None:
+        """Switch all drives to cyclic synchronous position, holding the present position."""
+        ...
+
+    def move_to(self, pose: JointPose, speeds: JointSpeeds, timeout_s: float) -> JointPose:
+        """Profile-position move of all joints to ``pose``; blocks until reached.
+
+        Returns the measured pose on arrival; raises ``DeviceTimeoutError`` after
+        ``timeout_s`` seconds and ``DriveFaultError`` on a drive fault.
+        """
+        ...
+
+    def home(self, timeout_s: float) -> None:
+        """Reference the drives (CiA 402 homing), leaving each joint at its home position."""
+        ...
+
+    def quick_stop(self) -> None:
+        """CiA 402 quick stop on every drive that answers (never raises for a dead drive)."""
+        ...
+
+    def bias_force(self) -> None:
+        """Tare the F/T sensor at the present load (Net F/T bias command)."""
+        ...
+
+
+def pose_with(pose: JointPose, **changes: float) -> JointPose:
+    """``pose`` with some joints replaced, e.g. ``pose_with(p, r_mm=60.0)``."""
+    values = {"z_mm": pose.z_mm, "theta_deg": pose.theta_deg, "r_mm": pose.r_mm, "psi_deg": pose.psi_deg}
+    unknown = set(changes) - set(values)
+    if unknown:
+        raise ValueError(f"unknown joint field(s) {sorted(unknown)}")
+    values.update(changes)
+    return JointPose(**values)
+
+
+def joint_value(pose: JointPose, joint: str) -> float:
+    """The value of ``joint`` (one of JOINT_NAMES) in ``pose`` (mm or deg)."""
+    fields = dict(zip(JOINT_NAMES, ("z_mm", "theta_deg", "r_mm", "psi_deg"), strict=True))
+    return float(getattr(pose, fields[joint]))
