@@ -169,16 +169,16 @@ def _geoms(arcs: Sequence[Arc]) -> list[_ArcGeom]:
 # --------------------------------------------------------------------------- methods
 
 
-def _unreachable(theta_rad: float, arc: int, radius_mm: float) -> PlanningError:
-    theta_deg = math.degrees(theta_rad)
+def _unreachable(theta_deg: float, arc: int, radius_mm: float) -> PlanningError:
     return PlanningError(
         f"unreachable: at θ = {theta_deg:.2f}° the probe cannot meet arc {arc} "
         f"(radius {radius_mm:.2f} mm) along its normal; narrow the θ range",
         joint="theta", limit=None, theta_deg=theta_deg)
 
 
-def _plan_exact(geoms: Sequence[_ArcGeom], theta_rad: np.ndarray[Any, Any], h_mm: float
+def _plan_exact(geoms: Sequence[_ArcGeom], theta_deg: np.ndarray[Any, Any], h_mm: float
                 ) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any], np.ndarray[Any, Any]]:
+    theta_rad = np.radians(theta_deg)
     which = _assign_arcs(theta_rad, _handover_theta_rad(geoms, h_mm))
     r = np.full_like(theta_rad, np.nan)
     psi = np.full_like(theta_rad, np.nan)
@@ -194,7 +194,7 @@ def _plan_exact(geoms: Sequence[_ArcGeom], theta_rad: np.ndarray[Any, Any], h_mm
     if bad.size:
         i = int(bad[0])
         g = geoms[int(which[i])]
-        raise _unreachable(float(theta_rad[i]), g.index, g.radius)
+        raise _unreachable(float(theta_deg[i]), g.index, g.radius)
     return r, psi, arc_idx
 
 
@@ -208,9 +208,10 @@ def _eq14_psi(px: float, py: float, g: _ArcGeom, signed: bool) -> float:
     return psi
 
 
-def _plan_paper(geoms: Sequence[_ArcGeom], theta_rad: np.ndarray[Any, Any], h_mm: float,
+def _plan_paper(geoms: Sequence[_ArcGeom], theta_deg: np.ndarray[Any, Any], h_mm: float,
                 options: PaperOptions
                 ) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any], np.ndarray[Any, Any]]:
+    theta_rad = np.radians(theta_deg)
     which = _assign_arcs(theta_rad, _handover_theta_rad(geoms, 0.0))
     inverse = (kin.jacobian_inverse if options.inverse is PaperInverse.CORRECTED
                else kin.jacobian_inverse_paper)
@@ -223,7 +224,7 @@ def _plan_paper(geoms: Sequence[_ArcGeom], theta_rad: np.ndarray[Any, Any], h_mm
     th0 = float(theta_rad[0])
     t0 = float(kin.ray_circle_distance(g0.cx, g0.cy, g0.radius, th0))
     if math.isnan(t0):
-        raise _unreachable(th0, g0.index, g0.radius)
+        raise _unreachable(float(theta_deg[0]), g0.index, g0.radius)
     r[0] = t0
     psi[0] = _eq14_psi(t0 * math.cos(th0), t0 * math.sin(th0), g0, options.signed_psi)
     for i in range(n - 1):
@@ -231,7 +232,7 @@ def _plan_paper(geoms: Sequence[_ArcGeom], theta_rad: np.ndarray[Any, Any], h_mm
         g = geoms[int(which[i + 1])]  # at a hand-over P_N of arc k is P_0 of arc k+1
         t = float(kin.ray_circle_distance(g.cx, g.cy, g.radius, th_next))  # Eq. 6–11
         if math.isnan(t):
-            raise _unreachable(th_next, g.index, g.radius)
+            raise _unreachable(float(theta_deg[i + 1]), g.index, g.radius)
         x_next, y_next = t * math.cos(th_next), t * math.sin(th_next)
         psi_next = _eq14_psi(x_next, y_next, g, options.signed_psi)            # Eq. 12–14
         phi_next = math.pi / 2.0 - (th_next + psi_next)                        # Eq. 15
@@ -250,14 +251,15 @@ def _plan_paper(geoms: Sequence[_ArcGeom], theta_rad: np.ndarray[Any, Any], h_mm
 # --------------------------------------------------------------------------- limits, API
 
 
-def _check_joint(robot: Robot, name: str, values: np.ndarray[Any, Any], theta_deg: np.ndarray[Any, Any],
-                 symbol: str) -> None:
+def _first_violation(robot: Robot, name: str, values: np.ndarray[Any, Any], theta_deg: np.ndarray[Any, Any],
+                     symbol: str) -> tuple[int, PlanningError] | None:
+    """The first pose (sweep order) where joint ``name`` leaves its limits, with the error naming it."""
     spec = robot.joint(name)
     low = values < spec.min - 1e-9
     high = values > spec.max + 1e-9
     bad = np.flatnonzero(low | high)
     if not bad.size:
-        return
+        return None
     i = int(bad[0])
     limit = spec.min if low[i] else spec.max
     side = "lower" if low[i] else "upper"
@@ -269,16 +271,18 @@ def _check_joint(robot: Robot, name: str, values: np.ndarray[Any, Any], theta_de
         message = (f"{symbol} would reach {values[i]:.2f} {spec.unit} at θ = {theta_deg[i]:.2f}°, beyond "
                    f"the {side} {name} limit {limit:g} {spec.unit} (worst {worst:.2f} {spec.unit}); "
                    f"narrow the θ range or change the probe offset")
-    raise PlanningError(message, joint=name, limit=limit, theta_deg=float(theta_deg[i]))
+    return i, PlanningError(message, joint=name, limit=limit, theta_deg=float(theta_deg[i]))
 
 
 def check_limits(theta_deg: np.ndarray[Any, Any], r_mm: np.ndarray[Any, Any], psi_deg: np.ndarray[Any, Any],
                  robot: Robot) -> None:
-    """Raise :class:`PlanningError` at the first pose (sweep order) whose θ (deg), r (mm) or ψ (deg)
+    """Raise :class:`PlanningError` at the first pose in sweep order whose θ (deg), r (mm) or ψ (deg)
     is outside the robot's joint limits, naming the joint, the limit and the θ."""
-    _check_joint(robot, "theta", theta_deg, theta_deg, "θ")
-    _check_joint(robot, "r", r_mm, theta_deg, "r")
-    _check_joint(robot, "psi", psi_deg, theta_deg, "ψ")
+    found = [v for v in (_first_violation(robot, "theta", theta_deg, theta_deg, "θ"),
+                         _first_violation(robot, "r", r_mm, theta_deg, "r"),
+                         _first_violation(robot, "psi", psi_deg, theta_deg, "ψ")) if v is not None]
+    if found:
+        raise min(found, key=lambda v: v[0])[1]
 
 
 def plan_sweep(arcs: Sequence[Arc], theta_from_deg: float, theta_to_deg: float, dtheta_deg: float, *,
@@ -297,14 +301,16 @@ def plan_sweep(arcs: Sequence[Arc], theta_from_deg: float, theta_to_deg: float, 
     except ValueError:
         raise PlanningError(f"unknown planning method {method!r}; use exact or paper") from None
     grid_deg = theta_grid_deg(theta_from_deg, theta_to_deg, dtheta_deg)
-    _check_joint(robot, "theta", grid_deg, grid_deg, "θ")  # before any geometry is computed
+    theta_bad = _first_violation(robot, "theta", grid_deg, grid_deg, "θ")
+    if theta_bad is not None:  # before any geometry is computed
+        raise theta_bad[1]
     geoms = _geoms(arcs)
     h = robot.probe_offset_mm
     theta_rad = np.radians(grid_deg)
     if method is PlanMethod.EXACT:
-        r, psi, arc_idx = _plan_exact(geoms, theta_rad, h)
+        r, psi, arc_idx = _plan_exact(geoms, grid_deg, h)
     else:
-        r, psi, arc_idx = _plan_paper(geoms, theta_rad, h, paper_options or PaperOptions())
+        r, psi, arc_idx = _plan_paper(geoms, grid_deg, h, paper_options or PaperOptions())
     psi_deg = np.degrees(psi)
     check_limits(grid_deg, r, psi_deg, robot)
     x, y, phi = kin.forward(r, theta_rad, psi, h)
