@@ -1,0 +1,335 @@
+"""The ultrasound probe as PlusServer shows it: OpenIGTLink IMAGE messages over TCP (PROTOCOLS §6).
+
+Every connected client receives one IMAGE message per frame: uint8 B-mode, 2-D (rows = axial samples
+from the probe face, columns = the 127 scan lines), device name ``Image_Reference`` as PlusServer
+names its reference image, the pixel spacing (mm) in the IMAGE header's orientation matrix, and the
+header timestamp = the acquisition time of the world snapshot the frame was rendered from.
+
+pyigtl 0.3.4's ``OpenIGTLinkServer`` is not used for the server side: it serves one client at a time
+(a plain ``TCPServer``), shares one send queue among clients, installs SIGINT/SIGTERM handlers in the
+constructor and keeps a thread that never ends. This server is our own (one listening socket, one
+sender thread per client) but every byte on the wire is packed by ``pyigtl.ImageMessage.pack`` —
+genuine OpenIGTLink v1 header + IMAGE body with CRC-64, readable by pyigtl and PLUS/Slicer clients.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+import pyigtl
+
+from shared_schema.endpoints import IgtlEndpoint
+from shared_schema.robot import Robot
+from sim_devices.emulators.bmode import (
+    DEFAULT_N_LINES,
+    DEFAULT_N_SAMPLES,
+    DEFAULT_PARAMS,
+    BmodeParams,
+    axial_spacing_mm,
+    lateral_spacing_mm,
+    render_bmode,
+)
+from sim_devices.world.interfaces import WorldView
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT: Final = 18944              # OpenIGTLink / PlusServer default
+DEFAULT_DEVICE_NAME: Final = "Image_Reference"
+IDLE_POLL_S: Final = 0.05                # accept / client-read poll interval
+SEND_TIMEOUT_S: Final = 5.0              # a client that takes longer to take one frame is dropped
+CLIENT_QUEUE_FRAMES: Final = 2           # frames buffered per client before frames are skipped for it
+SLICE_THICKNESS_MM: Final = 1.0          # k spacing of the single-slice IMAGE (elevation, nominal)
+MAX_CATCHUP_PERIODS: Final = 2.0         # later than this → give up the missed slots instead of bursting
+_READ_CHUNK: Final = 65536
+
+
+@dataclass(frozen=True)
+class IgtlCounters:
+    """What the emulator has done since start (counts; ``render_s_total`` in seconds)."""
+
+    frames_rendered: int
+    messages_sent: int        # IMAGE messages fully written to a client socket
+    frames_skipped_slow: int  # frames not queued for a client whose queue was full
+    frames_stalled: int       # frame slots not produced because of the ``igtl_stall`` fault
+    slots_skipped: int        # frame slots given up because the loop ran late
+    clients_connected: int    # now
+    clients_total: int        # since start
+    client_errors: int        # clients dropped on a send error or timeout
+    render_s_total: float     # time spent rendering + packing
+
+
+class _Client:
+    """One connected client: its socket, its frame queue and its sender thread."""
+
+    def __init__(self, sock: socket.socket, addr: object, owner: IgtlEmulator) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.frames: queue.Queue[bytes] = queue.Queue(maxsize=CLIENT_QUEUE_FRAMES)
+        self.closed = threading.Event()
+        self._owner = owner
+        self.thread = threading.Thread(target=self._run, name=f"igtl-client-{addr}", daemon=True)
+
+    def _run(self) -> None:
+        try:
+            while not self.closed.is_set():
+                # Clients may send messages (GET_/STT_ queries, STATUS); read and ignore them, and notice EOF.
+                readable, _, _ = select.select([self.sock], [], [], 0.0)
+                if readable and not self.sock.recv(_READ_CHUNK):
+                    break  # orderly close by the client
+                try:
+                    data = self.frames.get(timeout=IDLE_POLL_S)
+                except queue.Empty:
+                    continue
+                self.sock.sendall(data)
+                self._owner._count("messages_sent")
+        except OSError as exc:
+            if not self.closed.is_set():
+                log.info("IGTL client %s dropped: %s", self.addr, exc)
+                self._owner._count("client_errors")
+        finally:
+            self.close()
+            self._owner._forget(self)
+
+    def close(self) -> None:
+        """Close the socket (idempotent); the sender thread ends on its next poll."""
+        if not self.closed.is_set():
+            self.closed.set()
+            with contextlib.suppress(OSError):
+                self.sock.shutdown(socket.SHUT_RDWR)
+            self.sock.close()
+
+
+class IgtlEmulator:
+    """An OpenIGTLink IMAGE server streaming B-mode frames of the world at ``fps`` (Hz).
+
+    ``depth_mm`` is the imaged depth, ``n_samples`` the axial samples per line (axial spacing
+    ``depth_mm / n_samples``); the aperture and the 127 lines come from the robot description
+    (lateral spacing ``aperture / 126``). Port 0 picks a free port; see :meth:`endpoint`.
+    Frames are rendered only while at least one client is connected.
+    """
+
+    def __init__(self, world: WorldView, robot: Robot, host: str = "127.0.0.1", port: int = 0,
+                 fps: float = 30.0, depth_mm: float = 60.0, *, n_samples: int = DEFAULT_N_SAMPLES,
+                 n_lines: int = DEFAULT_N_LINES, device_name: str = DEFAULT_DEVICE_NAME,
+                 params: BmodeParams = DEFAULT_PARAMS, seed: int | None = None) -> None:
+        if not 0.0 < fps <= 200.0:
+            raise ValueError(f"fps must be in (0, 200] Hz, got {fps}")
+        if not depth_mm > 0.0:
+            raise ValueError(f"depth must be > 0 mm, got {depth_mm}")
+        if len(device_name.encode("utf-8")) > 20:
+            raise ValueError("OpenIGTLink device names have at most 20 bytes")
+        self._world = world
+        self._host = host
+        self._port_req = port
+        self._period_s = 1.0 / fps
+        self._depth_mm = depth_mm
+        self._n_samples = n_samples
+        self._n_lines = n_lines
+        self._aperture_mm = robot.probe_aperture_mm
+        self._device_name = device_name
+        self._params = params
+        self._rng = np.random.default_rng(seed)
+        self._lock = threading.Lock()
+        self._counts: dict[str, float] = {f: 0 for f in IgtlCounters.__dataclass_fields__}
+        self._clients: list[_Client] = []
+        self._stalled = False
+        self._stop = threading.Event()
+        self._listener: socket.socket | None = None
+        self._threads: list[threading.Thread] = []
+        self._started = False
+        self._stopped = False
+
+    # ------------------------------------------------------------------ geometry
+
+    @property
+    def axial_spacing_mm(self) -> float:
+        """Axial pixel spacing (mm) written into every IMAGE header."""
+        return axial_spacing_mm(self._depth_mm, self._n_samples)
+
+    @property
+    def lateral_spacing_mm(self) -> float:
+        """Lateral pixel spacing (mm) written into every IMAGE header."""
+        return lateral_spacing_mm(self._aperture_mm, self._n_lines)
+
+    @property
+    def device_name(self) -> str:
+        """The IMAGE device name."""
+        return self._device_name
+
+    @property
+    def frame_period_s(self) -> float:
+        """Nominal time between frames (s)."""
+        return self._period_s
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Bind and listen, start the accept and frame threads (returns at once)."""
+        if self._started:
+            raise RuntimeError("IgtlEmulator already started")
+        self._started = True
+        family = socket.AF_INET6 if ":" in self._host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((self._host, self._port_req))
+            sock.listen(8)
+        except OSError:
+            sock.close()
+            raise
+        self._listener = sock
+        # Build the texture cache now, so the first frame is not a 100-ms gap in the stream.
+        render_bmode(((),) * self._n_lines, depth_mm=self._depth_mm, n_samples=self._n_samples, rng=self._rng,
+                     params=self._params, aperture_mm=self._aperture_mm)
+        self._threads = [threading.Thread(target=self._accept_loop, name="igtl-accept", daemon=True),
+                         threading.Thread(target=self._frame_loop, name="igtl-frames", daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def stop(self) -> None:
+        """Stop streaming, close every client and the listening socket; safe twice or before start()."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        with self._lock:
+            clients = list(self._clients)
+        for c in clients:
+            c.close()
+        for c in clients:
+            c.thread.join(timeout=5.0)
+        if self._listener is not None:
+            self._listener.close()
+
+    def __enter__(self) -> IgtlEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def port(self) -> int:
+        """The TCP port it listens on (after start())."""
+        if self._listener is None:
+            raise RuntimeError("IgtlEmulator not started")
+        return int(self._listener.getsockname()[1])
+
+    def endpoint(self) -> IgtlEndpoint:
+        """Where this server listens (for the endpoints file); only after start()."""
+        return IgtlEndpoint(host=self._host, port=self.port)
+
+    # ------------------------------------------------------------------ faults and counters
+
+    def stall(self, on: bool) -> None:
+        """``igtl_stall``: while ``on`` no frames are produced (connections stay open, as a hung PlusServer)."""
+        with self._lock:
+            self._stalled = on
+
+    def counters(self) -> IgtlCounters:
+        """A snapshot of the counters."""
+        with self._lock:
+            counts = dict(self._counts)
+            counts["clients_connected"] = len(self._clients)
+        return IgtlCounters(**{k: (v if k == "render_s_total" else int(v)) for k, v in counts.items()})  # type: ignore[arg-type]
+
+    def _count(self, name: str, n: float = 1) -> None:
+        with self._lock:
+            self._counts[name] += n
+
+    def _forget(self, client: _Client) -> None:
+        with self._lock:
+            if client in self._clients:
+                self._clients.remove(client)
+
+    # ------------------------------------------------------------------ threads
+
+    def _accept_loop(self) -> None:
+        assert self._listener is not None
+        while not self._stop.is_set():
+            readable, _, _ = select.select([self._listener], [], [], IDLE_POLL_S)
+            if not readable:
+                continue
+            try:
+                conn, addr = self._listener.accept()
+            except OSError as exc:
+                log.warning("IGTL accept failed: %s", exc)
+                continue
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            conn.settimeout(SEND_TIMEOUT_S)
+            client = _Client(conn, addr, self)
+            with self._lock:
+                self._clients.append(client)
+                self._counts["clients_total"] += 1
+            client.thread.start()
+
+    def _frame_loop(self) -> None:
+        next_s = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now < next_s:
+                self._stop.wait(next_s - now)
+                continue
+            late_periods = (now - next_s) / self._period_s
+            if late_periods > MAX_CATCHUP_PERIODS:
+                skipped = int(late_periods)
+                self._count("slots_skipped", skipped)
+                next_s += skipped * self._period_s
+            next_s += self._period_s
+            with self._lock:
+                stalled = self._stalled
+                clients = list(self._clients)
+            if stalled:
+                self._count("frames_stalled")
+                continue
+            if not clients:
+                continue
+            data = self._render_message()
+            for c in clients:
+                try:
+                    c.frames.put_nowait(data)
+                except queue.Full:
+                    self._count("frames_skipped_slow")
+
+    def _render_message(self) -> bytes:
+        """Render the world as it is now and pack one IMAGE message (header timestamp = snapshot time)."""
+        t0 = time.perf_counter()
+        snap = self._world.snapshot()
+        profiles = self._world.beam_profiles(self._n_lines, self._aperture_mm, self._depth_mm)
+        image = render_bmode(profiles, depth_mm=self._depth_mm, n_samples=self._n_samples, rng=self._rng,
+                             params=self._params, aperture_mm=self._aperture_mm)
+        data = image_message_bytes(image, self.axial_spacing_mm, self.lateral_spacing_mm, snap.t_s,
+                                   self._device_name)
+        with self._lock:
+            self._counts["frames_rendered"] += 1
+            self._counts["render_s_total"] += time.perf_counter() - t0
+        return data
+
+
+def image_message_bytes(image: npt.NDArray[np.uint8], axial_spacing_mm: float, lateral_spacing_mm: float,
+                        timestamp_s: float, device_name: str = DEFAULT_DEVICE_NAME) -> bytes:
+    """One packed OpenIGTLink IMAGE message of a 2-D uint8 B-mode image (rows axial, columns lateral).
+
+    IMAGE axes: i = columns (lateral, spacing ``lateral_spacing_mm``), j = rows (axial,
+    ``axial_spacing_mm``), k = the single slice. ``timestamp_s`` is Unix epoch seconds.
+    """
+    ijk_to_world = np.diag([lateral_spacing_mm, axial_spacing_mm, SLICE_THICKNESS_MM, 1.0])
+    # pyigtl reads arrays as (k, j, i): a bare 2-D array would go out as i = 1, j = columns, k = rows,
+    # a 1-pixel-wide volume to PLUS/Slicer. One slice in front makes i = columns, j = rows, k = 1.
+    volume = np.ascontiguousarray(image, dtype=np.uint8)[np.newaxis, :, :]
+    message = pyigtl.ImageMessage(volume, ijk_to_world_matrix=ijk_to_world,
+                                  timestamp=timestamp_s, device_name=device_name)
+    packed: bytes = message.pack()
+    return packed
