@@ -1,0 +1,285 @@
+"""myAHRS+ driver: pyserial at 115200 8N1, the vendor's ASCII protocol, a reader thread for ``$RPY``.
+
+The same code talks to the real sensor (``/dev/ttyACM0``) and to the rig's pty emulator
+(PROTOCOLS.md §2). Start-up: ``@ping`` until it answers, ``@version``, then ASCII continuous
+output of ``$RPY`` at the requested rate (``@mode,AC``, ``@asc_out,RPY``, ``@divider,N``) — mode,
+format and divider are volatile on the sensor, so they are sent at every start. A reader thread
+keeps only the newest attitude; the control loop reads it with :meth:`AhrsDriver.latest`
+without blocking, and asks :meth:`AhrsDriver.stale` whether the stream still lives.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import serial
+
+from shared_schema.endpoints import AhrsEndpoint
+from shared_schema.errors import ConfigError, DeviceConnectionError, DeviceTimeoutError
+
+DEFAULT_BAUDRATE = 115200
+DEFAULT_MAX_RATE_HZ = 100          # the sensor's output rate at divider 1 (it reports it in ~divider)
+MAX_DIVIDER = 255
+CHECKSUM_SEPARATOR = b"*"
+RESPONSE_START = "~"
+RPY_SENTENCES = ("$RPY", "$RPYIMU")  # both start with seq, roll, pitch, yaw
+READ_POLL_S = 0.05                 # serial read timeout: how soon the reader notices close()
+PING_REPLY_S = 0.3                 # wait per @ping before sending another
+LINE_LIMIT_BYTES = 1024            # a "line" longer than this is line noise; drop it
+
+
+def checksum(data: bytes) -> int:
+    """The myAHRS+ checksum: XOR of every byte of ``data`` (its start character included)."""
+    value = 0
+    for byte in data:
+        value ^= byte
+    return value
+
+
+def encode_request(command: str, *args: str) -> bytes:
+    """``@command[,arg…]*CC\\r\\n`` as bytes."""
+    body = ",".join([f"@{command}", *args]).encode("ascii")
+    return body + b"*%02X\r\n" % checksum(body)
+
+
+def split_frame(line: bytes) -> list[str] | None:
+    """The comma-separated fields of one frame (without ``*CC``), or None if the checksum is bad.
+
+    ``line`` has its ``\\r\\n`` removed. The first field keeps its start character (``$RPY``).
+    """
+    body, sep, crc = line.rpartition(CHECKSUM_SEPARATOR)
+    if not sep or len(crc) != 2:
+        return None
+    try:
+        if int(crc, 16) != checksum(body):
+            return None
+    except ValueError:
+        return None
+    return body.decode("latin-1").split(",")
+
+
+def psi_from_roll(roll_deg: float, theta_deg: float) -> float:
+    """ψ (deg) from the AHRS roll (deg) and the arc joint θ (deg): ψ = roll + 90° − θ.
+
+    The AHRS sits on the roll frame and measures that frame's tilt against gravity, which in
+    the plane of Eq. 3 is θ + ψ − 90° (DESIGN §5). Subtracting the encoder's θ leaves the true
+    roll after the cable, which the ψ encoder at the motor cannot see.
+    """
+    return roll_deg + 90.0 - theta_deg
+
+
+@dataclass(frozen=True)
+class AhrsSample:
+    """One attitude sentence, with the host's receive time."""
+
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+    seq: int
+    recv_monotonic_ns: int      # time.monotonic_ns() at receipt (for staleness)
+    recv_epoch_ns: int          # time.time_ns() at receipt (the clock of stamp_ns)
+
+
+@dataclass(frozen=True)
+class AhrsStats:
+    """Reader counters since the driver opened."""
+
+    sentences: int        # attitude sentences accepted
+    bad_checksum: int
+    malformed: int        # checksum fine but fields unreadable
+    other: int            # valid frames that are not attitude sentences
+    read_errors: int      # the serial port failed (unplugged); the reader then stops
+
+
+class AhrsDriver:
+    """A myAHRS+ on a serial port, streaming roll/pitch/yaw at ``rate_hz`` (Hz)."""
+
+    def __init__(self, port: str, baudrate: int = DEFAULT_BAUDRATE, rate_hz: float = DEFAULT_MAX_RATE_HZ,
+                 timeout_s: float = 2.0) -> None:
+        if not rate_hz > 0:
+            raise ConfigError(f"AHRS rate must be > 0 Hz, got {rate_hz}")
+        self.port = port
+        try:
+            self._serial = serial.Serial(port, baudrate=baudrate, bytesize=serial.EIGHTBITS,
+                                         parity=serial.PARITY_NONE, stopbits=serial.STOPBITS_ONE,
+                                         timeout=READ_POLL_S)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceConnectionError(f"cannot open myAHRS+ port {port}: {exc}; check the cable "
+                                        "and that you may open it (group dialout)") from None
+        self._buf = bytearray()
+        self._lock = threading.Lock()
+        self._latest: AhrsSample | None = None
+        self._counts = dict.fromkeys(AhrsStats.__dataclass_fields__, 0)
+        self._stop = threading.Event()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        try:
+            # Whatever the sensor sent before we opened is old: start clean.
+            self._serial.reset_input_buffer()
+            self._ping(timeout_s)
+            self.version = self._command("version", timeout_s=timeout_s)
+            self._command("mode", "AC", timeout_s=timeout_s)
+            self._command("asc_out", "RPY", timeout_s=timeout_s)
+            max_rate = self._max_rate(timeout_s)
+            divider = min(MAX_DIVIDER, max(1, round(max_rate / rate_hz)))
+            reply = self._command("divider", str(divider), timeout_s=timeout_s)
+            self.divider = int(reply.get("divider", divider))
+            self.rate_hz = max_rate / self.divider
+        except BaseException:
+            self._serial.close()
+            raise
+        self._thread = threading.Thread(target=self._read_loop, name="myahrs-rx", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def from_endpoint(cls, endpoint: AhrsEndpoint, rate_hz: float = DEFAULT_MAX_RATE_HZ,
+                      timeout_s: float = 2.0) -> AhrsDriver:
+        """Open the sensor named by a rig endpoints entry."""
+        return cls(endpoint.port, endpoint.baudrate, rate_hz, timeout_s)
+
+    # ------------------------------------------------------------------ start-up
+
+    def _ping(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self._command("ping", timeout_s=min(PING_REPLY_S, max(0.01, deadline - time.monotonic())))
+                return
+            except DeviceTimeoutError:
+                if time.monotonic() >= deadline:
+                    raise DeviceTimeoutError(f"myAHRS+ on {self.port} does not answer @ping within "
+                                             f"{timeout_s} s; is it a myAHRS+ at this baud rate?") from None
+
+    def _max_rate(self, timeout_s: float) -> float:
+        reply = self._command("divider", timeout_s=timeout_s)
+        try:
+            return float(reply.get("max_rate", DEFAULT_MAX_RATE_HZ))
+        except ValueError:
+            return float(DEFAULT_MAX_RATE_HZ)
+
+    def _command(self, command: str, *args: str, timeout_s: float) -> dict[str, str]:
+        """Send one request and wait for its ``~command`` reply (s); returns its attributes.
+
+        Data sentences that arrive meanwhile are skipped. Only used before the reader starts.
+        """
+        try:
+            self._serial.write(encode_request(command, *args))
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceConnectionError(f"cannot write to myAHRS+ on {self.port}: {exc}") from None
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for line in self._read_lines():
+                fields = split_frame(line)
+                if fields is None or fields[0] != f"{RESPONSE_START}{command}":
+                    continue
+                if len(fields) < 2 or fields[1] != "OK":
+                    raise DeviceConnectionError(f"myAHRS+ on {self.port} refused @{','.join([command, *args])}")
+                return dict(f.split("=", 1) for f in fields[2:] if "=" in f)
+        raise DeviceTimeoutError(f"myAHRS+ on {self.port} did not answer @{command} within {timeout_s} s")
+
+    def _read_lines(self) -> list[bytes]:
+        """Read what is waiting (up to READ_POLL_S) and return the complete lines, ``\\r\\n`` removed."""
+        try:
+            chunk = self._serial.read(max(1, self._serial.in_waiting))
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceConnectionError(f"myAHRS+ on {self.port} stopped answering: {exc}") from None
+        self._buf += chunk
+        lines: list[bytes] = []
+        while True:
+            end = self._buf.find(b"\n")
+            if end < 0:
+                if len(self._buf) > LINE_LIMIT_BYTES:
+                    self._buf.clear()
+                return lines
+            line = bytes(self._buf[:end]).strip(b"\r")
+            del self._buf[:end + 1]
+            if line:
+                lines.append(line)
+
+    # ------------------------------------------------------------------ reader
+
+    def _read_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                lines = self._read_lines()
+            except DeviceConnectionError:
+                with self._lock:
+                    self._counts["read_errors"] += 1
+                return  # the port is gone; stale() reports it from now on
+            if lines:
+                mono_ns, epoch_ns = time.monotonic_ns(), time.time_ns()
+                for line in lines:
+                    self._handle_line(line, mono_ns, epoch_ns)
+
+    def _handle_line(self, line: bytes, mono_ns: int, epoch_ns: int) -> None:
+        fields = split_frame(line)
+        if fields is None:
+            self._bump("bad_checksum")
+            return
+        if fields[0] not in RPY_SENTENCES:
+            self._bump("other")
+            return
+        try:
+            seq = int(fields[1])
+            roll, pitch, yaw = (float(f) for f in fields[2:5])
+        except (ValueError, IndexError):
+            self._bump("malformed")
+            return
+        with self._lock:
+            self._latest = AhrsSample(roll, pitch, yaw, seq, mono_ns, epoch_ns)
+            self._counts["sentences"] += 1
+
+    def _bump(self, name: str) -> None:
+        with self._lock:
+            self._counts[name] += 1
+
+    # ------------------------------------------------------------------ public
+
+    def latest(self) -> AhrsSample | None:
+        """The newest attitude, or None before the first; never blocks."""
+        return self._latest
+
+    def stale(self, max_age_s: float) -> bool:
+        """True if no attitude arrived within the last ``max_age_s`` seconds (or none ever)."""
+        sample = self._latest
+        if sample is None:
+            return True
+        return (time.monotonic_ns() - sample.recv_monotonic_ns) > max_age_s * 1e9
+
+    def wait_for_sample(self, timeout_s: float = 2.0) -> AhrsSample:
+        """Block until an attitude newer than the call arrives (s); DeviceTimeoutError otherwise.
+
+        For start-up and tools, not for the control loop.
+        """
+        start_ns = time.monotonic_ns()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            sample = self._latest
+            if sample is not None and sample.recv_monotonic_ns >= start_ns:
+                return sample
+            time.sleep(0.002)
+        raise DeviceTimeoutError(f"no $RPY from myAHRS+ on {self.port} within {timeout_s} s")
+
+    @property
+    def stats(self) -> AhrsStats:
+        """Reader counters."""
+        with self._lock:
+            return AhrsStats(**self._counts)
+
+    def close(self) -> None:
+        """End the reader and close the port; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._serial.close()
+
+    def __enter__(self) -> AhrsDriver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

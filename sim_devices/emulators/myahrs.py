@@ -1,0 +1,578 @@
+"""myAHRS+ emulator: the vendor's ASCII serial protocol on a pseudo-terminal.
+
+Answers ``@cmd[,args]*CC`` requests with ``~cmd,OK[,attr=value…]*CC`` / ``~cmd,ERROR*CC`` and
+streams data sentences such as ``$RPY,seq,roll,pitch,yaw*CC`` (PROTOCOLS.md §2). The checksum
+is the XOR of every byte from the start character up to ``*``. The slave side of the pty
+(``.port``, e.g. ``/dev/pts/3``) is what a client opens with pyserial.
+
+Physical truth: roll = the world's ``frame_tilt_deg`` (the roll frame's tilt against gravity),
+pitch = 0, yaw = a fixed heading; each with white noise of one resolution step (0.005493°) and
+quantised to it. The native frame is x-forward, y-right, z-down (accelerometer reads −1 g on z
+when level).
+
+Choices where the vendor documents nothing (so a reader knows what is emulated):
+
+- A request whose checksum is wrong is answered ``~<cmd>,ERROR`` (the user guide: "when it is
+  not possible to execute command such as a CRC error, the output will be an error message").
+  A request without ``*CC`` is accepted, as typed at a terminal.
+- Binary output (``@mode,B…``) is not emulated: it answers ``~mode,ERROR``.
+- The sequence number counts 0–99 and is printed with two digits, as in every vendor example.
+- ``@stat`` answers with the current settings as attributes; ``@set_offset`` and
+  ``@clr_offset`` are accepted and stored but do not rotate the output.
+- Output that the client does not read piles up in the pty only up to ``OUTPUT_LIMIT_BYTES``;
+  then new sentences are dropped whole (counted), so a reader never sees half a frame.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import os
+import random
+import re
+import select
+import threading
+import time
+import tty
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from shared_schema.endpoints import AhrsEndpoint
+from shared_schema.robot import Robot
+from sim_devices.world.interfaces import WorldView
+
+REQUEST_START = "@"
+RESPONSE_START = "~"
+DATA_START = "$"
+CHECKSUM_SEPARATOR = "*"
+FRAME_END = "\r\n"
+SEQ_MODULUS = 100
+MAX_DIVIDER = 255
+SUPPORTED_BAUDRATES = (9600, 14400, 19200, 38400, 57600, 115200, 230400, 460800)
+ACC_RANGE_G = 16
+GYRO_RANGE_DPS = 2000
+ACC_SENSITIVITY_G = 4.882813e-04       # g/LSB (vendor @sensitivity)
+GYRO_SENSITIVITY_DPS = 6.097561e-02    # deg/s/LSB
+MAG_UT_PER_COUNT = 0.3                 # raw magnetometer counts → µT (user guide)
+TEMP_C_PER_COUNT = 200.0 / 32767.0
+MAG_FIELD_NED_UT = (20.0, 0.0, 45.0)   # a mid-latitude Earth field in the world frame (chosen)
+TEMPERATURE_C = 35.5
+IDLE_POLL_S = 0.05                     # loop wake-up with nothing to do (bounds stop() latency)
+OUTPUT_LIMIT_BYTES = 8192
+READ_CHUNK_BYTES = 4096
+MAX_LINE_BYTES = 512                   # longer garbage without a line end is discarded
+_COMMAND_NAME = re.compile(r"[A-Za-z_]+")
+PRODUCT = "myAHRS+"
+PLATFORM = "myAHRS+m3"
+FIRMWARE_VERSION = "1.6"
+FIRMWARE_BUILD = "sarcoscan emulator"
+
+
+class AsciiFormat(enum.StrEnum):
+    """``@asc_out`` data sentence formats."""
+
+    RIIMU = "RIIMU"
+    IMU = "IMU"
+    RPY = "RPY"
+    QUAT = "QUAT"
+    RPYIMU = "RPYIMU"
+    QUATIMU = "QUATIMU"
+
+
+class BinaryItem(enum.StrEnum):
+    """``@bin_out`` items (stored and echoed; binary output itself is not emulated)."""
+
+    EULER = "EULER"
+    QUATERNION = "QUATERNION"
+    IMU = "IMU"
+    RIIMU = "RIIMU"
+
+
+class CalibSensor(enum.StrEnum):
+    """``@calib`` sensor types."""
+
+    ACCEL = "A"
+    GYRO = "G"
+    MAG = "M"
+
+
+_IDENTITY_CALIB = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+_CALIB_PARAMS = 12
+
+
+def checksum(text: str) -> int:
+    """The myAHRS+ checksum: XOR of every byte of ``text`` (start character included)."""
+    value = 0
+    for byte in text.encode("latin-1"):
+        value ^= byte
+    return value
+
+
+def encode_frame(body: str) -> bytes:
+    """``body`` (starting with ``@``, ``~`` or ``$``) framed as ``body*CC\\r\\n``."""
+    return f"{body}{CHECKSUM_SEPARATOR}{checksum(body):02X}{FRAME_END}".encode("ascii")
+
+
+class _CommandError(Exception):
+    """A request the sensor refuses (answered ``~cmd,ERROR``)."""
+
+
+@dataclass(frozen=True)
+class AhrsCounters:
+    """What the emulator has seen and sent since start (counts)."""
+
+    requests: int
+    errors: int              # requests answered ERROR (bad checksum, unknown, bad argument)
+    bad_checksum: int
+    garbage_lines: int       # lines that are not requests
+    sentences_sent: int
+    output_dropped: int      # frames dropped because the client does not read
+    slots_skipped: int       # output slots given up because the loop was late
+
+
+@dataclass
+class _Settings:
+    """The sensor's volatile and saved settings (factory defaults)."""
+
+    ascii_output: bool = True
+    continuous: bool = True
+    ascii_format: AsciiFormat = AsciiFormat.RPY
+    binary_items: tuple[BinaryItem, ...] = (BinaryItem.EULER,)
+    divider: int = 1
+    sensor_id: int = 0
+    baudrate: int = 115200
+    calib: dict[CalibSensor, tuple[float, ...]] = field(
+        default_factory=lambda: dict.fromkeys(CalibSensor, _IDENTITY_CALIB))
+    offset: tuple[float, ...] = ()
+
+    @property
+    def mode(self) -> str:
+        return ("A" if self.ascii_output else "B") + ("C" if self.continuous else "T")
+
+
+def _body_rotation(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[list[float]]:
+    """World (NED) → body rotation matrix for ZYX Euler angles (degrees)."""
+    r, p, y = (math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg))
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    # Rows of Rᵀ where R = Rz(yaw)·Ry(pitch)·Rx(roll) takes body vectors to the world.
+    return [
+        [cp * cy, cp * sy, -sp],
+        [sr * sp * cy - cr * sy, sr * sp * sy + cr * cy, sr * cp],
+        [cr * sp * cy + sr * sy, cr * sp * sy - sr * cy, cr * cp],
+    ]
+
+
+def _rotate(m: list[list[float]], v: tuple[float, float, float]) -> tuple[float, float, float]:
+    return (m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
+            m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
+            m[2][0] * v[0] + m[2][1] * v[1] + m[2][2] * v[2])
+
+
+def _quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of the ZYX Euler angles (degrees)."""
+    hr, hp, hy = (math.radians(a) / 2.0 for a in (roll_deg, pitch_deg, yaw_deg))
+    cr, sr, cp, sp, cy, sy = math.cos(hr), math.sin(hr), math.cos(hp), math.sin(hp), math.cos(hy), math.sin(hy)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
+
+
+class AhrsEmulator:
+    """A myAHRS+ on a pseudo-terminal, reading its attitude from the world.
+
+    ``yaw_deg`` is the fixed heading it reports; ``noise`` off gives exact (quantised) angles.
+    """
+
+    def __init__(self, world: WorldView, robot: Robot, yaw_deg: float = 0.0, noise: bool = True,
+                 seed: int | None = None, serial_number: str = "464432970808430886") -> None:
+        self._world = world
+        self._spec = robot.ahrs
+        self._max_rate_hz = robot.ahrs.rate_hz
+        self._resolution_deg = robot.ahrs.resolution_deg
+        self._noise_deg = robot.ahrs.resolution_deg if noise else 0.0
+        self._yaw_deg = yaw_deg
+        self._serial_number = serial_number
+        self._rng = random.Random(seed)
+        self._settings = _Settings(baudrate=robot.ahrs.baudrate)
+        self._lock = threading.Lock()
+        self._stalled = False
+        self._corrupt_pending = 0
+        self._counts = dict.fromkeys(AhrsCounters.__dataclass_fields__, 0)
+        self._seq = 0
+        self._stop = threading.Event()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._port = ""
+        self._thread: threading.Thread | None = None
+        self._stopped = False
+        self._out = bytearray()
+        self._commands: dict[str, Callable[[list[str]], list[str]]] = {
+            "ping": self._cmd_ping, "version": self._cmd_version, "sn": self._cmd_sn, "id": self._cmd_id,
+            "sensitivity": self._cmd_sensitivity, "mode": self._cmd_mode, "asc_out": self._cmd_asc_out,
+            "bin_out": self._cmd_bin_out, "divider": self._cmd_divider, "baudrate": self._cmd_baudrate,
+            "set_offset": self._cmd_set_offset, "clr_offset": self._cmd_clr_offset, "calib": self._cmd_calib,
+            "save": self._cmd_save, "factory": self._cmd_factory, "stat": self._cmd_stat,
+        }
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Open the pseudo-terminal and start answering and streaming (returns at once)."""
+        if self._thread is not None:
+            raise RuntimeError("AhrsEmulator already started")
+        master, slave = os.openpty()
+        # Raw: no echo, no CR/LF translation, no line buffering — a USB CDC device has none.
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        self._port = os.ttyname(slave)
+        self._thread = threading.Thread(target=self._loop, name="myahrs-emu", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop and close both pty fds (the slave fd alone would keep the pty alive); idempotent."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self._master = self._slave = None
+
+    def __enter__(self) -> AhrsEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def port(self) -> str:
+        """The serial device a client opens (the pty slave, e.g. ``/dev/pts/3``); set by start()."""
+        return self._port
+
+    def endpoint(self) -> AhrsEndpoint:
+        """Where and at what baud rate a client finds this sensor; only after start()."""
+        if not self._port:
+            raise RuntimeError("AhrsEmulator not started")
+        return AhrsEndpoint(port=self._port, baudrate=self._spec.baudrate)
+
+    # ------------------------------------------------------------------ faults and state
+
+    def stall(self, on: bool) -> None:
+        """``ahrs_stall``: while ``on`` the sensor is silent — no data, no answers (input discarded)."""
+        with self._lock:
+            self._stalled = on
+
+    def corrupt(self, n_sentences: int) -> None:
+        """Send the next ``n_sentences`` data sentences with a wrong checksum (line noise)."""
+        with self._lock:
+            self._corrupt_pending += max(0, n_sentences)
+
+    @property
+    def counters(self) -> AhrsCounters:
+        """A snapshot of the counters."""
+        with self._lock:
+            return AhrsCounters(**self._counts)
+
+    @property
+    def mode(self) -> str:
+        """Current ``@mode`` string, e.g. ``AC``."""
+        with self._lock:
+            return self._settings.mode
+
+    def _count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[name] += n
+
+    # ------------------------------------------------------------------ loop
+
+    def _period_s(self) -> float:
+        return self._settings.divider / self._max_rate_hz
+
+    def _loop(self) -> None:
+        assert self._master is not None
+        master = self._master
+        inbuf = bytearray()
+        next_deadline = time.monotonic()
+        while not self._stop.is_set():
+            with self._lock:
+                streaming = self._settings.continuous and self._settings.ascii_output
+            now = time.monotonic()
+            timeout = max(0.0, next_deadline - now) if streaming else IDLE_POLL_S
+            writers = [master] if self._out else []
+            readable, writable, _ = select.select([master], writers, [], min(timeout, IDLE_POLL_S))
+            # Read the flags after the wait: a stall set while we slept applies to what woke us.
+            with self._lock:
+                streaming = self._settings.continuous and self._settings.ascii_output
+                stalled = self._stalled
+            if readable:
+                try:
+                    chunk = os.read(master, READ_CHUNK_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    chunk = b""
+                if not stalled:
+                    inbuf += chunk
+                    inbuf = self._handle_input(inbuf)
+            if streaming:
+                now = time.monotonic()
+                if now >= next_deadline:
+                    period = self._period_s()
+                    late_slots = int((now - next_deadline) / period)
+                    if late_slots:
+                        # The sensor never catches up: a late sentence carries the current attitude.
+                        self._count("slots_skipped", late_slots)
+                    next_deadline += (late_slots + 1) * period
+                    if not stalled:
+                        self._emit_data()
+            else:
+                next_deadline = time.monotonic()
+            if self._out and (writable or not writers):
+                self._flush()
+
+    def _flush(self) -> None:
+        assert self._master is not None
+        try:
+            written = os.write(self._master, bytes(self._out))
+        except (BlockingIOError, InterruptedError):
+            return
+        del self._out[:written]
+
+    def _send(self, frame: bytes) -> None:
+        if len(self._out) + len(frame) > OUTPUT_LIMIT_BYTES:
+            self._count("output_dropped")
+            return
+        self._out += frame
+        self._flush()
+
+    def _handle_input(self, buf: bytearray) -> bytearray:
+        """Answer every complete line in ``buf``; returns what is left (a partial line)."""
+        while True:
+            ends = [i for i in (buf.find(b"\r"), buf.find(b"\n")) if i >= 0]
+            if not ends:
+                return buf if len(buf) <= MAX_LINE_BYTES else bytearray()
+            end = min(ends)
+            line = bytes(buf[:end]).decode("latin-1").strip()
+            del buf[:end + 1]
+            if line:
+                self._handle_line(line)
+
+    def _handle_line(self, line: str) -> None:
+        if not line.startswith(REQUEST_START):
+            self._count("garbage_lines")
+            return
+        self._count("requests")
+        body, sep, crc = line.partition(CHECKSUM_SEPARATOR)
+        fields = body[1:].split(",")
+        match = _COMMAND_NAME.fullmatch(fields[0])
+        name = fields[0] if match else "unknown"
+        if sep and not _checksum_ok(body, crc):
+            self._count("bad_checksum")
+            self._reply_error(name)
+            return
+        handler = self._commands.get(name)
+        if name == "trig":
+            self._trigger()
+            return
+        if handler is None:
+            self._reply_error(name)
+            return
+        try:
+            with self._lock:
+                attributes = handler([f.strip() for f in fields[1:]])
+        except _CommandError:
+            self._reply_error(name)
+            return
+        self._send(encode_frame(",".join([f"{RESPONSE_START}{name}", "OK", *attributes])))
+
+    def _reply_error(self, name: str) -> None:
+        self._count("errors")
+        self._send(encode_frame(f"{RESPONSE_START}{name},ERROR"))
+
+    def _trigger(self) -> None:
+        with self._lock:
+            allowed = self._settings.ascii_output and not self._settings.continuous
+        if not allowed:
+            self._reply_error("trig")  # the user guide: an error response in continuous mode
+            return
+        self._emit_data()
+
+    # ------------------------------------------------------------------ data sentences
+
+    def _angles(self) -> tuple[float, float, float]:
+        snap = self._world.snapshot()
+        res, sigma, gauss = self._resolution_deg, self._noise_deg, self._rng.gauss
+
+        def measured(value: float) -> float:
+            noisy = value + (gauss(0.0, sigma) if sigma else 0.0)
+            return round(noisy / res) * res
+
+        return measured(snap.frame_tilt_deg), measured(0.0), measured(self._yaw_deg)
+
+    def _imu_fields(self, roll: float, pitch: float, yaw: float) -> list[float]:
+        rot = _body_rotation(roll, pitch, yaw)
+        accel = _rotate(rot, (0.0, 0.0, -1.0))     # specific force at rest: −g along world down
+        mag = _rotate(rot, MAG_FIELD_NED_UT)
+        gyro = (0.0, 0.0, 0.0)                     # the world reports no rates; the frame is quasi-static
+        return [*accel, *gyro, *mag, TEMPERATURE_C]
+
+    def _emit_data(self) -> None:
+        with self._lock:
+            fmt = self._settings.ascii_format
+            seq = self._seq
+            self._seq = (self._seq + 1) % SEQ_MODULUS
+            corrupt = self._corrupt_pending > 0
+            if corrupt:
+                self._corrupt_pending -= 1
+        roll, pitch, yaw = self._angles()
+        parts = [f"{DATA_START}{fmt.value}", f"{seq:02d}"]
+        if fmt in (AsciiFormat.RPY, AsciiFormat.RPYIMU):
+            parts += [f"{v:.2f}" for v in (roll, pitch, yaw)]
+        if fmt in (AsciiFormat.QUAT, AsciiFormat.QUATIMU):
+            parts += [f"{v:.4f}" for v in _quaternion(roll, pitch, yaw)]
+        if fmt in (AsciiFormat.IMU, AsciiFormat.RPYIMU, AsciiFormat.QUATIMU):
+            imu = self._imu_fields(roll, pitch, yaw)
+            parts += [f"{v:.4f}" for v in imu[:9]] + [f"{imu[9]:.1f}"]
+        if fmt == AsciiFormat.RIIMU:
+            imu = self._imu_fields(roll, pitch, yaw)
+            raw = ([v / ACC_SENSITIVITY_G for v in imu[:3]] + [v / GYRO_SENSITIVITY_DPS for v in imu[3:6]]
+                   + [v / MAG_UT_PER_COUNT for v in imu[6:9]] + [imu[9] / TEMP_C_PER_COUNT])
+            parts += [str(round(v)) for v in raw]
+        body = ",".join(parts)
+        frame = encode_frame(body)
+        if corrupt:
+            bad = (checksum(body) ^ 0xFF)
+            frame = f"{body}{CHECKSUM_SEPARATOR}{bad:02X}{FRAME_END}".encode("ascii")
+        self._send(frame)
+        self._count("sentences_sent")
+
+    # ------------------------------------------------------------------ commands (called under the lock)
+
+    def _cmd_ping(self, args: list[str]) -> list[str]:
+        return []
+
+    def _cmd_version(self, args: list[str]) -> list[str]:
+        return [f"product={PRODUCT}", f"platform={PLATFORM}", f"sn={self._serial_number}",
+                f"ver={FIRMWARE_VERSION}", f"build={FIRMWARE_BUILD}"]
+
+    def _cmd_sn(self, args: list[str]) -> list[str]:
+        return [f"sn={self._serial_number}"]
+
+    def _cmd_id(self, args: list[str]) -> list[str]:
+        if args:
+            self._settings.sensor_id = _int_in(args[0], 0, 65535)
+        return [f"id={self._settings.sensor_id}"]
+
+    def _cmd_sensitivity(self, args: list[str]) -> list[str]:
+        return [f"acc_range={ACC_RANGE_G}", f"gyro_range={GYRO_RANGE_DPS}",
+                f"acc_sensitivity={ACC_SENSITIVITY_G:e}", f"gyro_sensitivity={GYRO_SENSITIVITY_DPS:e}"]
+
+    def _cmd_mode(self, args: list[str]) -> list[str]:
+        if args:
+            mode = args[0].upper()
+            if not mode or any(c not in "ABCT" for c in mode) or "B" in mode:
+                raise _CommandError  # binary output is not emulated
+            if "C" in mode and "T" in mode:
+                raise _CommandError
+            if "A" in mode:
+                self._settings.ascii_output = True
+            if "C" in mode or "T" in mode:
+                self._settings.continuous = "C" in mode
+        return [f"mode={self._settings.mode}"]
+
+    def _cmd_asc_out(self, args: list[str]) -> list[str]:
+        if args:
+            try:
+                self._settings.ascii_format = AsciiFormat(args[0].upper())
+            except ValueError:
+                raise _CommandError from None
+        return [f"fmt={self._settings.ascii_format.value}"]
+
+    def _cmd_bin_out(self, args: list[str]) -> list[str]:
+        if args:
+            names = " ".join(args).replace(",", " ").split()
+            try:
+                items = tuple(BinaryItem(n.upper()) for n in names)
+            except ValueError:
+                raise _CommandError from None
+            if not items:
+                raise _CommandError
+            self._settings.binary_items = items
+        return ["fmt=" + " ".join(i.value for i in self._settings.binary_items)]
+
+    def _cmd_divider(self, args: list[str]) -> list[str]:
+        if args:
+            self._settings.divider = _int_in(args[0], 1, MAX_DIVIDER)
+        return [f"divider={self._settings.divider}", f"max_rate={self._max_rate_hz}"]
+
+    def _cmd_baudrate(self, args: list[str]) -> list[str]:
+        if args:
+            rate = _int_in(args[0], 0, max(SUPPORTED_BAUDRATES))
+            if rate not in SUPPORTED_BAUDRATES:
+                raise _CommandError
+            self._settings.baudrate = rate  # a pty has no baud rate: stored and reported only
+        return [f"baudrate={self._settings.baudrate}"]
+
+    def _cmd_set_offset(self, args: list[str]) -> list[str]:
+        if args:
+            self._settings.offset = tuple(_float(a) for a in args)
+        return [f"offset={' '.join(f'{v:g}' for v in self._settings.offset)}"] if self._settings.offset else []
+
+    def _cmd_clr_offset(self, args: list[str]) -> list[str]:
+        self._settings.offset = ()
+        return []
+
+    def _cmd_calib(self, args: list[str]) -> list[str]:
+        if not args:
+            raise _CommandError
+        try:
+            sensor = CalibSensor(args[0].upper())
+        except ValueError:
+            raise _CommandError from None
+        if len(args) > 1:
+            if len(args) != 1 + _CALIB_PARAMS:
+                raise _CommandError
+            self._settings.calib[sensor] = tuple(_float(a) for a in args[1:])
+        params = ",".join(f"{v:e}" for v in self._settings.calib[sensor])
+        return [f"sensor={sensor.value}", f"param={params}"]
+
+    def _cmd_save(self, args: list[str]) -> list[str]:
+        return []
+
+    def _cmd_factory(self, args: list[str]) -> list[str]:
+        self._settings = _Settings(baudrate=self._spec.baudrate)
+        return []
+
+    def _cmd_stat(self, args: list[str]) -> list[str]:
+        s = self._settings
+        return [f"mode={s.mode}", f"fmt={s.ascii_format.value}", f"divider={s.divider}",
+                f"max_rate={self._max_rate_hz}", f"id={s.sensor_id}", f"baudrate={s.baudrate}"]
+
+
+def _checksum_ok(body: str, crc: str) -> bool:
+    try:
+        return len(crc) == 2 and int(crc, 16) == checksum(body)
+    except ValueError:
+        return False
+
+
+def _int_in(text: str, low: int, high: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise _CommandError from None
+    if not low <= value <= high:
+        raise _CommandError
+    return value
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise _CommandError from None
+    if not math.isfinite(value):
+        raise _CommandError
+    return value
