@@ -7,24 +7,27 @@ the thigh):
    camera-to-robot transform, vectorised over the whole frame (:func:`back_project`).
 2. **Band**: keep the points with ``|Z − z| ≤ band_mm``. A thigh is nearly a prism along Z, so
    the band's points all lie on (nearly) the same cross-section curve.
-3. **Upper envelope and segmentation**: in fine X bins (``fine_bin_mm``) the highest Y is the
-   surface the camera sees first. Adjacent bins whose envelope steps by more than ``jump_mm``, or
-   that are separated by a gap wider than ``max_gap_mm``, belong to different objects (the thigh
-   hides its own flanks, so the table or floor beside it appears only after a step and a gap).
-   Of the runs that arch upwards (a parabola fitted to the run rises ≥ ``min_sagitta_mm`` above
-   its chord — a flat table does not), the one with the most bins is the thigh. Points of the
-   thigh's X range lying more than ``jump_mm`` below the envelope (a second surface seen through a
-   gap) are dropped.
-4. **Outliers**: residuals normal to a local reference profile (the per-bin median), with a
-   robust scale (MAD); points beyond ``outlier_k`` robust sigmas (at least ``min_outlier_mm``)
-   are dropped.
+3. **Upper envelope and segmentation** (per frame): in fine X bins (``fine_bin_mm``) the upper
+   envelope is the surface the camera sees first — taken as a high quantile of Y per bin
+   (``ENVELOPE_QUANTILE``) rather than the maximum, so single spikes do not lead it. Adjacent
+   bins whose envelope steps by more than ``jump_mm``, or that are separated by a gap wider
+   than ``max_gap_mm``, belong to different objects (the thigh hides its own flanks, so the
+   table or floor beside it appears only after a step and a gap). Of the runs that arch
+   upwards (a parabola fitted to the run rises ≥ ``min_sagitta_mm`` above its chord — a flat
+   table does not), the one with the most bins is the thigh. Points of the thigh's X range
+   lying more than ``jump_mm`` below the envelope (a second surface seen through a gap) are
+   dropped.
+4. **Outliers** (per frame): residuals normal to a local reference profile (the per-bin
+   median), with a robust scale (MAD); points beyond ``outlier_k`` robust sigmas (at least
+   ``min_outlier_mm``) are dropped.
 5. **Binning along the surface**: points are binned by their polar angle about a provisional
-   centre (an algebraic circle fit of the profile), with an angular step that makes each bin
-   ``bin_mm`` long on the surface. Unlike X bins, this keeps bins short on the steep flanks,
-   where an X bin would span a long, curved stretch whose mean lies inside the surface. The
-   default 4 mm gives 30–45 points on the shipped phantoms (the paper extracted 29 and 32).
-   Each bin is the mean of its points per frame, then the median over frames; a bin is kept
-   when at least half the frames saw it.
+   centre (an algebraic circle fit of each frame's profile, median over frames), with an
+   angular step that makes each bin ``bin_mm`` long on the surface. Unlike X bins, this keeps
+   bins short on the steep flanks, where an X bin would span a long, curved stretch whose mean
+   lies inside the surface. The default 4 mm gives 30–45 points on the shipped phantoms (the
+   paper extracted 29 and 32). Each bin is the mean of its points per frame, then the median
+   over frames; a bin is kept when at least half the frames saw it, so one frame in which the
+   subject moved, or that shows no thigh at all, does not move the result.
 
 Errors: :class:`InputError` for bad arguments or a Z the camera cannot see, :class:`FitError`
 when no thigh is seen at that Z or too few points remain.
@@ -55,6 +58,7 @@ MAX_GAP_MM = 4.0            # a wider stretch of X with no data separates object
 MIN_SAGITTA_MM = 5.0        # how far a run must arch above its chord to count as a thigh
 OUTLIER_K = 4.0             # robust sigmas beyond which a point is an outlier
 MIN_OUTLIER_MM = 1.5        # never reject closer than this (noise-free frames have MAD ≈ 0)
+ENVELOPE_QUANTILE = 0.75  # the envelope: a high quantile of Y per bin, not the max, so spikes do not lead it
 MAD_TO_SIGMA = 1.4826       # MAD of a normal distribution × this = its sigma
 MAX_PROVISIONAL_RADIUS_MM = 5000.0  # beyond this the profile is flat: bin in X instead of angle
 
@@ -95,12 +99,38 @@ class SurfacePoints:
 
 
 @dataclass(frozen=True)
-class BandPoints:
-    """The robot X, Y (mm) of the pixels in a Z band, with the frame each came from."""
+class SurfaceParams:
+    """The tuning of surface extraction (all mm); the defaults suit the Astra at 0.35–0.6 m."""
+
+    fine_bin_mm: float = FINE_BIN_MM
+    jump_mm: float = JUMP_MM
+    max_gap_mm: float = MAX_GAP_MM
+    min_sagitta_mm: float = MIN_SAGITTA_MM
+    outlier_k: float = OUTLIER_K
+    min_outlier_mm: float = MIN_OUTLIER_MM
+
+    def __post_init__(self) -> None:
+        for name in ("fine_bin_mm", "jump_mm", "min_outlier_mm", "outlier_k"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise InputError(f"surface parameter {name} must be positive, got {value}")
+        for name in ("max_gap_mm", "min_sagitta_mm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise InputError(f"surface parameter {name} must be >= 0, got {value}")
+
+
+@dataclass(frozen=True, eq=False)
+class _FrameSurface:
+    """One frame's thigh points (after outliers) and its reference profile, robot mm."""
 
     x_mm: FloatArray
     y_mm: FloatArray
-    frame: IntArray
+    profile_x_mm: FloatArray
+    profile_y_mm: FloatArray
+    n_band: int
+    n_not_thigh: int
+    n_outliers: int
 
 
 def back_project(frame: DepthImage) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -131,10 +161,19 @@ def band_points(frame: DepthImage, z_mm: float, band_mm: float) -> tuple[FloatAr
 
 
 def view_z_range_mm(frame: DepthImage) -> tuple[float, float] | None:
-    """The robot Z range (mm) that the valid pixels of ``frame`` cover, or None if it has none."""
-    _, _, z = back_project(frame)
-    if z.size == 0:
+    """The robot Z range (mm) the camera's view spans between the nearest and farthest depth it measured.
+
+    None if the frame holds no data. Z is linear in depth along each ray and the rays' Z slope is
+    linear across the image, so the extremes lie at the image corners at the extreme depths.
+    """
+    valid = frame.depth_mm[frame.depth_mm != 0]
+    if valid.size == 0:
         return None
+    _, _, rz = frame.camera.robot_rays()
+    tz = frame.camera.position_mm[2]
+    corners = np.array([rz[0, 0], rz[0, -1], rz[-1, 0], rz[-1, -1]], dtype=np.float64)
+    depths = np.array([valid.min(), valid.max()], dtype=np.float64)
+    z = tz + np.outer(depths, corners)
     return float(z.min()), float(z.max())
 
 
@@ -152,24 +191,6 @@ def _check_args(frames: Sequence[DepthImage], z_mm: float, band_mm: float, bin_m
         raise InputError(f"min_points must be at least 3, got {min_points}")
 
 
-def collect_band(frames: Sequence[DepthImage], z_mm: float, band_mm: float) -> BandPoints:
-    """The band points of every frame pooled together, tagged with their frame index.
-
-    Raises InputError if ``z_mm`` is outside what the camera sees, FitError if the frames hold no
-    depth data near it.
-    """
-    xs, ys, fs = [], [], []
-    for i, frame in enumerate(frames):
-        x, y = band_points(frame, z_mm, band_mm)
-        xs.append(x)
-        ys.append(y)
-        fs.append(np.full(x.size, i, dtype=np.intp))
-    x_all = np.concatenate(xs)
-    if x_all.size == 0:
-        _raise_empty_band(frames, z_mm, band_mm)
-    return BandPoints(x_all, np.concatenate(ys), np.concatenate(fs))
-
-
 def _raise_empty_band(frames: Sequence[DepthImage], z_mm: float, band_mm: float) -> None:
     ranges = [r for r in (view_z_range_mm(f) for f in frames) if r is not None]
     if not ranges:
@@ -177,10 +198,10 @@ def _raise_empty_band(frames: Sequence[DepthImage], z_mm: float, band_mm: float)
     lo = min(r[0] for r in ranges)
     hi = max(r[1] for r in ranges)
     if z_mm + band_mm < lo or z_mm - band_mm > hi:
-        raise InputError(f"Z = {z_mm:g} mm is outside the camera's view: at the depths it sees, it covers "
+        raise InputError(f"Z = {z_mm:g} mm is outside the camera's view: at the depths it measures, it sees "
                          f"Z {lo:.0f} to {hi:.0f} mm")
-    raise FitError(f"no depth data within ±{band_mm:g} mm of Z = {z_mm:g} mm (the camera sees Z {lo:.0f} "
-                   f"to {hi:.0f} mm, but nothing there at this Z): is the thigh in place?")
+    raise FitError(f"no depth data within ±{band_mm:g} mm of Z = {z_mm:g} mm (in the camera's view, "
+                   f"Z {lo:.0f} to {hi:.0f} mm, but nothing there): is the thigh in place?")
 
 
 @dataclass(frozen=True)
@@ -191,6 +212,10 @@ class _Bins:
     ids: IntArray      # the bin id of each group
     starts: IntArray   # start of each group in ``order``
     counts: IntArray
+
+    def quantile_index(self, q: float) -> IntArray:
+        """Index (into the sorted order) of each group's ``q`` quantile of Y (lower of ties)."""
+        return np.asarray(self.starts + np.floor(q * (self.counts - 1)).astype(np.intp))
 
 
 def _group(bin_of: IntArray, y: FloatArray) -> _Bins:
@@ -218,42 +243,38 @@ def _sagitta_mm(x: FloatArray, y: FloatArray) -> float:
     return float(-a * half * half)
 
 
-def _select_thigh(points: BandPoints, z_mm: float, fine_bin_mm: float, jump_mm: float,
-                  max_gap_mm: float, min_sagitta_mm: float) -> tuple[npt.NDArray[np.bool_], FloatArray,
-                                                                     FloatArray]:
+def _select_thigh(x: FloatArray, y: FloatArray, z_mm: float, p: SurfaceParams
+                  ) -> tuple[npt.NDArray[np.bool_], FloatArray, FloatArray]:
     """Mask of the band points on the thigh, and the thigh's reference profile (bin centre X, median Y)."""
-    x0 = points.x_mm.min()
-    bin_of = np.floor((points.x_mm - x0) / fine_bin_mm).astype(np.intp)
-    groups = _group(bin_of, points.y_mm)
-    y_sorted = points.y_mm[groups.order]
-    env = y_sorted[groups.starts + groups.counts - 1]  # highest Y per bin
-    max_gap_bins = max(0, round(max_gap_mm / fine_bin_mm))
-    centres = x0 + (groups.ids + 0.5) * fine_bin_mm
+    x0 = x.min()
+    bin_of = np.floor((x - x0) / p.fine_bin_mm).astype(np.intp)
+    groups = _group(bin_of, y)
+    y_sorted = y[groups.order]
+    env = y_sorted[groups.quantile_index(ENVELOPE_QUANTILE)]
+    max_gap_bins = max(0, round(p.max_gap_mm / p.fine_bin_mm))
+    centres = x0 + (groups.ids + 0.5) * p.fine_bin_mm
     best: tuple[int, int] | None = None
-    for a, b in _runs(groups.ids, env, max_gap_bins, jump_mm):
-        if _sagitta_mm(centres[a:b], env[a:b]) < min_sagitta_mm:
+    for a, b in _runs(groups.ids, env, max_gap_bins, p.jump_mm):
+        if _sagitta_mm(centres[a:b], env[a:b]) < p.min_sagitta_mm:
             continue
         if best is None or (b - a) > (best[1] - best[0]):
             best = (a, b)
     if best is None:
-        raise FitError(f"no thigh seen at Z = {z_mm:g} mm: {points.x_mm.size} depth points there, but none "
-                       f"form a surface arching up by {min_sagitta_mm:g} mm or more (only a flat or "
-                       f"broken surface)")
+        raise FitError(f"no thigh seen at Z = {z_mm:g} mm: {x.size} depth points there, but none form a "
+                       f"surface arching up by {p.min_sagitta_mm:g} mm or more (only a flat or broken surface)")
     a, b = best
-    # per-point: in one of the run's bins, and not far below that bin's envelope
+    # per point: in one of the run's bins, and not far below that bin's envelope
     in_run = np.zeros(groups.ids.size, dtype=bool)
     in_run[a:b] = True
     point_group = np.repeat(np.arange(groups.ids.size), groups.counts)
-    sorted_mask = in_run[point_group] & (y_sorted >= env[point_group] - jump_mm)
+    sorted_mask = in_run[point_group] & (y_sorted >= env[point_group] - p.jump_mm)
     mask = np.empty_like(sorted_mask)
     mask[groups.order] = sorted_mask
     # reference profile: per-bin median Y of the kept points
-    kept = _group(bin_of[mask], points.y_mm[mask])
-    ys = points.y_mm[mask][kept.order]
-    lo = kept.starts + (kept.counts - 1) // 2
-    hi = kept.starts + kept.counts // 2
-    median = 0.5 * (ys[lo] + ys[hi])
-    return mask, x0 + (kept.ids + 0.5) * fine_bin_mm, median
+    kept = _group(bin_of[mask], y[mask])
+    ys = y[mask][kept.order]
+    median = 0.5 * (ys[kept.quantile_index(0.5)] + ys[kept.starts + kept.counts // 2])
+    return mask, x0 + (kept.ids + 0.5) * p.fine_bin_mm, median
 
 
 def _outliers(x: FloatArray, y: FloatArray, prof_x: FloatArray, prof_y: FloatArray, k: float,
@@ -269,8 +290,18 @@ def _outliers(x: FloatArray, y: FloatArray, prof_x: FloatArray, prof_y: FloatArr
     return np.asarray(np.abs(normal_residual - med) > max(k * sigma, min_mm))
 
 
+def _frame_surface(x: FloatArray, y: FloatArray, z_mm: float, p: SurfaceParams) -> _FrameSurface:
+    """One frame's band points → its thigh points without outliers, and its reference profile."""
+    thigh, prof_x, prof_y = _select_thigh(x, y, z_mm, p)
+    tx, ty = x[thigh], y[thigh]
+    outlier = _outliers(tx, ty, prof_x, prof_y, p.outlier_k, p.min_outlier_mm)
+    return _FrameSurface(x_mm=tx[~outlier], y_mm=ty[~outlier], profile_x_mm=prof_x, profile_y_mm=prof_y,
+                         n_band=int(x.size), n_not_thigh=int(x.size - tx.size),
+                         n_outliers=int(np.count_nonzero(outlier)))
+
+
 def _provisional_circle(x: FloatArray, y: FloatArray) -> tuple[float, float, float] | None:
-    """Algebraic (Kåsa) circle through the profile: centre X, Y and radius (mm), or None if flat."""
+    """Algebraic (Kåsa) circle through a profile: centre X, Y and radius (mm), or None if flat."""
     if x.size < 3:
         return None
     a = np.column_stack([x, y, np.ones_like(x)])
@@ -286,10 +317,19 @@ def _provisional_circle(x: FloatArray, y: FloatArray) -> tuple[float, float, flo
     return float(cx), float(cy), r
 
 
-def _surface_bins(x: FloatArray, y: FloatArray, prof_x: FloatArray, prof_y: FloatArray,
+def _binning_circle(surfaces: Sequence[_FrameSurface]) -> tuple[float, float, float] | None:
+    """The median over frames of each frame's provisional circle (robust to one odd frame)."""
+    circles = [c for c in (_provisional_circle(s.profile_x_mm, s.profile_y_mm) for s in surfaces)
+               if c is not None]
+    if not circles:
+        return None
+    cx, cy, r = np.median(np.array(circles), axis=0)
+    return float(cx), float(cy), float(r)
+
+
+def _surface_bins(x: FloatArray, y: FloatArray, circle: tuple[float, float, float] | None,
                   bin_mm: float) -> IntArray:
     """Bin index of each point along the surface, increasing with X, each bin ~``bin_mm`` long."""
-    circle = _provisional_circle(prof_x, prof_y)
     if circle is None:
         return np.floor(x / bin_mm).astype(np.intp)
     cx, cy, r = circle
@@ -322,9 +362,7 @@ def _median_over_frames(bins: IntArray, frame: IntArray, x: FloatArray, y: Float
 
 def extract_surface(frames: Sequence[DepthImage], z_mm: float, *, band_mm: float = DEFAULT_BAND_MM,
                     bin_mm: float = DEFAULT_BIN_MM, min_points: int = DEFAULT_MIN_POINTS,
-                    fine_bin_mm: float = FINE_BIN_MM, jump_mm: float = JUMP_MM, max_gap_mm: float = MAX_GAP_MM,
-                    min_sagitta_mm: float = MIN_SAGITTA_MM, outlier_k: float = OUTLIER_K,
-                    min_outlier_mm: float = MIN_OUTLIER_MM) -> SurfacePoints:
+                    params: SurfaceParams | None = None) -> SurfacePoints:
     """The thigh's surface at robot ``z_mm`` (mm) from one or more depth frames (module docstring).
 
     Returns points ordered along the surface by ascending X, one per ``bin_mm`` of surface,
@@ -332,20 +370,36 @@ def extract_surface(frames: Sequence[DepthImage], z_mm: float, *, band_mm: float
     FitError when no thigh is seen at that Z or fewer than ``min_points`` points remain.
     """
     _check_args(frames, z_mm, band_mm, bin_mm, min_points)
-    band = collect_band(frames, z_mm, band_mm)
-    thigh, prof_x, prof_y = _select_thigh(band, z_mm, fine_bin_mm, jump_mm, max_gap_mm, min_sagitta_mm)
-    x, y, frame = band.x_mm[thigh], band.y_mm[thigh], band.frame[thigh]
-    outlier = _outliers(x, y, prof_x, prof_y, outlier_k, min_outlier_mm)
-    x, y, frame = x[~outlier], y[~outlier], frame[~outlier]
-    bins = _surface_bins(x, y, prof_x, prof_y, bin_mm)
-    px, py = _median_over_frames(bins, frame, x, y, len(frames))
+    p = SurfaceParams() if params is None else params
+    surfaces: list[tuple[int, _FrameSurface]] = []
+    first_error: FitError | None = None
+    n_band = n_rejected = 0
+    for i, frame in enumerate(frames):
+        x, y = band_points(frame, z_mm, band_mm)
+        n_band += x.size
+        if x.size == 0:
+            continue
+        try:
+            surfaces.append((i, _frame_surface(x, y, z_mm, p)))
+        except FitError as exc:  # this frame shows no thigh; the others may (median over frames)
+            first_error = first_error or exc
+            n_rejected += x.size
+    if n_band == 0:
+        _raise_empty_band(frames, z_mm, band_mm)
+    if not surfaces:
+        assert first_error is not None
+        raise first_error
+    circle = _binning_circle([s for _, s in surfaces])
+    x = np.concatenate([s.x_mm for _, s in surfaces])
+    y = np.concatenate([s.y_mm for _, s in surfaces])
+    frame_of = np.concatenate([np.full(s.x_mm.size, i, dtype=np.intp) for i, s in surfaces])
+    px, py = _median_over_frames(_surface_bins(x, y, circle, bin_mm), frame_of, x, y, len(frames))
     order = np.argsort(px, kind="stable")
     px, py = px[order], py[order]
     if px.size < min_points:
         raise FitError(f"too few surface points at Z = {z_mm:g} mm: {px.size} (need at least {min_points}); "
                        f"the thigh is barely visible there")
-    n_band = int(band.x_mm.size)
-    n_thigh = int(np.count_nonzero(thigh))
     return SurfacePoints(z_mm=float(z_mm), band_mm=float(band_mm), bin_mm=float(bin_mm), x_mm=px, y_mm=py,
-                         n_frames=len(frames), pixels_in_band=n_band, pixels_used=int(x.size),
-                         pixels_not_thigh=n_band - n_thigh, pixels_outliers=int(np.count_nonzero(outlier)))
+                         n_frames=len(frames), pixels_in_band=int(n_band), pixels_used=int(x.size),
+                         pixels_not_thigh=n_rejected + sum(s.n_not_thigh for _, s in surfaces),
+                         pixels_outliers=sum(s.n_outliers for _, s in surfaces))
