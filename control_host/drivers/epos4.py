@@ -1,0 +1,574 @@
+"""The production driver of the four Maxon EPOS4 drives: CANopen (CiA 301/402) via ``canopen``.
+
+One :class:`Epos4Bus` owns the ``canopen.Network`` (any python-can interface: ``socketcan``,
+``pcan``, or ``socketcand`` for the simulated rig) and one :class:`Epos4Axis` per joint. At
+:meth:`Epos4Bus.connect` it checks every drive answers, maps the PDOs in PRE-OPERATIONAL by SDO
+
+* RPDO1 = controlword + target position, event-driven (applied on arrival),
+* TPDO1 = statusword + position actual + mode display, sent on every SYNC,
+
+(the mode is written by SDO: a second RPDO carrying the controlword would send a stale copy of
+it — TECH-NOTES §3), writes the limits, the drives' heartbeat producer (0x1017) and consumer of
+the master's heartbeat (0x1016), starts the master heartbeat and the SYNC producer, and puts the
+drives in OPERATIONAL. Positions on the wire are increments; the API speaks joint units (mm, deg).
+
+The control loop calls :meth:`Epos4Axis.set_target` for every axis each cycle; it only packs one
+RPDO and never waits for the bus. Blocking calls (enable, ``move_to``) wait on TPDOs with timeouts.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any
+
+import can
+import canopen
+from canopen import SdoAbortedError, SdoCommunicationError
+from canopen.emcy import EmcyError
+
+from control_host.drivers.cia402 import (
+    DEVICE_TYPE_CIA402_PROFILE,
+    Command,
+    Controlword,
+    DriveState,
+    EmcyCode,
+    NmtState,
+    Obj,
+    OpMode,
+    Statusword,
+    emcy_text,
+    master_od,
+    rpm_per_unit_s,
+)
+from shared_schema.endpoints import CanEndpoint
+from shared_schema.errors import (
+    DeviceConnectionError,
+    DeviceError,
+    DeviceTimeoutError,
+    DriveFaultError,
+    SafetyLimitError,
+)
+from shared_schema.robot import JOINT_NAMES, JointSpec, Robot
+
+logger = logging.getLogger(__name__)
+
+MASTER_NODE_ID = 0x7F
+"""The node id under which the master produces its heartbeat (0x700 + id)."""
+HEARTBEAT_COB_BASE = 0x700
+RPDO1_COB_BASE = 0x200
+TPDO1_COB_BASE = 0x180
+PDO_COB_STEP = 0x100
+TRANS_EVERY_SYNC = 1
+TRANS_EVENT = 255
+SDO_TIMEOUT_S = 1.0
+NOTIFIER_CYCLE_S = 0.1
+STATE_STEP_TIMEOUT_S = 1.0
+MODE_TIMEOUT_S = 1.0
+HANDSHAKE_TIMEOUT_S = 1.0
+MOVE_MARGIN_S = 2.0
+SHUTDOWN_WAIT_S = 0.5
+HEARTBEAT_LOSS_FACTOR = 4
+"""The master calls a drive lost after this many of its heartbeat periods without one."""
+
+_ENABLE_PATH: Mapping[DriveState, Command] = {
+    DriveState.SWITCH_ON_DISABLED: Command.SHUTDOWN,
+    DriveState.READY_TO_SWITCH_ON: Command.SWITCH_ON,
+    DriveState.SWITCHED_ON: Command.ENABLE_OPERATION,
+    DriveState.QUICK_STOP_ACTIVE: Command.DISABLE_VOLTAGE,
+    DriveState.NOT_READY_TO_SWITCH_ON: Command.DISABLE_VOLTAGE,
+}
+"""The next controlword on the way to OPERATION ENABLED from each state."""
+
+
+def _finite(value: float, what: str) -> float:
+    if not math.isfinite(value):
+        raise SafetyLimitError(f"{what} must be a finite number, got {value}")
+    return float(value)
+
+
+class Epos4Axis:
+    """One EPOS4 drive on one joint. Joint units (mm or deg) in and out."""
+
+    def __init__(self, bus: Epos4Bus, spec: JointSpec) -> None:
+        self.bus = bus
+        self.spec = spec
+        self.joint = spec.name
+        self.node = canopen.RemoteNode(spec.node_id, master_od(spec.node_id))
+        self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
+        self._rpm_per_unit_s = rpm_per_unit_s(spec.counts_per_unit, spec.encoder_quadcounts)
+        self._cond = threading.Condition()
+        self._send_lock = threading.Lock()
+        self._statusword: int | None = None
+        self._position_inc = spec.to_counts(spec.home)
+        self._mode_display = OpMode.NONE
+        self._tpdo_count = 0
+        self._heartbeat_s: float | None = None
+        self._nmt_state: int | None = None
+        self._emcy: list[DriveFaultError] = []
+        self._controlword = int(Command.DISABLE_VOLTAGE)
+        self._target_inc = self._position_inc
+        self._profile_velocity_rpm: int | None = None
+
+    def __repr__(self) -> str:
+        return f"<Epos4Axis {self.joint} node {self.spec.node_id}>"
+
+    # ------------------------------------------------------------------ set-up
+    def attach(self, network: canopen.Network) -> None:
+        """Add the node to the network and hook its heartbeat, EMCY and (later) TPDO callbacks."""
+        network.add_node(self.node)
+        self.node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        self.node.emcy.add_callback(self._on_emcy)
+
+    def identify(self) -> dict[str, Any]:
+        """Check the node answers SDO and is a CiA 402 drive; returns its identity strings."""
+        device_type = self._sdo_read(Obj.DEVICE_TYPE)
+        if device_type & 0xFFFF != DEVICE_TYPE_CIA402_PROFILE:
+            raise DeviceConnectionError(
+                f"{self.joint} drive (node {self.spec.node_id}) is not a CiA 402 drive "
+                f"(0x1000 = 0x{device_type:08X}); check the node id")
+        return {"device_type": device_type, "name": self._sdo_read(Obj.DEVICE_NAME),
+                "software_version": self._sdo_read(Obj.SOFTWARE_VERSION)}
+
+    def configure(self, master_heartbeat_ms: int, consumer_ms: int, producer_ms: int) -> None:
+        """In PRE-OPERATIONAL: map RPDO1/TPDO1, write limits, profile ramps and heartbeats (SDO)."""
+        spec = self.spec
+        node = self.node
+        for n in range(1, 5):
+            rpdo = node.rpdo[n]
+            rpdo.clear()
+            rpdo.cob_id = RPDO1_COB_BASE + PDO_COB_STEP * (n - 1) + spec.node_id
+            rpdo.enabled = n == 1
+            tpdo = node.tpdo[n]
+            tpdo.clear()
+            tpdo.cob_id = TPDO1_COB_BASE + PDO_COB_STEP * (n - 1) + spec.node_id
+            tpdo.enabled = n == 1
+        rpdo1 = node.rpdo[1]
+        self._cw_var = rpdo1.add_variable(Obj.CONTROLWORD)
+        self._target_var = rpdo1.add_variable(Obj.TARGET_POSITION)
+        rpdo1.trans_type = TRANS_EVENT
+        tpdo1 = node.tpdo[1]
+        self._sw_var = tpdo1.add_variable(Obj.STATUSWORD)
+        self._pos_var = tpdo1.add_variable(Obj.POSITION_ACTUAL)
+        self._mode_var = tpdo1.add_variable(Obj.MODES_DISPLAY)
+        tpdo1.trans_type = TRANS_EVERY_SYNC
+        self._sdo_call(node.rpdo.save)
+        self._sdo_call(node.tpdo.save)
+        tpdo1.add_callback(self._on_tpdo)
+        # The drive's own limit stops a bad command even if this process dies mid-move.
+        self._sdo_write(Obj.SOFTWARE_LIMITS, spec.to_counts(spec.min), 1)
+        self._sdo_write(Obj.SOFTWARE_LIMITS, spec.to_counts(spec.max), 2)
+        self._sdo_write(Obj.MAX_PROFILE_VELOCITY, self._rpm(spec.max_velocity))
+        self._sdo_write(Obj.PROFILE_ACCEL, self._rpm(spec.max_accel))
+        self._sdo_write(Obj.PROFILE_DECEL, self._rpm(spec.max_accel))
+        self._sdo_write(Obj.QUICK_STOP_DECEL, self._rpm(2.0 * spec.max_accel))
+        self._sdo_write(Obj.HEARTBEAT_PRODUCER, producer_ms)
+        self._sdo_write(Obj.HEARTBEAT_CONSUMER, (MASTER_NODE_ID << 16) | consumer_ms, 1)
+        del master_heartbeat_ms  # the master's period is the bus's business; the drive needs the timeout
+        self._target_inc = self._sdo_read(Obj.POSITION_ACTUAL)
+        self._position_inc = self._target_inc
+
+    def stop_watching_master(self) -> None:
+        """Turn the drive's heartbeat consumer off (0x1016 = 0), before the master's heartbeat stops."""
+        self._sdo_write(Obj.HEARTBEAT_CONSUMER, 0, 1)
+
+    def _rpm(self, units_per_s: float) -> int:
+        return max(1, round(units_per_s * self._rpm_per_unit_s))
+
+    # ------------------------------------------------------------------ SDO helpers
+    def _sdo_call(self, fn: Callable[[], Any]) -> Any:
+        try:
+            return fn()
+        except SdoAbortedError as exc:
+            raise DeviceError(f"{self.joint} drive (node {self.spec.node_id}) refused an SDO: {exc}") from None
+        except SdoCommunicationError as exc:
+            raise DeviceTimeoutError(f"{self.joint} drive (node {self.spec.node_id}) does not answer SDO "
+                                     f"({exc}); is it powered and on the bus?") from None
+        except can.CanError as exc:
+            raise DeviceConnectionError(f"CAN bus error talking to the {self.joint} drive: {exc}") from None
+
+    def _sdo_read(self, index: int, subindex: int | None = None) -> Any:
+        obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
+        return self._sdo_call(lambda: obj.raw)
+
+    def _sdo_write(self, index: int, value: int, subindex: int | None = None) -> None:
+        obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
+
+        def write() -> None:
+            obj.raw = value
+
+        self._sdo_call(write)
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_tpdo(self, pdo_map: Any) -> None:
+        with self._cond:
+            self._statusword = int(self._sw_var.raw)
+            self._position_inc = int(self._pos_var.raw)
+            try:
+                self._mode_display = OpMode(int(self._mode_var.raw))
+            except ValueError:
+                self._mode_display = OpMode.NONE
+            self._tpdo_count += 1
+            self._cond.notify_all()
+
+    def _on_heartbeat(self, state: int) -> None:
+        with self._cond:
+            self._heartbeat_s = time.monotonic()
+            self._nmt_state = state
+
+    def _on_emcy(self, entry: EmcyError) -> None:
+        with self._cond:
+            if entry.code == EmcyCode.NO_ERROR:
+                self._emcy.clear()
+            else:
+                self._emcy.append(DriveFaultError(
+                    f"{self.joint} drive (node {self.spec.node_id}): EMCY 0x{entry.code:04X} "
+                    f"{emcy_text(entry.code)} (error register 0x{entry.register:02X})",
+                    code=entry.code, joint=self.joint))
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------ state
+    @property
+    def statusword(self) -> int | None:
+        """The last statusword from TPDO1 (None before the first)."""
+        with self._cond:
+            return self._statusword
+
+    @property
+    def state(self) -> DriveState:
+        """The CiA 402 state from the last TPDO."""
+        sw = self.statusword
+        return DriveState.NOT_READY_TO_SWITCH_ON if sw is None else DriveState.from_statusword(sw)
+
+    @property
+    def mode(self) -> OpMode:
+        """The mode the drive displays (0x6061, from TPDO1)."""
+        with self._cond:
+            return self._mode_display
+
+    def position(self) -> float:
+        """Position actual, joint units (mm or deg), from the last TPDO."""
+        with self._cond:
+            return self.spec.from_counts(self._position_inc)
+
+    def position_counts(self) -> int:
+        """Position actual, increments, from the last TPDO."""
+        with self._cond:
+            return self._position_inc
+
+    def heartbeat_age_s(self) -> float:
+        """Seconds since the drive's last heartbeat (``inf`` if none yet)."""
+        with self._cond:
+            last = self._heartbeat_s
+        return math.inf if last is None else time.monotonic() - last
+
+    def faults(self) -> list[DriveFaultError]:
+        """Active faults: EMCYs not yet reset, a FAULT state, a lost heartbeat."""
+        with self._cond:
+            faults = list(self._emcy)
+            sw = self._statusword
+        if sw is not None and DriveState.from_statusword(sw) in (DriveState.FAULT,
+                                                                  DriveState.FAULT_REACTION_ACTIVE) and not faults:
+            faults.append(DriveFaultError(f"{self.joint} drive (node {self.spec.node_id}) is in FAULT",
+                                          code=0, joint=self.joint))
+        age = self.heartbeat_age_s()
+        if age > self.bus.heartbeat_timeout_s:
+            faults.append(DriveFaultError(
+                f"{self.joint} drive (node {self.spec.node_id}): heartbeat lost "
+                f"({'never heard' if math.isinf(age) else f'{age:.2f} s ago'}); check power and cable",
+                code=EmcyCode.HEARTBEAT_ERROR, joint=self.joint))
+        return faults
+
+    def _raise_if_faulted(self) -> None:
+        faults = self.faults()
+        if faults:
+            raise faults[0]
+
+    def _wait(self, predicate: Callable[[], bool], timeout_s: float, what: str, check_faults: bool = True) -> None:
+        """Wait (TPDO-driven) until ``predicate()``; raise DriveFaultError / DeviceTimeoutError."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                if predicate():
+                    return
+                if check_faults and self._emcy:
+                    raise self._emcy[0]
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, 0.05))
+        if check_faults:
+            self._raise_if_faulted()
+        raise DeviceTimeoutError(f"{self.joint} drive (node {self.spec.node_id}): timed out after "
+                                 f"{timeout_s:.1f} s waiting for {what} (statusword "
+                                 f"{'none' if self._statusword is None else hex(self._statusword)})")
+
+    def wait_for_tpdo(self, timeout_s: float = 1.0) -> None:
+        """Block until the next TPDO1 arrives (DeviceTimeoutError otherwise)."""
+        with self._cond:
+            start = self._tpdo_count
+        self._wait(lambda: self._tpdo_count > start, timeout_s, "a TPDO", check_faults=False)
+
+    # ------------------------------------------------------------------ RPDO
+    def _send(self, controlword: int, target_inc: int | None = None) -> None:
+        """Pack and send RPDO1 (controlword + target). Never waits for the bus to answer."""
+        with self._send_lock:
+            self._controlword = controlword
+            if target_inc is not None:
+                self._target_inc = target_inc
+            self._cw_var.raw = controlword
+            self._target_var.raw = self._target_inc
+            try:
+                self.node.rpdo[1].transmit()
+            except (can.CanError, OSError) as exc:
+                raise DeviceConnectionError(f"cannot send to the {self.joint} drive: {exc}") from None
+
+    # ------------------------------------------------------------------ commands
+    def enable(self, timeout_s: float = STATE_STEP_TIMEOUT_S) -> None:
+        """Walk the CiA 402 state machine to OPERATION ENABLED, holding the current position.
+
+        Raises DriveFaultError if the drive is in FAULT (call :meth:`fault_reset` first).
+        """
+        self.wait_for_tpdo(timeout_s)
+        hold = self.position_counts()
+        for _ in range(len(DriveState) + 2):
+            state = self.state
+            if state == DriveState.OPERATION_ENABLED:
+                return
+            if state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
+                self._raise_if_faulted()
+                raise DriveFaultError(f"{self.joint} drive is in FAULT; reset it first", joint=self.joint)
+            self._send(int(_ENABLE_PATH[state]), hold)
+            self._wait(self._state_is_not(state), timeout_s, f"leaving {state.name}")
+        raise DeviceTimeoutError(f"{self.joint} drive did not reach OPERATION ENABLED (now {self.state.name})")
+
+    def _state_is_not(self, state: DriveState) -> Callable[[], bool]:
+        return lambda: self.state != state
+
+    def disable(self) -> None:
+        """Power stage off (disable voltage → SWITCH ON DISABLED); does not wait."""
+        self._send(int(Command.DISABLE_VOLTAGE))
+
+    def quick_stop(self) -> None:
+        """Quick stop: the drive brakes on its quick-stop ramp (0x6085); does not wait."""
+        self._send(int(Command.QUICK_STOP))
+
+    def fault_reset(self, timeout_s: float = STATE_STEP_TIMEOUT_S) -> None:
+        """Reset a fault (rising edge of controlword bit 7) and wait for SWITCH ON DISABLED."""
+        if self.state not in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
+            return
+        self._wait(lambda: self.state == DriveState.FAULT, timeout_s, "the fault reaction to end",
+                   check_faults=False)
+        self._send(int(Command.DISABLE_VOLTAGE))
+        self._send(int(Command.FAULT_RESET))
+        self._wait(lambda: self.state == DriveState.SWITCH_ON_DISABLED, timeout_s, "the fault reset",
+                   check_faults=False)
+        self._send(int(Command.DISABLE_VOLTAGE))
+        with self._cond:
+            self._emcy.clear()
+
+    def _set_mode(self, mode: OpMode, timeout_s: float = MODE_TIMEOUT_S) -> None:
+        if self.mode == mode:
+            return
+        self._sdo_write(Obj.MODES_OF_OPERATION, int(mode))
+        self._wait(lambda: self._mode_display == mode, timeout_s, f"mode {mode.name}")
+
+    def clamp(self, value: float) -> float:
+        """``value`` (joint units) validated finite and limited to the joint's range."""
+        return self.spec.clamp(_finite(value, f"{self.joint} target"))
+
+    def move_to(self, value: float, velocity: float | None = None, timeout_s: float | None = None) -> float:
+        """Profile-position move to ``value`` (mm or deg) at ``velocity`` (mm/s or deg/s, default
+        the joint's maximum); blocks until the drive reports the target reached (statusword bit 10)
+        and returns the position commanded (clamped to the limits, on the increment grid)."""
+        target = self.clamp(value)
+        speed = self.spec.max_velocity if velocity is None else _finite(velocity, f"{self.joint} velocity")
+        if speed <= 0:
+            raise SafetyLimitError(f"{self.joint} velocity must be > 0, got {speed}")
+        speed = min(speed, self.spec.max_velocity)
+        self._raise_if_faulted()
+        if self.state != DriveState.OPERATION_ENABLED:
+            raise DeviceError(f"{self.joint} drive is {self.state.name}, not OPERATION ENABLED; enable it first")
+        self._set_mode(OpMode.PROFILE_POSITION)
+        rpm = self._rpm(speed)
+        if rpm != self._profile_velocity_rpm:
+            self._sdo_write(Obj.PROFILE_VELOCITY, rpm)
+            self._profile_velocity_rpm = rpm
+        counts = self.spec.to_counts(target)
+        if timeout_s is None:
+            distance = abs(target - self.position())
+            timeout_s = 2.0 * (distance / speed + 2.0 * speed / self.spec.max_accel) + MOVE_MARGIN_S
+        enable = int(Command.ENABLE_OPERATION)
+        # Strict handshake: new set-point (bit 4) → wait for acknowledge (bit 12) → drop bit 4 →
+        # wait for bit 12 low and target reached (bit 10).
+        self._send(enable | Controlword.NEW_SET_POINT | Controlword.CHANGE_IMMEDIATELY, counts)
+        self._wait(lambda: bool((self._statusword or 0) & Statusword.SET_POINT_ACK), HANDSHAKE_TIMEOUT_S,
+                   "the set-point acknowledge (bit 12)")
+        self._send(enable | Controlword.CHANGE_IMMEDIATELY)
+        sw_done = Statusword.TARGET_REACHED
+
+        def arrived() -> bool:
+            sw = self._statusword or 0
+            return bool(sw & sw_done) and not sw & Statusword.SET_POINT_ACK
+
+        self._wait(arrived, timeout_s, f"target {target:.3f} {self.spec.unit} (bit 10)")
+        return self.spec.from_counts(counts)
+
+    def enter_csp(self, timeout_s: float = MODE_TIMEOUT_S) -> None:
+        """Switch to cyclic synchronous position, first pinning the target to where the axis is."""
+        self._send(int(Command.ENABLE_OPERATION) if self.state == DriveState.OPERATION_ENABLED
+                   else self._controlword, self.position_counts())
+        self._set_mode(OpMode.CYCLIC_SYNC_POSITION, timeout_s)
+
+    def set_target(self, value: float) -> float:
+        """CSP: command ``value`` (mm or deg) for the next SYNC; non-blocking. Returns the value sent
+        (clamped to the limits, on the increment grid)."""
+        target = self.clamp(value)
+        if self._mode_display != OpMode.CYCLIC_SYNC_POSITION:
+            raise DeviceError(f"{self.joint} drive is not in CSP (mode {self._mode_display.name}); "
+                              "call enter_csp() first")
+        counts = self.spec.to_counts(target)
+        self._send(int(Command.ENABLE_OPERATION), counts)
+        return self.spec.from_counts(counts)
+
+
+class Epos4Bus:
+    """The CAN bus with the four EPOS4 drives, driven as a CANopen master."""
+
+    def __init__(self, robot: Robot, can_kwargs: Mapping[str, Any], joints: Iterable[str] = JOINT_NAMES) -> None:
+        self.robot = robot
+        self.can_kwargs = dict(can_kwargs)
+        self.network = canopen.Network()
+        self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        self.axes: dict[str, Epos4Axis] = {name: Epos4Axis(self, robot.joint(name)) for name in joints}
+        self.heartbeat_timeout_s = HEARTBEAT_LOSS_FACTOR * robot.can.heartbeat_producer_ms / 1000.0
+        self._heartbeat_task: Any = None
+        self._connected = False
+        self._closed = False
+
+    @classmethod
+    def from_endpoint(cls, robot: Robot, endpoint: CanEndpoint, **kwargs: Any) -> Epos4Bus:
+        """A bus for the rig's endpoints-file entry (``interface``, ``host``, ``port``, ``channel``)."""
+        can_kwargs: dict[str, Any] = {"interface": endpoint.interface, "channel": endpoint.channel}
+        if endpoint.interface == "socketcand":
+            can_kwargs.update(host=endpoint.host, port=endpoint.port, tcp_tune=True)
+        can_kwargs.update(kwargs)
+        return cls(robot, can_kwargs)
+
+    def axis(self, joint: str) -> Epos4Axis:
+        """The axis of ``joint``."""
+        try:
+            return self.axes[joint]
+        except KeyError:
+            raise DeviceError(f"no drive for joint {joint!r}; axes are {', '.join(self.axes)}") from None
+
+    def __enter__(self) -> Epos4Bus:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown()
+
+    def connect(self) -> None:
+        """Open the bus, check and configure every drive, start heartbeat + SYNC, go OPERATIONAL."""
+        if self._connected:
+            return
+        if self._closed:
+            raise DeviceError("this Epos4Bus was shut down; make a new one")
+        can_spec = self.robot.can
+        for ax in self.axes.values():
+            ax.attach(self.network)
+        try:
+            self.network.connect(**self.can_kwargs)
+        except (can.CanError, OSError, TimeoutError) as exc:
+            raise DeviceConnectionError(f"cannot open the CAN bus {self.can_kwargs}: {exc}") from None
+        self._connected = True
+        try:
+            self.network.nmt.state = "PRE-OPERATIONAL"  # broadcast: stops PDOs while we remap
+            for ax in self.axes.values():
+                ax.identify()
+            # The master's heartbeat runs before any drive is told to watch it.
+            self._heartbeat_task = self.network.send_periodic(
+                HEARTBEAT_COB_BASE + MASTER_NODE_ID, bytes([NmtState.OPERATIONAL]),
+                can_spec.master_heartbeat_ms / 1000.0)
+            for ax in self.axes.values():
+                ax.configure(can_spec.master_heartbeat_ms, can_spec.heartbeat_consumer_ms,
+                             can_spec.heartbeat_producer_ms)
+            self.network.sync.start(can_spec.sync_period_ms / 1000.0)
+            for ax in self.axes.values():
+                ax.node.nmt.state = "OPERATIONAL"
+            for ax in self.axes.values():
+                ax.wait_for_tpdo(timeout_s=1.0)
+        except Exception:
+            self.shutdown()
+            raise
+
+    def enable_all(self, reset_faults: bool = False, timeout_s: float = STATE_STEP_TIMEOUT_S) -> None:
+        """Bring every drive to OPERATION ENABLED (optionally resetting faults first)."""
+        for ax in self.axes.values():
+            if reset_faults:
+                ax.fault_reset(timeout_s)
+            ax.enable(timeout_s)
+
+    def positions(self) -> dict[str, float]:
+        """Every joint's position actual, joint units, from the latest TPDOs (non-blocking)."""
+        return {name: ax.position() for name, ax in self.axes.items()}
+
+    def faults(self) -> list[DriveFaultError]:
+        """Every active fault on the bus (EMCY, FAULT state, lost heartbeat)."""
+        return [f for ax in self.axes.values() for f in ax.faults()]
+
+    def heartbeat_age_s(self, joint: str) -> float:
+        """Seconds since ``joint``'s drive last sent a heartbeat."""
+        return self.axis(joint).heartbeat_age_s()
+
+    def set_targets(self, targets: Mapping[str, float]) -> dict[str, float]:
+        """CSP: send a target to each named axis (non-blocking); returns what was sent."""
+        return {joint: self.axis(joint).set_target(value) for joint, value in targets.items()}
+
+    def quick_stop_all(self) -> None:
+        """Quick-stop every drive (non-blocking)."""
+        for ax in self.axes.values():
+            ax.quick_stop()
+
+    def shutdown(self) -> None:
+        """Disable every drive, stop watching/producing heartbeats and SYNC, close the bus.
+
+        Safe to call twice; best effort for drives that no longer answer."""
+        if self._closed:
+            return
+        self._closed = True
+        if not self._connected:
+            return
+        for ax in self.axes.values():
+            if not hasattr(ax, "_cw_var"):
+                continue
+            try:
+                ax.disable()
+            except DeviceError as exc:
+                logger.warning("shutdown: %s", exc)
+        deadline = time.monotonic() + SHUTDOWN_WAIT_S
+        for ax in self.axes.values():
+            while (ax.state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
+                   and time.monotonic() < deadline and ax.heartbeat_age_s() < self.heartbeat_timeout_s):
+                time.sleep(0.01)
+        for ax in self.axes.values():
+            if ax.heartbeat_age_s() < self.heartbeat_timeout_s:
+                try:
+                    ax.stop_watching_master()
+                except DeviceError as exc:
+                    logger.warning("shutdown: %s", exc)
+        self.network.sync.stop()  # type: ignore[no-untyped-call]
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+        try:
+            self.network.disconnect()
+        except (can.CanError, OSError) as exc:
+            logger.warning("shutdown: closing the CAN bus: %s", exc)
+        self._connected = False
+
+
+__all__ = ["MASTER_NODE_ID", "Epos4Axis", "Epos4Bus"]
