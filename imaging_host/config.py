@@ -11,21 +11,11 @@ import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 from shared_schema.endpoints import RigEndpoints
 from shared_schema.errors import ConfigError
 from shared_schema.keys import DEFAULT_RIG_ID, check_rig_id
-from shared_schema.transport import LOOPBACK_LISTEN
-
-
-@dataclass(frozen=True)
-class ZenohConfig:
-    """Where the host listens and what it connects to (and an optional JSON5 file)."""
-
-    config_file: str = ""
-    listen: tuple[str, ...] = (LOOPBACK_LISTEN,)
-    connect: tuple[str, ...] = ()
+from shared_schema.transport import ZenohSettings, zenoh_settings_from_table
 
 
 @dataclass(frozen=True)
@@ -34,7 +24,7 @@ class ImagingConfig:
 
     rig_id: str = DEFAULT_RIG_ID
     records_dir: str = "scans"
-    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     camera_source: str = "rig"            # "rig" (the simulated rig's stream) | "astra" (OpenNI2)
     camera_frames_per_fit: int = 5        # depth frames averaged per surface extraction
     depth_preview_hz: float = 5.0         # throttled DepthFrame on imaging/depth for the viewer
@@ -65,20 +55,7 @@ class ImagingConfig:
     def with_endpoints(self, ep: RigEndpoints) -> ImagingConfig:
         """This config pointed at a (simulated) rig: its id, Zenoh endpoint and probe server."""
         return replace(self, rig_id=ep.rig_id, probe_host=ep.igtl.host, probe_port=ep.igtl.port,
-                       zenoh=replace(self.zenoh, connect=tuple(self.zenoh.connect) + tuple(ep.zenoh_listen)))
-
-
-def _zenoh_section(table: Any, where: str) -> ZenohConfig:
-    if table is None:
-        return ZenohConfig()
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}: [zenoh] must be a table")
-    unknown = set(table) - {"config_file", "listen", "connect"}
-    if unknown:
-        raise ConfigError(f"{where}: unknown [zenoh] key(s) {', '.join(sorted(unknown))}")
-    return ZenohConfig(config_file=str(table.get("config_file", "")),
-                       listen=tuple(str(e) for e in table.get("listen", [LOOPBACK_LISTEN])),
-                       connect=tuple(str(e) for e in table.get("connect", [])))
+                       zenoh=self.zenoh.plus_connect(ep.zenoh_listen))
 
 
 def load_imaging_config(path: str | Path | None = None) -> ImagingConfig:
@@ -91,14 +68,11 @@ def load_imaging_config(path: str | Path | None = None) -> ImagingConfig:
         raise ConfigError(f"cannot read imaging config {path}: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"imaging config {path} is not valid TOML: {exc}") from None
-    zen = _zenoh_section(data.pop("zenoh", None), str(path))
+    zen = zenoh_settings_from_table(data.pop("zenoh", None), str(path), Path(path).parent)
     names = {f for f in ImagingConfig.__dataclass_fields__ if f != "zenoh"}
     unknown = set(data) - names
     if unknown:
         raise ConfigError(f"imaging config {path}: unknown key(s) {', '.join(sorted(unknown))}")
-    base = Path(path).parent
-    if zen.config_file and not Path(zen.config_file).is_absolute():
-        zen = replace(zen, config_file=str(base / zen.config_file))
     try:
         return ImagingConfig(zenoh=zen, **data)
     except TypeError as exc:

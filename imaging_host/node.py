@@ -38,7 +38,7 @@ from shared_schema.errors import ConfigError, DeviceConnectionError, InputError
 from shared_schema.keys import Keys
 from shared_schema.node import DecodeCounter, TypedPublisher, now_ns, serve_in_thread, subscribe
 from shared_schema.robot import Robot, load_robot
-from shared_schema.transport import close_session, make_config, open_session
+from shared_schema.transport import close_session
 
 log = logging.getLogger(__name__)
 
@@ -92,9 +92,7 @@ class ImagingNode:
 
     def start(self) -> None:
         """Open the Zenoh session, the camera, the probe client and every declaration."""
-        zc = self.config.zenoh
-        self._session = open_session(make_config(listen=zc.listen, connect=zc.connect,
-                                                 config_file=zc.config_file or None))
+        self._session = self.config.zenoh.open()
         s = self._session
         self.camera = self._open_camera(s)
         k = self.keys

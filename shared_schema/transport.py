@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -92,3 +93,42 @@ def listen_endpoints(session: zenoh.Session) -> list[str]:
         if isinstance(locators, list):
             out.extend(str(loc) for loc in locators)
     return out
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """A host's Zenoh settings: an optional JSON5 file, where it listens, what it connects to."""
+
+    config_file: str = ""
+    listen: tuple[str, ...] = (LOOPBACK_LISTEN,)
+    connect: tuple[str, ...] = ()
+
+    def plus_connect(self, endpoints: Iterable[str]) -> ZenohSettings:
+        """These settings with more endpoints to connect to."""
+        return replace(self, connect=tuple(self.connect) + tuple(endpoints))
+
+    def open(self) -> zenoh.Session:
+        """Open the session these settings describe."""
+        return open_session(make_config(listen=self.listen, connect=self.connect,
+                                        config_file=self.config_file or None))
+
+
+def zenoh_settings_from_table(table: Any, where: str, base_dir: Path | None = None) -> ZenohSettings:
+    """Parse a host config's ``[zenoh]`` table (``config_file``, ``listen``, ``connect``)."""
+    if table is None:
+        return ZenohSettings()
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: [zenoh] must be a table")
+    unknown = set(table) - {"config_file", "listen", "connect"}
+    if unknown:
+        raise ConfigError(f"{where}: unknown [zenoh] key(s) {', '.join(sorted(unknown))}")
+    config_file = str(table.get("config_file", ""))
+    if config_file and base_dir is not None and not Path(config_file).is_absolute():
+        config_file = str(base_dir / config_file)
+    # a config file brings its own endpoints unless the table names them
+    default_listen: list[str] = [] if config_file else [LOOPBACK_LISTEN]
+    listen, connect = table.get("listen", default_listen), table.get("connect", [])
+    if not isinstance(listen, list) or not isinstance(connect, list):
+        raise ConfigError(f"{where}: [zenoh] listen and connect must be lists of endpoints")
+    return ZenohSettings(config_file=config_file, listen=tuple(str(e) for e in listen),
+                         connect=tuple(str(e) for e in connect))
