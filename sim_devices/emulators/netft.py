@@ -317,6 +317,7 @@ class NetFtEmulator:
                 self._count("slots_skipped", due - max_due)
                 stream.next_deadline_s += (due - max_due) * stream.period_s
                 due = max_due
+            first_slot_s = stream.next_deadline_s
             stream.next_deadline_s += due * stream.period_s
             with self._lock:
                 stalled = self._stalled
@@ -325,8 +326,9 @@ class NetFtEmulator:
             if stream.remaining is not None:
                 due = min(due, stream.remaining)
             counts = self._measure_counts(with_noise=False) if due > 1 else None
-            for _ in range(due):
-                record = self._next_record(stream, now, counts)
+            for i in range(due):
+                # ft_sequence tells when the sample was due, so a late burst still reads 7000/s.
+                record = self._next_record(stream, first_slot_s + i * stream.period_s, counts)
                 if record is None:
                     continue
                 if stream.records_per_datagram == 1:
@@ -343,7 +345,7 @@ class NetFtEmulator:
             if done:
                 stream = None
 
-    def _next_record(self, stream: _Stream, now_s: float, batch_counts: tuple[int, ...] | None) -> bytes | None:
+    def _next_record(self, stream: _Stream, sample_time_s: float, batch_counts: tuple[int, ...] | None) -> bytes | None:
         """Pack the next record of ``stream``, or None when the ``drop`` fault swallows it."""
         seq = stream.next_rdt_sequence
         stream.next_rdt_sequence = (seq + 1) & UINT32_MASK
@@ -357,7 +359,7 @@ class NetFtEmulator:
         else:
             # A late batch shares one snapshot; noise is still drawn per record.
             counts = tuple(c + self._noise_counts(i) for i, c in enumerate(batch_counts))
-        return RDT_RECORD.pack(seq, self._ft_sequence(now_s), 0, *counts)
+        return RDT_RECORD.pack(seq, self._ft_sequence(sample_time_s), 0, *counts)
 
     def _noise_counts(self, axis: int) -> int:
         if axis < 3:

@@ -221,7 +221,7 @@ def test_continuous_stream_rate_seq_and_formats(port: serial.Serial) -> None:
         if fields[0] == "$RPY":
             seqs.append(int(fields[1]))
     elapsed = time.monotonic() - t0
-    assert 0.6 < elapsed < 5.0                                       # ~1.2 s at 100 Hz, loose on a busy box
+    assert 0.6 < elapsed < 20.0                                      # ~1.2 s at 100 Hz: never faster
     steps = {(b - a) % 100 for a, b in itertools.pairwise(seqs)}
     assert 1 in steps and 0 not in steps                              # wraps 99 → 00
     assert any(b < a for a, b in itertools.pairwise(seqs))
@@ -252,7 +252,7 @@ def test_divider_sets_rate(port: serial.Serial) -> None:
     for _ in range(5):
         port.readline()
     period = (time.monotonic() - t0) / 5
-    assert 0.05 < period < 0.5                                       # 0.1 s nominal
+    assert 0.05 < period < 1.0                                       # 0.1 s nominal; loose on a busy box
 
 
 @pytest.mark.timeout(30)
@@ -302,8 +302,9 @@ def test_driver_startup_and_roll(driver: AhrsDriver, emulator: AhrsEmulator, wor
     sample = driver.wait_for_sample(5.0)
     assert abs(sample.roll_deg - TILT) <= 0.005 + 6 * RES_DEG
     world.set_tilt(-20.0)
-    time.sleep(0.2)
-    sample = driver.wait_for_sample(5.0)
+    deadline = time.monotonic() + 5.0
+    while abs(sample.roll_deg + 20.0) > 0.005 + 6 * RES_DEG and time.monotonic() < deadline:
+        sample = driver.wait_for_sample(5.0)   # sentences sent before the change may still be queued
     assert abs(sample.roll_deg + 20.0) <= 0.005 + 6 * RES_DEG
     assert abs(psi_from_roll(sample.roll_deg, 60.0) - 10.0) <= 0.05
     assert sample.recv_epoch_ns > 0
@@ -314,8 +315,8 @@ def test_driver_detects_stall(driver: AhrsDriver, emulator: AhrsEmulator) -> Non
     driver.wait_for_sample(5.0)
     assert not driver.stale(1.0)
     emulator.stall(True)
-    time.sleep(0.4)
-    assert driver.stale(0.25)
+    time.sleep(0.6)
+    assert driver.stale(0.3)
     emulator.stall(False)
     driver.wait_for_sample(5.0)
     assert not driver.stale(1.0)

@@ -6,13 +6,14 @@ against the emulator. The world is a small in-test ``WorldView`` whose load the 
 
 from __future__ import annotations
 
+import itertools
 import socket
 import struct
 import threading
 import time
 import urllib.request
 import xml.etree.ElementTree as ET
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import pytest
@@ -111,6 +112,16 @@ def assert_silent(sock: socket.socket, for_s: float = 0.3) -> None:
     sock.settimeout(5.0)
 
 
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout_s`` passes (generous: the box may be loaded)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
 def expected_counts(force: tuple[float, ...], torque: tuple[float, ...]) -> list[int]:
     return [round(round(f / F_RES) * F_RES * CPF) for f in force] + \
            [round(round(t / T_RES) * T_RES * CPF) for t in torque]
@@ -127,9 +138,8 @@ def test_n_records_then_stop_exact_records(emulator: NetFtEmulator, client: sock
     records = [REC.unpack(d) for d in datagrams]
     assert [r[0] for r in records] == list(range(1, 8))
     ft_seqs = [r[1] for r in records]
-    assert ft_seqs == sorted(ft_seqs) and ft_seqs[-1] > ft_seqs[0]
-    # 500 Hz records, ft_sequence at 7000/s: about 14 internal ticks between records (loose on a busy box).
-    assert (ft_seqs[-1] - ft_seqs[0]) / 6 >= 7
+    # 500 Hz records, ft_sequence at 7000/s: 14 internal ticks between records (±1 for rounding).
+    assert all(13 <= b - a <= 15 for a, b in itertools.pairwise(ft_seqs))
     assert all(r[2] == 0 for r in records)
     assert list(records[0][3:]) == expected_counts(LOAD_F, LOAD_T)
     assert_silent(client)
@@ -290,9 +300,9 @@ def test_driver_reads_config_and_world_force(driver: NetFtDriver, world: SetWorl
     for got, want in zip(sample.wrench[3:], LOAD_T, strict=True):
         assert abs(got - want) <= 6.5 * T_RES
     world.set(snapshot((0.0, 0.0, -3.0), (0.0, 0.0, 0.0)))
-    time.sleep(0.1)
+    assert wait_until(lambda: abs(driver.wait_for_sample(5.0).fz_n + 3.0) <= 6.5 * F_RES)
     latest = driver.latest()
-    assert latest is not None and abs(latest.fz_n + 3.0) <= 6.5 * F_RES
+    assert latest is not None
     assert latest.rdt_sequence > sample.rdt_sequence
     assert latest.recv_epoch_ns > 0 and latest.recv_monotonic_ns >= sample.recv_monotonic_ns
 
@@ -312,8 +322,8 @@ def test_driver_detects_stall(driver: NetFtDriver, noisy_emulator: NetFtEmulator
     driver.wait_for_sample(5.0)
     assert not driver.stale(1.0)
     noisy_emulator.stall(True)
-    time.sleep(0.3)
-    assert driver.stale(0.2)
+    time.sleep(0.6)
+    assert driver.stale(0.3)
     assert driver.latest() is not None  # the last sample is kept, just old
     noisy_emulator.stall(False)
     driver.wait_for_sample(5.0)
@@ -325,10 +335,9 @@ def test_driver_counts_lost_records(driver: NetFtDriver, noisy_emulator: NetFtEm
     driver.wait_for_sample(5.0)
     before = driver.stats
     noisy_emulator.drop(5)
-    deadline = time.monotonic() + 5.0
-    while noisy_emulator.counters.records_dropped < 5 and time.monotonic() < deadline:
-        time.sleep(0.01)
-    time.sleep(0.1)
+    assert wait_until(lambda: noisy_emulator.counters.records_dropped == 5)
+    # Once a record after the gap has arrived, the gap is counted.
+    assert wait_until(lambda: driver.stats.lost - before.lost >= 5)
     after = driver.stats
     # Loopback UDP may itself drop on a loaded box; the five injected losses are always seen.
     assert after.lost - before.lost >= 5
