@@ -6,6 +6,7 @@ table, under the shipped pinhole camera), so every expected number follows from 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -13,10 +14,13 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+from imaging_host.arcfit import ArcFitResult, fit_arcs
 from imaging_host.camera.base import CameraModel, DepthImage, as_matrix4
-from imaging_host.surface import back_project, band_points, extract_surface
+from imaging_host.surface import SurfacePoints, back_project, band_points, extract_surface
 from shared_schema.errors import ConfigError, FitError, InputError
 from shared_schema.robot import load_robot
+from sim_devices.emulators.astra import render_depth_mm
+from sim_devices.world.phantom import Phantom, load_phantom, shipped_phantoms
 
 MODEL = CameraModel.from_spec(load_robot().camera)
 SIGMA_MM = 1.3  # Astra-class axial noise at ~0.42 m (TECH-NOTES §5: 1.2 mm + 1.9·(z−0.4)² mm)
@@ -265,3 +269,77 @@ def test_no_thigh_at_that_z_is_a_fit_error() -> None:
 def test_too_few_points_is_a_fit_error() -> None:
     with pytest.raises(FitError, match="too few surface points"):
         extract_surface(frames_of(HAM, n=1), 105.4, bin_mm=40.0)
+
+
+# --------------------------------------------------------------------------- acceptance: the rig's own frames
+# The simulated rig's renderer (sim_devices.emulators.astra) ray-casts each shipped phantom with
+# its table, axial noise σ_z(z) and grazing-angle dropouts; the fitted arc must find the truth.
+
+ROBOT = load_robot()
+N_RIG_FRAMES = 5
+
+
+@functools.cache
+def rig_surface(name: str) -> tuple[Phantom, SurfacePoints]:
+    phantom = load_phantom(name)
+    rng = np.random.default_rng(2020)
+    frames = [DepthImage(render_depth_mm(ROBOT, phantom, rng), MODEL) for _ in range(N_RIG_FRAMES)]
+    return phantom, extract_surface(frames, phantom.z_center_mm)
+
+
+def _shipped(shape: str) -> list[str]:
+    return [n for n in shipped_phantoms() if load_phantom(n).shape == shape]
+
+
+def distance_to_ellipse_mm(x: npt.NDArray[np.float64], y: npt.NDArray[np.float64],
+                           p: Phantom) -> npt.NDArray[np.float64]:
+    """Distance (mm) of each point to the phantom's true cross-section (dense sampling, < 0.01 mm)."""
+    t = np.linspace(-math.pi, math.pi, 40000)
+    ex = p.center_x_mm + p.semi_x_mm * np.cos(t)
+    ey = p.center_y_mm + p.semi_y_mm * np.sin(t)
+    return np.asarray(np.min(np.hypot(x[:, None] - ex[None, :], y[:, None] - ey[None, :]), axis=1))
+
+
+def arcs_vs_truth_mm(result: ArcFitResult, p: Phantom) -> npt.NDArray[np.float64]:
+    """Distance (mm) from the fitted arcs (each over its own span) to the phantom's true surface."""
+    out = []
+    for arc in result.arcs:
+        ang = np.radians(np.linspace(arc.from_deg, arc.to_deg, 200))
+        out.append(distance_to_ellipse_mm(arc.center_x_mm + arc.radius_mm * np.cos(ang),
+                                          arc.center_y_mm + arc.radius_mm * np.sin(ang), p))
+    return np.concatenate(out)
+
+
+def test_the_shipped_phantoms_include_a_cylinder() -> None:
+    assert "ham_gelatin" in _shipped("cylinder")
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", _shipped("cylinder"))
+def test_rig_frames_of_a_cylinder_phantom_give_its_centre_and_radius_within_1mm(name: str) -> None:
+    phantom, surf = rig_surface(name)
+    arc = fit_arcs(surf.points_mm(), arcs=1).arcs[0]
+    centre_err = math.hypot(arc.center_x_mm - phantom.center_x_mm, arc.center_y_mm - phantom.center_y_mm)
+    radius_err = arc.radius_mm - phantom.semi_x_mm
+    print(f"\n{name}: {surf.n_points} points, centre error {centre_err:.3f} mm, radius error {radius_err:+.3f} mm")
+    assert centre_err < 1.0
+    assert abs(radius_err) < 1.0
+    assert 29 <= surf.n_points <= 50
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("name", _shipped("ellipse"))
+def test_rig_frames_of_an_ellipse_phantom_follow_its_surface_with_1_and_auto_arcs(name: str) -> None:
+    phantom, surf = rig_surface(name)
+    on_surface = distance_to_ellipse_mm(surf.x_mm, surf.y_mm, phantom)
+    assert on_surface.max() < 1.0                                   # the points lie on the true surface
+    errors = {}
+    for arcs in (1, "auto"):
+        result = fit_arcs(surf.points_mm(), arcs=arcs)  # type: ignore[arg-type]
+        dist = arcs_vs_truth_mm(result, phantom)
+        errors[arcs] = dist
+        print(f"\n{name} arcs={arcs}: {len(result.arcs)} arc(s), Eq.1 total {result.total_error_mm:.2f} mm, "
+              f"Eq.2 average {result.average_error_mm:.3f} mm, arc-to-true-surface max {dist.max():.2f} mm "
+              f"rms {np.sqrt(np.mean(dist ** 2)):.2f} mm")
+    assert errors["auto"].max() < 1.0                               # piecewise arcs follow the ellipse
+    assert np.sqrt(np.mean(errors["auto"] ** 2)) <= np.sqrt(np.mean(errors[1] ** 2)) + 0.05
