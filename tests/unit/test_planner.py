@@ -152,6 +152,23 @@ def test_paper_plan_is_exact_when_h_is_zero() -> None:
     assert dist.max() < 0.01 and angle.max() < 0.01
 
 
+def test_paper_plan_hands_over_where_the_ray_meets_the_arc_end() -> None:
+    # "arc i+1 starts where arc i ends": the state carries over, the circle of Eq. 6–14 changes
+    # at the θ whose ray meets arc 0's end point (the ray model); exact hands over where O' does.
+    arcs = list(_two_arcs())
+    end_x = arcs[0].center_x_mm + arcs[0].radius_mm * math.cos(math.radians(80.0))
+    end_y = arcs[0].center_y_mm + arcs[0].radius_mm * math.sin(math.radians(80.0))
+    ray_theta = math.degrees(math.atan2(end_y, end_x))
+    zero = plan_sweep(arcs, 40.0, 140.0, 0.5, method="paper", robot=robot_h(0.0))
+    dist, angle = deviation(zero, arcs)
+    assert dist.max() < 0.01 and angle.max() < 0.01  # H = 0: the ray model is the kinematics
+    for plan in (zero, plan_sweep(arcs, 40.0, 140.0, 0.5, method="paper", robot=ROBOT)):
+        first_on_1 = next(p.theta_deg for p in plan.poses if p.arc == 1)
+        assert ray_theta < first_on_1 <= ray_theta + 0.5
+    exact = plan_sweep(arcs, 40.0, 140.0, 0.5, robot=ROBOT)
+    assert next(p.theta_deg for p in exact.poses if p.arc == 1) > ray_theta + 0.5
+
+
 def test_paper_plan_deviation_at_h30_is_measured() -> None:
     """The measured cost of Eq. 6 (P on the ray at θ) at H = 30 mm on Table 3's arc (see notes)."""
     plan = plan_sweep([PAPER_ARC], 45.0, 127.0, 0.5, method=PlanMethod.PAPER, robot=ROBOT)
@@ -232,6 +249,39 @@ def test_eq19_as_printed_is_not_eq17() -> None:
     right = (math.cos(th) * x_next + math.sin(th) * y_next - r
              + h * math.sin(ps) * (math.pi / 2 - th - dth - big_x - phi_i))
     assert right == pytest.approx(step[0], abs=1e-12)
+
+
+def test_eq19_dpsi_rows_are_eq17_with_three_sign_errors() -> None:
+    """Rows 2 and 3 of the printed Eq. 19 together are δψ of Eq. 17 (with the printed Eq. 5, whose
+    sin(ψ+2θ) they carry); the δθ row is missing and three signs are flipped."""
+    r, th, ps, dth, h = 39.0, math.radians(60.0), math.radians(15.0), math.radians(0.5), 30.0
+    d = r + h
+    sn = math.sin(ps + 2 * th)
+    x_next, x_i, big_x = 27.0, 26.5, math.radians(20.0)  # any values: the identity is algebraic
+    phi_i = math.pi / 2 - th - ps
+    tan_next = math.tan(th + dth)
+    j_n = kin.jacobian_inverse_paper(r, th, ps, h)
+    delta = np.array([x_next - r * math.cos(th), tan_next * x_i - r * math.sin(th),
+                      math.pi / 2 - (th + dth + big_x) - phi_i])  # Eq. 17's vector, as printed
+    dpsi_eq17 = float(j_n[2] @ delta)
+    row2 = (math.sin(th) / d * x_next - math.cos(th) * tan_next / d * x_i
+            + h * math.pi * sn / (2 * d) + h * sn * (th + dth) / d)
+    row3 = -h * sn * big_x / d + h * sn * phi_i / d - math.pi / 2 + th + dth - big_x + phi_i
+    assert abs((row2 + row3) - dpsi_eq17) > 0.05  # rad: as printed, off by 6° in one 0.5° step
+    fixed2 = (math.sin(th) / d * x_next - math.cos(th) * tan_next / d * x_i
+              + h * math.pi * sn / (2 * d) - h * sn * (th + dth) / d)
+    fixed3 = -h * sn * big_x / d - h * sn * phi_i / d - math.pi / 2 + th + dth + big_x + phi_i
+    assert fixed2 + fixed3 == pytest.approx(dpsi_eq17, abs=1e-12)
+
+
+def test_eq18_expansion_equals_eq14() -> None:
+    alpha, beta = PAPER_ARC.center_x_mm, PAPER_ARC.center_y_mm
+    for x, y in [(30.0, 25.0), (-20.0, 31.0), (5.0, 33.0)]:
+        eq14 = ((x - alpha) * x + (y - beta) * y) / (math.hypot(x - alpha, y - beta) * math.hypot(x, y))
+        den = (x ** 4 + y ** 4 + 2 * x ** 2 * y ** 2 - 2 * alpha * x ** 3 - 2 * beta * y ** 3
+               - 2 * alpha * x * y ** 2 - 2 * beta * x ** 2 * y + (alpha ** 2 + beta ** 2) * (x ** 2 + y ** 2))
+        eq18 = (x ** 2 + y ** 2 - alpha * x - beta * y) / math.sqrt(den)
+        assert eq18 == pytest.approx(eq14, abs=1e-14)
 
 
 # --------------------------------------------------------------------------- limits
