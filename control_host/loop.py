@@ -372,6 +372,10 @@ class ScanController:
         r, psi = self._track.at(theta_deg)
         return JointPose(z_mm=self._z_mm, theta_deg=theta_deg, r_mm=r, psi_deg=psi)
 
+    def first_planned(self) -> JointPose:
+        """The first planned pose (where the sweep starts)."""
+        return self.planned_at(self._track.theta_start_deg)
+
     def standoff_pose(self) -> JointPose:
         """The first planned pose lifted by the stand-off along r (where the approach starts)."""
         p = self.planned_at(self._track.theta_start_deg)

@@ -1,0 +1,247 @@
+"""The thigh-stiffness routine of §3.1 (Eq. 20): k = (F_f − F_i) / Δr.
+
+θ = 90°, ψ = 0 (the probe vertical, Fig. 1b). From the retracted position the probe
+approaches until the radial force reaches ``force_contact_n``, backs off slowly to the
+zero-force position (F_r below a quarter of that), pushes ``push_mm`` further along −r
+(10 mm in the paper) — stopping earlier if F_r reaches ``stiffness_limit_fraction`` of the
+force limit — holds, and lifts off. Δr is the measured push; F_i, F_f are force means over
+the holds at either end. All motion in CSP under the safety supervisor.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from control_host.clock import Clock
+from control_host.config import ControlConfig, HomingMode
+from control_host.gravity import Feedback, GravityModel, derive_feedback
+from control_host.loop import (
+    ARRIVE_TOL_MM,
+    Command,
+    ControlPhase,
+    CycleReport,
+    Failure,
+    LoopTimer,
+    Retractor,
+    run_cycles,
+)
+from control_host.rig_io import JointSpeeds, Measurements, RigIO, pose_with
+from control_host.safety import ExternalSignals, FaultCode, SafetyAction, SafetySupervisor
+from shared_schema.errors import DeviceError, InputError
+from shared_schema.messages import JointPose
+from shared_schema.robot import Robot
+
+STIFFNESS_THETA_DEG = 90.0
+STIFFNESS_PSI_DEG = 0.0
+ZERO_FORCE_FRACTION = 0.25       # "zero force" = below this fraction of force_contact_n
+ZERO_HOLD_S = 0.3                # average F_i over this long at the zero-force position
+
+
+@dataclass(frozen=True)
+class StiffnessOutcome:
+    """Result of the routine: k (N/mm), F_i, F_f (N), the measured push (mm), or why it failed."""
+
+    ok: bool
+    stiffness_n_per_mm: float | None
+    force_initial_n: float | None
+    force_final_n: float | None
+    push_mm: float | None
+    reason: str = ""
+    fault_code: FaultCode | None = None
+    limited_by_force: bool = False
+
+
+class StiffnessController:
+    """Approach → find zero force → push → hold → lift off, at fixed Z, θ = 90°, ψ = 0 (CSP)."""
+
+    def __init__(self, z_mm: float, config: ControlConfig, robot: Robot, push_mm: float) -> None:
+        self._cfg = config
+        self._robot = robot
+        self._z = z_mm
+        self._push_mm = push_mm
+        self._phase = ControlPhase.APPROACH
+        self._zero_found = False
+        self._r_cmd: float | None = None
+        self._last_t: float | None = None
+        self._phase_t = 0.0
+        self._retractor: Retractor | None = None
+        self._failure: Failure | None = None
+        self.r_zero_mm: float | None = None
+        self._f_i: list[float] = []
+        self._f_f: list[float] = []
+        self._r_f: list[float] = []
+        self.limited_by_force = False
+
+    @property
+    def phase(self) -> ControlPhase:
+        """The current phase."""
+        return self._phase
+
+    @property
+    def failure(self) -> Failure | None:
+        """Why the routine gave up, if it did."""
+        return self._failure
+
+    def result(self) -> tuple[float, float, float] | None:
+        """(F_i N, F_f N, measured push mm) once the hold at the end of the push is complete."""
+        if not (self._f_i and self._f_f and self._r_f) or self.r_zero_mm is None:
+            return None
+        return statistics.fmean(self._f_i), statistics.fmean(self._f_f), self.r_zero_mm - statistics.fmean(self._r_f)
+
+    def begin_retract(self, t_s: float, open_loop: bool) -> None:
+        """Safety retract (idempotent)."""
+        if self._retractor is not None:
+            self._retractor.open_loop = self._retractor.open_loop or open_loop
+            return
+        r = self._r_cmd if self._r_cmd is not None else self._robot.joint("r").max
+        goal = (self.r_zero_mm + self._cfg.standoff_mm) if self.r_zero_mm is not None else self._robot.joint("r").max
+        self._retractor = Retractor(self._cfg, self._robot, t_s, self._pose(r), goal, open_loop)
+        self._phase = ControlPhase.RETRACT
+
+    def _pose(self, r_mm: float) -> JointPose:
+        return JointPose(z_mm=self._z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_mm, psi_deg=STIFFNESS_PSI_DEG)
+
+    def _enter(self, phase: ControlPhase, t_s: float) -> None:
+        self._phase = phase
+        self._phase_t = t_s
+
+    def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
+        """One cycle at ``t_s`` (s)."""
+        cfg = self._cfg
+        dt = cfg.period_s if self._last_t is None else min(max(t_s - self._last_t, 0.0), 0.1)
+        self._last_t = t_s
+        if self._r_cmd is None:
+            self._r_cmd = meas.joints.r_mm if meas.joints is not None else self._robot.joint("r").max
+            self._phase_t = t_s
+        if self._retractor is not None:
+            pose, finished, timed_out = self._retractor.step(t_s, dt, meas, feedback)
+            if finished:
+                self._phase = ControlPhase.DONE
+            return Command(pose, None, ControlPhase.RETRACT, done=finished, quick_stop=timed_out)
+        f = feedback.force_comp_n
+        r_meas = meas.joints.r_mm if meas.joints is not None else None
+        r_min = self._robot.joint("r").min
+        if f is not None and r_meas is not None:
+            self._advance(t_s, dt, f, r_meas, r_min)
+        return Command(self._pose(self._r_cmd), None, self._phase, done=self._phase is ControlPhase.DONE)
+
+    def _advance(self, t_s: float, dt: float, f: float, r_meas: float, r_min: float) -> None:
+        assert self._r_cmd is not None
+        cfg = self._cfg
+        zero_n = ZERO_FORCE_FRACTION * cfg.force_contact_n
+        if self._phase is ControlPhase.APPROACH:
+            if not self._zero_found:
+                if f >= cfg.force_contact_n:
+                    self._zero_found = True  # touched: now back off to zero force
+                else:
+                    self._r_cmd -= cfg.approach_speed_mm_s * dt
+                    if self._r_cmd <= r_min:
+                        self._failure = Failure(FaultCode.NO_CONTACT, "no contact over the whole r stroke")
+                        self._enter(ControlPhase.LIFT_OFF, t_s)
+            elif f > zero_n:
+                self._r_cmd += cfg.approach_contact_speed_mm_s * dt
+            else:
+                self._enter(ControlPhase.SETTLE, t_s)
+        elif self._phase is ControlPhase.SETTLE:  # hold at zero force, average F_i and r
+            self._f_i.append(f)
+            if t_s - self._phase_t >= ZERO_HOLD_S:
+                self.r_zero_mm = r_meas
+                self._push_target = r_meas - self._push_mm
+                self._enter(ControlPhase.PUSH, t_s)
+        elif self._phase is ControlPhase.PUSH:
+            if f >= cfg.stiffness_limit_fraction * cfg.force_limit_n:
+                self.limited_by_force = True
+                self._r_cmd = r_meas  # stop where it is: the force limit came first
+                self._enter(ControlPhase.HOLD, t_s)
+            else:
+                self._r_cmd = max(self._push_target, self._r_cmd - cfg.stiffness_push_speed_mm_s * dt)
+                if self._r_cmd <= r_min:
+                    self._failure = Failure(FaultCode.COMMAND_LIMIT, "push would leave the r stroke")
+                    self._enter(ControlPhase.LIFT_OFF, t_s)
+                elif self._r_cmd == self._push_target and abs(r_meas - self._push_target) <= ARRIVE_TOL_MM / 5:
+                    self._enter(ControlPhase.HOLD, t_s)
+        elif self._phase is ControlPhase.HOLD:
+            if t_s - self._phase_t >= cfg.stiffness_hold_s / 2:  # let the lag settle, then average
+                self._f_f.append(f)
+                self._r_f.append(r_meas)
+            if t_s - self._phase_t >= cfg.stiffness_hold_s:
+                self._enter(ControlPhase.LIFT_OFF, t_s)
+        elif self._phase is ControlPhase.LIFT_OFF:
+            base = self.r_zero_mm if self.r_zero_mm is not None else r_meas
+            goal = min(self._robot.joint("r").max, base + cfg.standoff_mm)
+            self._r_cmd = min(goal, self._r_cmd + cfg.retract_speed_mm_s * dt)
+            if self._r_cmd >= goal and r_meas >= goal - ARRIVE_TOL_MM:
+                self._phase = ControlPhase.DONE
+
+
+def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot, gravity: GravityModel,
+                  signals: ExternalSignals | None = None, z_mm: float | None = None, push_mm: float = 10.0,
+                  on_cycle: Callable[[CycleReport], None] | None = None) -> StiffnessOutcome:
+    """Run the §3.1 routine at ``z_mm`` (None: where Z is) pushing ``push_mm`` (mm); never raises for rig trouble."""
+    if not (math.isfinite(push_mm) and 0 < push_mm <= robot.joint("r").max - robot.joint("r").min):
+        raise InputError(f"push must be between 0 and the r stroke, got {push_mm} mm")
+    signals = signals if signals is not None else ExternalSignals()
+    supervisor = SafetySupervisor(config, robot)
+    speeds = JointSpeeds(config.move_z_speed_mm_s, config.move_theta_speed_deg_s, config.move_r_speed_mm_s,
+                         config.move_psi_speed_deg_s)
+    r_max = robot.joint("r").max
+
+    def fail(code: FaultCode, reason: str) -> StiffnessOutcome:
+        return StiffnessOutcome(False, None, None, None, None, reason, code)
+
+    try:
+        meas = rig.read()
+        fb = derive_feedback(meas, gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s,
+                             config.ahrs_stale_s)
+        verdict = supervisor.check(clock.now_s(), meas, fb, signals.snapshot(), require_enabled=False,
+                                   require_imaging=False)
+        if verdict.tripped:
+            if verdict.action is SafetyAction.QUICK_STOP:
+                rig.quick_stop()
+            return fail(verdict.code or FaultCode.DEVICE_ERROR, verdict.reason)
+        if config.homing is HomingMode.ALWAYS or (config.homing is HomingMode.IF_INVALID and not meas.positions_valid):
+            rig.home(config.homing_timeout_s)
+        m = rig.read().joints
+        if m is None:
+            return fail(FaultCode.NO_POSITIONS, "no joint positions from the drives")
+        z = m.z_mm if z_mm is None else z_mm
+        if not robot.joint("z").contains(z):
+            return fail(FaultCode.COMMAND_LIMIT, f"Z {z} mm outside the Z stroke")
+        if m.r_mm < r_max - ARRIVE_TOL_MM:
+            m = rig.move_to(pose_with(m, r_mm=r_max), speeds, config.move_timeout_s)
+        start = JointPose(z_mm=z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_max, psi_deg=STIFFNESS_PSI_DEG)
+        rig.move_to(start, speeds, config.move_timeout_s)
+        rig.bias_force()
+        clock.sleep_until(clock.now_s() + config.bias_settle_s)
+        fb = derive_feedback(rig.read(), gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s,
+                             config.ahrs_stale_s)
+        tared = gravity.tared_at(fb.axis_deg) if fb.axis_deg is not None else gravity
+        controller = StiffnessController(z, config, robot, push_mm)
+        rig.enter_csp()
+        end = run_cycles(rig, clock, config, supervisor, signals, tared, controller, LoopTimer(config.period_s),
+                         on_cycle=on_cycle, require_imaging=False)
+    except DeviceError as exc:
+        rig.quick_stop()
+        return fail(FaultCode.DEVICE_ERROR, f"device error: {exc}")
+    if not end.completed:
+        if end.verdict.tripped:
+            if not end.quick_stopped:
+                rig.quick_stop()
+            return fail(end.verdict.code or FaultCode.DEVICE_ERROR, end.verdict.reason)
+        failure = end.failure
+        return fail(failure.code if failure else FaultCode.DEVICE_ERROR, failure.reason if failure else "stopped")
+    result = controller.result()
+    if result is None:
+        return fail(FaultCode.NO_CONTACT, "the push did not complete")
+    f_i, f_f, dr = result
+    if dr <= 0:
+        return fail(FaultCode.NO_CONTACT, f"no measurable push ({dr:.2f} mm)")
+    try:
+        rig.move_to(pose_with(rig.read().joints or start, r_mm=r_max), speeds, config.move_timeout_s)
+    except DeviceError as exc:
+        rig.quick_stop()
+        return fail(FaultCode.DEVICE_ERROR, f"device error lifting off: {exc}")
+    return StiffnessOutcome(True, (f_f - f_i) / dr, f_i, f_f, dr, limited_by_force=controller.limited_by_force)
