@@ -67,6 +67,7 @@ class ThicknessParams:
     max_thickness_mm: float = 80.0
     min_ridge_height: float = 25.0     # ridge peak above the muscle between the ridges (gray levels)
     context_mm: float = 2.5            # window above/below a ridge used for the fat / shadow levels
+    max_level_excess: float = 10.0     # how much brighter than the muscle fat above / tissue below may be
     ridge_halfwidth_mm: float = 0.8    # kept out of the context windows
     track_step_mm: float = 0.6         # search half-window per band around the extrapolated depth
     outlier_mm: float = 0.5            # band residual that removes it from the fit
@@ -221,6 +222,8 @@ def _best_pair(profile: npt.NDArray[np.float32], ridges: list[_Ridge], dz: float
                 continue
             fat_contrast = muscle - s.above if math.isfinite(s.above) else 0.0       # fat darker than muscle
             shadow_contrast = muscle - d.below if math.isfinite(d.below) else 0.0   # shadow / darker below
+            if min(fat_contrast, shadow_contrast) < -p.max_level_excess:
+                continue  # brighter tissue above the fascia or below the deep boundary than inside: not muscle
             # A ridge inside rising more than half as high as the weaker boundary means this pair skips a
             # boundary (e.g. skin entry echo + bone with the fascia in between); fibre streaks stay lower.
             intruder = max(0.0, float(inside.max()) - muscle - 0.5 * min(rise_s, rise_d))

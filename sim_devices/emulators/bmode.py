@@ -74,9 +74,9 @@ def _default_interfaces() -> MappingProxyType[tuple[Tissue, Tissue], tuple[float
     return MappingProxyType({
         (Tissue.GEL, Tissue.SKIN): (-9.0, 0.5),
         (Tissue.SKIN, Tissue.FAT): (-16.0, 0.3),
-        (Tissue.FAT, Tissue.MUSCLE): (-7.0, 0.8),      # superficial aponeurosis (fascia lata)
-        (Tissue.MUSCLE, Tissue.BONE): (-1.0, 8.0),     # periosteum / cortex: very bright
-        (Tissue.FAT, Tissue.BONE): (-1.0, 8.0),
+        (Tissue.FAT, Tissue.MUSCLE): (-8.0, 0.8),      # superficial aponeurosis (fascia lata)
+        (Tissue.MUSCLE, Tissue.BONE): (2.0, 8.0),      # periosteum / cortex: very bright (saturates)
+        (Tissue.FAT, Tissue.BONE): (2.0, 8.0),
         (Tissue.SKIN, Tissue.MUSCLE): (-8.0, 0.8),
         (Tissue.MUSCLE, Tissue.FAT): (-9.0, 0.8),
         (Tissue.MUSCLE, Tissue.MUSCLE): (-12.0, 0.3),  # intermuscular septum (if a world emits one)
@@ -91,7 +91,7 @@ class BmodeParams:
     dynamic_range_db: float = 50.0          # log compression window: [−DR, 0] dB → [0, 255]
     gain_db: float = 0.0                    # overall receive gain
     noise_floor_db: float = -47.0           # mean electronic noise after TGC (what a no-contact frame shows)
-    tgc_db_cm_mhz: float = 0.75             # TGC slope as a one-way attenuation it compensates (two-way applied)
+    tgc_db_cm_mhz: float = 0.8              # TGC slope as a one-way attenuation it compensates (two-way applied)
     psf_axial_sigma_mm: float = 0.20        # Gaussian PSF of the boundary echoes and final blur
     psf_lateral_sigma_mm: float = 0.35
     speckle_axial_sigma_mm: float = 0.12    # resolution cell of the speckle pattern
