@@ -1,0 +1,40 @@
+"""``sarcoscan control-host``: run the control host until SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+
+from control_host.hardware import HardwareRig
+from control_host.host_config import load_control_host_config
+from control_host.node import ControlNode
+from sarcoscan.service import run_until_signal
+from shared_schema.endpoints import load_endpoints
+from shared_schema.robot import load_robot
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", help="control host config (TOML)")
+    p.add_argument("--endpoints", help="the rig's endpoints file (simulated rig)")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_control_host_config(args.config)
+    if args.endpoints:
+        config = config.with_endpoints(load_endpoints(args.endpoints))
+    robot = load_robot(config.robot_file or None)
+
+    def body(stop: threading.Event) -> None:
+        node = ControlNode(config, robot, lambda: HardwareRig(config, robot))
+        try:
+            node.start()
+            log.info("control host up (rig %s)", config.rig_id)
+            while not stop.wait(0.5):
+                pass
+        finally:
+            node.stop()
+
+    return run_until_signal(body)

@@ -1,0 +1,152 @@
+"""``sarcoscan scan``: ask the running hosts for a scan, show progress, print the summary.
+
+Exit 0 complete, 1 aborted, 2 bad input or rejected. Ctrl-C sends ScanAbort and waits for the
+record to close as aborted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import threading
+from typing import Any
+
+from sarcoscan.client import add_connection_arguments, require_hosts, resolve, session_for
+from sarcoscan.output import print_json
+from shared_schema import messages as m
+from shared_schema.errors import InputError
+from shared_schema.node import call, subscribe
+
+REQUEST_TIMEOUT_S = 30.0      # the control host fits and plans every slice before it answers
+RESULT_TIMEOUT_S = 900.0      # a multi-slice scan at the paper's speed takes minutes
+
+
+def _floats(text: str, what: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"{what} must be numbers separated by commas, got {text!r}") from None
+    if not values or not all(math.isfinite(v) for v in values):
+        raise InputError(f"{what} must be finite numbers, got {text!r}")
+    return values
+
+
+def _theta_range(text: str) -> tuple[float, float]:
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise InputError(f"--theta takes A:B in degrees, got {text!r}")
+    a, b = (_floats(p, "--theta")[0] for p in parts)
+    return a, b
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_connection_arguments(p)
+    p.add_argument("--z", default="105.4", metavar="MM[,MM…]", help="Z of each slice (default 105.4)")
+    p.add_argument("--theta", default="45:127", metavar="A:B", help="θ range, degrees (default 45:127)")
+    p.add_argument("--dtheta", type=float, default=0.5, metavar="D", help="δθ, degrees (default 0.5)")
+    p.add_argument("--force", type=float, default=2.5, metavar="N", help="F_ref, newtons (default 2.5)")
+    p.add_argument("--speed", type=float, default=25.0, metavar="DEG_S", help="θ speed, °/s (default 25)")
+    p.add_argument("--arcs", default="1", metavar="N|auto")
+    p.add_argument("--fit-method", default="fast", choices=["fast", "paper"])
+    p.add_argument("--method", default="exact", choices=["exact", "paper"], help="planner")
+    p.add_argument("--subject", default="", metavar="ID", help="pseudonymous subject id (no names)")
+    p.add_argument("--sex", default="unknown", choices=["male", "female", "unknown"])
+    p.add_argument("--json", action="store_true", help="print the scan summary as JSON")
+
+
+class _Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal; else a line per phase)."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.last_phase = ""
+
+    def show(self, st: m.ScanStatus) -> None:
+        if self.tty:
+            filled = int(st.progress * 30)
+            sys.stderr.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {st.progress:4.0%} {st.phase:<11} "
+                             f"slice {st.slice_index + 1} {st.message[:40]:<40}")
+            sys.stderr.flush()
+        elif st.phase != self.last_phase:
+            print(f"scan {st.scan_id}: {st.phase} ({st.progress:.0%}) {st.message}", file=sys.stderr)
+        self.last_phase = str(st.phase)
+
+    def done(self) -> None:
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    conn = resolve(args)
+    a, b = _theta_range(args.theta)
+    req = m.ScanRequest(rig_id=conn.rig_id, sender="cli", z_mm=_floats(args.z, "--z"), theta_from_deg=a,
+                        theta_to_deg=b, dtheta_deg=args.dtheta, force_ref_n=args.force,
+                        theta_speed_deg_s=args.speed, arcs=args.arcs, fit_method=args.fit_method,
+                        plan_method=args.method, subject_id=args.subject, sex=m.Sex(args.sex))
+    with session_for(conn) as session:
+        require_hosts(session, conn, ("control", "imaging"))
+        results: dict[str, m.ScanResult] = {}
+        got = threading.Event()
+        progress = _Progress()
+        scan_id = ""
+
+        def on_result(r: m.ScanResult) -> None:
+            results[r.scan_id] = r
+            if r.scan_id == scan_id:
+                got.set()
+
+        def on_status(st: m.ScanStatus) -> None:
+            if st.scan_id == scan_id:
+                progress.show(st)
+
+        subs = [subscribe(session, conn.keys.scan_result, m.ScanResult, on_result),
+                subscribe(session, conn.keys.scan_status, m.ScanStatus, on_status)]
+        try:
+            reply = call(session, conn.keys.scan, req, m.ScanReply, REQUEST_TIMEOUT_S)
+            if not reply.accepted:
+                raise InputError("scan rejected: " + "; ".join(reply.reasons))
+            scan_id = reply.scan_id
+            if scan_id in results:
+                got.set()
+            print(f"scan {scan_id} accepted", file=sys.stderr)
+            try:
+                if not got.wait(RESULT_TIMEOUT_S):
+                    raise InputError(f"no result for scan {scan_id} within {RESULT_TIMEOUT_S:g} s")
+            except KeyboardInterrupt:
+                progress.done()
+                print(f"interrupted: aborting scan {scan_id}", file=sys.stderr)
+                call(session, conn.keys.scan_abort, m.ScanAbort(rig_id=conn.rig_id, sender="cli", scan_id=scan_id,
+                                                                reason="operator abort (Ctrl-C)"), m.Ack, 5.0)
+                got.wait(60.0)
+            progress.done()
+        finally:
+            for s in subs:
+                s.undeclare()  # type: ignore[no-untyped-call]
+    result = results.get(scan_id)
+    if result is None:
+        print(f"sarcoscan scan: scan {scan_id} ended without a result", file=sys.stderr)
+        return 1
+    summary: dict[str, Any] = dict(result.summary)
+    if args.json:
+        print_json(summary)
+    else:
+        _print_summary(summary)
+    return 0 if result.status == "complete" else 1
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    t = s.get("thickness") or {}
+    f = s.get("force") or {}
+    print(f"scan {s.get('scan_id')}: {s.get('status')} {s.get('reason') or ''}".rstrip())
+    if t.get("mean_mm") is not None:
+        print(f"  muscle thickness {t['mean_mm']:.2f} ± {t.get('std_mm') or 0:.2f} mm "
+              f"({t.get('n_frames_measured')} frames, {t.get('n_frames_rejected')} rejected)")
+    if f.get("mean_n") is not None:
+        print(f"  radial force {f['mean_n']:.2f} ± {f.get('std_n') or 0:.2f} N (max {f.get('max_n'):.2f})")
+    sc = s.get("screening") or {}
+    if sc:
+        print(f"  screening: {sc.get('text')}")
+    files = s.get("files") or {}
+    if files.get("record"):
+        print(f"  record: {files['record']}")

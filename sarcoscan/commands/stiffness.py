@@ -1,0 +1,40 @@
+"""``sarcoscan stiffness``: the thigh-stiffness routine of §3.1 (Eq. 20) on the running control host."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from sarcoscan.client import add_connection_arguments, require_hosts, resolve, session_for
+from sarcoscan.output import print_json
+from shared_schema import messages as m
+from shared_schema.node import call
+
+TIMEOUT_S = 120.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_connection_arguments(p)
+    p.add_argument("--z", type=float, default=None, metavar="MM", help="Z of the push (default: where Z is)")
+    p.add_argument("--push", type=float, default=10.0, metavar="MM", help="push depth (paper: 10 mm)")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    conn = resolve(args)
+    with session_for(conn) as session:
+        require_hosts(session, conn, ("control",))
+        res = call(session, conn.keys.stiffness,
+                   m.StiffnessRequest(rig_id=conn.rig_id, sender="cli", z_mm=args.z, push_mm=args.push),
+                   m.StiffnessResult, TIMEOUT_S)
+    out = {"stiffness_n_per_mm": res.stiffness_n_per_mm, "force_initial_n": res.force_initial_n,
+           "force_final_n": res.force_final_n, "push_mm": res.push_mm, "ok": res.ok, "reason": res.reason}
+    if args.json:
+        print_json(out)
+    elif res.ok:
+        print(f"k = {res.stiffness_n_per_mm:.3f} N/mm  (F {res.force_initial_n:.2f} → {res.force_final_n:.2f} N "
+              f"over {res.push_mm:.2f} mm)")
+    if not res.ok:
+        print(f"sarcoscan stiffness: the routine did not finish: {res.reason}", file=sys.stderr)
+        return 1
+    return 0
