@@ -1,0 +1,198 @@
+"""The force/ψ control loop against the unit-test plant, with the manual clock (deterministic)."""
+
+from __future__ import annotations
+
+import itertools
+import statistics
+from dataclasses import dataclass, field
+
+import pytest
+
+from control_host.clock import ManualClock
+from control_host.config import ControlConfig
+from control_host.gravity import GravityModel
+from control_host.loop import (
+    ControlPhase,
+    CycleEnd,
+    CycleReport,
+    LoopTimer,
+    PlanTrack,
+    ScanController,
+    run_cycles,
+)
+from control_host.rig_io import JointSpeeds, pose_with
+from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
+from shared_schema.errors import PlanningError
+from shared_schema.robot import load_robot
+from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_plan
+
+ROBOT = load_robot()
+SPEEDS = JointSpeeds(10.0, 10.0, 10.0, 10.0)
+# a plant a little unlike the controller's model: heavier probe, noisier sensor, slower joints
+REALISTIC = PlantParams(probe_mass_kg=0.16, ft_noise_n=0.01, lag_s=0.03, cable_offset_deg=1.0)
+
+
+@dataclass
+class Run:
+    plant: Plant
+    controller: ScanController
+    end: CycleEnd
+    reports: list[CycleReport]
+    true_force_n: list[tuple[ControlPhase, float]] = field(default_factory=list)
+    psi_true_error_deg: list[float] = field(default_factory=list)
+
+
+def phantom_plan(theta_from: float = 45.0, theta_to: float = 127.0, dtheta: float = 0.5) -> RefPlan:
+    return exact_plan(PHANTOM_ARC.center_x_mm, PHANTOM_ARC.center_y_mm, PHANTOM_ARC.radius_mm,
+                      ROBOT.probe_offset_mm, theta_from, theta_to, dtheta)
+
+
+def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTIC,
+             plan: RefPlan | None = None, stiffen: tuple[float, float, float] | None = None) -> Run:
+    """Position at the stand-off, tare, then run the controller to the end in CSP."""
+    config = config or ControlConfig()
+    clock = ManualClock()
+    plant = Plant(clock, ROBOT, params)
+    plan = plan or phantom_plan()
+    ctl = ScanController(plan, 105.4, config, ROBOT)
+    start = ctl.standoff_pose()
+    plant.move_to(pose_with(start, r_mm=ROBOT.joint("r").max), SPEEDS, 30.0)
+    plant.move_to(start, SPEEDS, 30.0)
+    plant.bias_force()
+    gravity = GravityModel(0.15).tared_at(plant.probe_point()[2])
+    plant.enter_csp()
+    if stiffen is not None:
+        plant.stiffen(clock.now_s() + stiffen[0], stiffen[1], stiffen[2])
+    track = PlanTrack.from_plan(plan)
+    run = Run(plant, ctl, CycleEnd(False, SafetySupervisor(config, ROBOT).verdict, None, False), [])
+
+    def on_cycle(report: CycleReport) -> None:
+        run.reports.append(report)
+        run.true_force_n.append((report.command.phase, plant.contact_force_n()))
+        if report.command.phase is ControlPhase.SWEEP:
+            _, psi_plan = track.at(plant.pos["theta"])
+            run.psi_true_error_deg.append(plant.true_psi_deg - psi_plan)
+
+    run.end = run_cycles(plant, clock, config, SafetySupervisor(config, ROBOT), ExternalSignals(), gravity, ctl,
+                         LoopTimer(config.period_s), on_cycle=on_cycle)
+    return run
+
+
+@pytest.mark.timeout(60)
+def test_sweep_of_the_paper_phantom_holds_2_5_n() -> None:
+    run = run_scan()
+    assert run.end.completed, run.end
+    forces = run.controller.stats.force_n
+    assert len(forces) >= 160                               # 82° at 0.5°/cycle, plus the speed ramp
+    assert abs(statistics.fmean(forces) - 2.5) <= 0.05
+    assert statistics.pstdev(forces) <= 0.1
+    true_sweep = [f for ph, f in run.true_force_n if ph is ControlPhase.SWEEP]
+    assert max(abs(f - 2.5) for f in true_sweep) < 0.3      # the plant's own force, not just the estimate
+    st = run.controller.stats
+    assert st.theta_first_deg == pytest.approx(45.0, abs=0.3)
+    assert st.theta_last_deg == pytest.approx(127.0, abs=0.3)
+
+
+@pytest.mark.timeout(60)
+def test_theta_advances_at_the_sweep_speed_and_interpolates_at_200_hz() -> None:
+    run = run_scan(ControlConfig(loop_rate_hz=200.0))
+    assert run.end.completed
+    sweep = [r.command for r in run.reports if r.command.phase is ControlPhase.SWEEP]
+    steps = [b.pose.theta_deg - a.pose.theta_deg for a, b in itertools.pairwise(sweep)]
+    assert max(steps) == pytest.approx(25.0 / 200.0, abs=1e-9)        # 0.125° per 5 ms cycle
+    assert min(steps) >= 0.0
+    # poses between the planned 0.5° steps are interpolated, not held
+    off_grid = [c for c in sweep if c.planned and abs(c.planned.theta_deg * 2 - round(c.planned.theta_deg * 2)) > 0.01]
+    assert len(off_grid) > len(sweep) / 2
+    forces = run.controller.stats.force_n
+    assert abs(statistics.fmean(forces) - 2.5) <= 0.05 and statistics.pstdev(forces) <= 0.1
+
+
+@pytest.mark.timeout(60)
+def test_approach_stops_at_f_ref_without_overshoot() -> None:
+    cfg = ControlConfig()
+    run = run_scan(cfg)
+    before_sweep = [f for ph, f in run.true_force_n if ph in (ControlPhase.APPROACH, ControlPhase.SETTLE)]
+    assert before_sweep[0] == 0.0                                   # started in air, at the stand-off
+    assert max(before_sweep) <= cfg.force_ref_n + 0.15              # no overshoot
+    assert max(before_sweep) < cfg.force_limit_n
+    first_sweep = next(r for r in run.reports if r.command.phase is ControlPhase.SWEEP)
+    assert first_sweep.feedback.force_comp_n == pytest.approx(cfg.force_ref_n, abs=cfg.settle_tolerance_n)
+    approach_cycles = [r for r in run.reports if r.command.phase is ControlPhase.APPROACH]
+    r_steps = [a.command.pose.r_mm - b.command.pose.r_mm for a, b in itertools.pairwise(approach_cycles)]
+    assert max(r_steps) <= cfg.approach_speed_mm_s * cfg.period_s + 0.02   # speed-limited approach (+ plan slope)
+
+
+@pytest.mark.timeout(60)
+def test_psi_follows_the_plan_despite_a_one_degree_cable_offset() -> None:
+    run = run_scan()
+    errors = [abs(e) for e in run.psi_true_error_deg]
+    assert statistics.fmean(errors) < 0.15
+    assert run.controller.stats.psi_error_deg  # the loop's own estimate is recorded too
+    assert statistics.fmean(abs(e) for e in run.controller.stats.psi_error_deg) < 0.15
+    # the control experiment: without the AHRS correction the true roll is off by the cable offset
+    uncorrected = run_scan(ControlConfig(psi_correction_limit_deg=0.0))
+    assert statistics.fmean(abs(e) for e in uncorrected.psi_true_error_deg) == pytest.approx(1.0, abs=0.1)
+
+
+@pytest.mark.timeout(60)
+def test_correction_is_bounded_and_rate_limited_when_the_tissue_softens() -> None:
+    cfg = ControlConfig()
+    # tissue suddenly 5x softer mid-sweep: the PI wants a big push, limits hold it
+    run = run_scan(cfg, stiffen=(6.0, 0.0, 0.2))
+    closed = [r.command for r in run.reports if r.command.phase in (ControlPhase.SETTLE, ControlPhase.SWEEP)]
+    assert max(abs(c.correction_mm) for c in closed) <= cfg.force_correction_limit_mm + 1e-9
+    deltas = [abs(b.correction_mm - a.correction_mm) for a, b in itertools.pairwise(closed)]
+    assert max(deltas) <= cfg.force_correction_rate_mm_s * cfg.period_s + 1e-9
+    assert max(deltas) == pytest.approx(cfg.force_correction_rate_mm_s * cfg.period_s)  # the limit was reached
+    for c in closed:   # r = planned r − correction, exactly
+        assert c.planned is not None
+        assert c.pose.r_mm == pytest.approx(c.planned.r_mm - c.correction_mm)
+
+
+@pytest.mark.timeout(60)
+def test_no_tissue_means_no_contact_failure_and_lift_off() -> None:
+    # the "thigh" is 25 mm lower than the arcs said: the approach runs out of travel
+    params = PlantParams(center_y_mm=PHANTOM_ARC.center_y_mm - 25.0)
+    run = run_scan(ControlConfig(), params)
+    assert not run.end.completed
+    assert run.end.failure is not None and run.end.failure.code is FaultCode.NO_CONTACT
+    assert run.controller.phase is ControlPhase.DONE
+    assert run.plant.contact_force_n() == 0.0
+    assert run.reports[-1].command.pose.r_mm >= run.controller.standoff_pose().r_mm - 1e-6
+
+
+@pytest.mark.timeout(60)
+def test_reverse_sweep_runs_from_127_to_45() -> None:
+    run = run_scan(plan=phantom_plan(127.0, 45.0, 0.5))
+    assert run.end.completed
+    st = run.controller.stats
+    assert st.theta_first_deg == pytest.approx(127.0, abs=0.3) and st.theta_last_deg == pytest.approx(45.0, abs=0.3)
+    assert abs(statistics.fmean(st.force_n) - 2.5) <= 0.05
+
+
+def test_plan_track_interpolates_and_rejects_bad_plans() -> None:
+    plan = RefPlan((RefPose(40.0, 30.0, 10.0), RefPose(41.0, 32.0, 8.0)))
+    track = PlanTrack.from_plan(plan)
+    assert track.at(40.25) == pytest.approx((30.5, 9.5))
+    assert track.at(39.0) == pytest.approx((30.0, 10.0))     # clamped to the plan
+    down = PlanTrack.from_plan(RefPlan(tuple(reversed(plan.poses))))
+    assert down.direction == -1.0 and down.at(40.75) == pytest.approx((31.5, 8.5))
+    with pytest.raises(PlanningError, match="strictly one way"):
+        PlanTrack.from_plan(RefPlan((RefPose(40.0, 30.0, 0.0), RefPose(41.0, 30.0, 0.0), RefPose(40.5, 30.0, 0.0))))
+    with pytest.raises(PlanningError, match="no poses"):
+        PlanTrack.from_plan(RefPlan(()))
+
+
+def test_loop_timer_counts_overruns_and_skips_missed_slots() -> None:
+    timer = LoopTimer(0.02)
+    timer.start(10.0)
+    for wake in (10.0, 10.02, 10.071):           # the third wake is 51 ms late: > one period
+        assert timer.deadline_s <= wake
+        timer.wake(wake)
+        timer.advance()
+    assert timer.overruns == 1
+    assert timer.deadline_s == pytest.approx(10.08)  # the missed 10.06 slot is skipped, not caught up
+    stats = timer.stats()
+    assert stats.n_cycles == 3 and stats.period_max_ms == pytest.approx(51.0)
+    assert stats.rate_hz == 50.0
