@@ -32,7 +32,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from sim_devices.world.interfaces import BeamProfile, Tissue
+from sim_devices.world.interfaces import BeamProfile, Segment, Tissue
 
 DEFAULT_N_SAMPLES: Final = 512     # axial samples per line (the SDK scan-converts to a chosen size)
 DEFAULT_N_LINES: Final = 127       # Interson array SDK NBOFLINES
@@ -125,6 +125,38 @@ def axial_spacing_mm(depth_mm: float, n_samples: int) -> float:
 def lateral_spacing_mm(aperture_mm: float, n_lines: int) -> float:
     """Lateral line spacing (mm) of ``n_lines`` lines across ``aperture_mm``."""
     return aperture_mm / (n_lines - 1) if n_lines > 1 else aperture_mm
+
+
+def layered_profiles(*, fat_mm: float, muscle_mm: float, skin_mm: float = 1.5, gel_mm: float = 0.0,
+                     radius_mm: float = math.inf, tilt_deg: float = 0.0, n_lines: int = DEFAULT_N_LINES,
+                     aperture_mm: float = DEFAULT_APERTURE_MM) -> tuple[BeamProfile, ...]:
+    """Beam profiles of a thigh-like cylinder (concentric skin, fat, muscle, bone) under a flat probe face (mm, deg).
+
+    A stand-alone geometry with known truth, for calibration, benches and tests (the world computes its own
+    profiles from the phantom). The face touches the skin at the centre line; beams are parallel;
+    ``radius_mm`` = inf gives flat layers; ``tilt_deg`` tilts the layers against the face. Under the centre
+    line the interfaces lie at gel, gel + skin, gel + skin + fat and gel + skin + fat + muscle mm.
+    """
+    out = []
+    tilt = math.tan(math.radians(tilt_deg))
+    insets = (0.0, skin_mm, skin_mm + fat_mm, skin_mm + fat_mm + muscle_mm)
+    for j in range(n_lines):
+        x = (j - (n_lines - 1) / 2.0) * lateral_spacing_mm(aperture_mm, n_lines)
+        if math.isinf(radius_mm):
+            d = [gel_mm + inset + x * tilt for inset in insets]
+        else:
+            d = [gel_mm + radius_mm - math.sqrt(max((radius_mm - inset) ** 2 - x * x, 0.0)) + x * tilt
+                 for inset in insets]
+        segs = [Segment(Tissue.GEL, 0.0, d[0])] if d[0] > 0.0 else []
+        segs += [Segment(Tissue.SKIN, max(d[0], 0.0), d[1]), Segment(Tissue.FAT, d[1], d[2]),
+                 Segment(Tissue.MUSCLE, d[2], d[3]), Segment(Tissue.BONE, d[3], math.inf)]
+        out.append(tuple(segs))
+    return tuple(out)
+
+
+def no_contact_profiles(n_lines: int = DEFAULT_N_LINES) -> tuple[BeamProfile, ...]:
+    """Every line in air (probe lifted off)."""
+    return ((Segment(Tissue.AIR, 0.0, math.inf),),) * n_lines
 
 
 @dataclass(frozen=True)

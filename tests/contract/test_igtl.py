@@ -19,9 +19,10 @@ from imaging_host.thickness import measure_thickness
 from shared_schema.endpoints import IgtlEndpoint
 from shared_schema.errors import DeviceConnectionError
 from shared_schema.robot import Robot, load_robot
+from sim_devices.emulators.bmode import layered_profiles
+from sim_devices.emulators.bmode import no_contact_profiles as no_contact
 from sim_devices.emulators.igtl import IgtlEmulator, image_message_bytes
 from sim_devices.world.interfaces import BeamProfile, WorldSnapshot
-from tests.unit.test_bmode import layered_profiles, no_contact
 
 FAT_MM, MUSCLE_MM = 7.0, 24.0
 CRC64 = crcmod.mkCrcFun(0x142F0E1EBA9EA3693, rev=False, initCrc=0, xorOut=0)  # ECMA-182, as the spec says

@@ -12,47 +12,16 @@ from sim_devices.emulators.bmode import (
     BmodeParams,
     axial_spacing_mm,
     lateral_spacing_mm,
+    layered_profiles,
     render_bmode,
 )
+from sim_devices.emulators.bmode import no_contact_profiles as no_contact
 from sim_devices.world.interfaces import BeamProfile, Segment, Tissue
 
 DEPTH_MM = 60.0
 N_SAMPLES = 512
 APERTURE_MM = 38.0
 DZ_MM = DEPTH_MM / N_SAMPLES
-
-
-def layered_profiles(*, fat_mm: float, muscle_mm: float, skin_mm: float = 1.5, gel_mm: float = 0.0,
-                     radius_mm: float = math.inf, tilt_deg: float = 0.0, n_lines: int = DEFAULT_N_LINES,
-                     aperture_mm: float = APERTURE_MM) -> tuple[BeamProfile, ...]:
-    """Beam profiles of a thigh-like cylinder (concentric skin/fat/muscle/bone) under a flat probe face.
-
-    The face touches the skin at the centre line; beams are parallel; ``radius_mm`` = inf gives flat
-    layers, ``tilt_deg`` tilts the layers against the face. At the centre line the interfaces lie at
-    gel, gel+skin, gel+skin+fat and gel+skin+fat+muscle mm.
-    """
-    out = []
-    tilt = math.tan(math.radians(tilt_deg))
-    for j in range(n_lines):
-        x = (j - (n_lines - 1) / 2.0) * aperture_mm / (n_lines - 1)
-
-        def depth(inset_mm: float, x: float = x) -> float:
-            if math.isinf(radius_mm):
-                return inset_mm + x * tilt
-            r = radius_mm - inset_mm
-            return radius_mm - math.sqrt(max(r * r - x * x, 0.0)) + x * tilt
-
-        d = [gel_mm + depth(v) for v in (0.0, skin_mm, skin_mm + fat_mm, skin_mm + fat_mm + muscle_mm)]
-        segs = [Segment(Tissue.GEL, 0.0, d[0])] if d[0] > 0.0 else []
-        segs += [Segment(Tissue.SKIN, max(d[0], 0.0), d[1]), Segment(Tissue.FAT, d[1], d[2]),
-                 Segment(Tissue.MUSCLE, d[2], d[3]), Segment(Tissue.BONE, d[3], math.inf)]
-        out.append(tuple(segs))
-    return tuple(out)
-
-
-def no_contact(n_lines: int = DEFAULT_N_LINES) -> tuple[BeamProfile, ...]:
-    """Every line in air."""
-    return ((Segment(Tissue.AIR, 0.0, math.inf),),) * n_lines
 
 
 def _render(profiles: tuple[BeamProfile, ...], seed: int = 0, **kw: object) -> np.ndarray:

@@ -11,9 +11,10 @@ import pytest
 
 from imaging_host.thickness import Reject, ThicknessParams, measure_thickness
 from shared_schema.errors import InputError
-from sim_devices.emulators.bmode import BmodeParams, render_bmode
+from sim_devices.emulators.bmode import BmodeParams, layered_profiles, render_bmode
+from sim_devices.emulators.bmode import no_contact_profiles as no_contact
 from sim_devices.world.interfaces import Segment, Tissue
-from tests.unit.test_bmode import APERTURE_MM, DEPTH_MM, N_SAMPLES, layered_profiles, no_contact
+from tests.unit.test_bmode import APERTURE_MM, DEPTH_MM, N_SAMPLES
 
 DZ_MM = DEPTH_MM / N_SAMPLES
 DX_MM = APERTURE_MM / 126
