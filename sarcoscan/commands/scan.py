@@ -10,12 +10,16 @@ import argparse
 import math
 import sys
 import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
-from sarcoscan.client import add_connection_arguments, require_hosts, resolve, session_for
+import zenoh
+
+from sarcoscan.client import Connection, add_connection_arguments, require_hosts, resolve, session_for
 from sarcoscan.output import print_json
 from shared_schema import messages as m
-from shared_schema.errors import InputError
+from shared_schema.errors import InputError, SarcoscanError
 from shared_schema.node import call, subscribe
 
 REQUEST_TIMEOUT_S = 30.0      # the control host fits and plans every slice before it answers
@@ -77,65 +81,91 @@ class _Progress:
             sys.stderr.write("\n")
 
 
+def build_request(args: argparse.Namespace, rig_id: str) -> m.ScanRequest:
+    """The ScanRequest the arguments describe (InputError for malformed values)."""
+    a, b = _theta_range(args.theta)
+    return m.ScanRequest(rig_id=rig_id, sender="cli", z_mm=_floats(args.z, "--z"), theta_from_deg=a,
+                         theta_to_deg=b, dtheta_deg=args.dtheta, force_ref_n=args.force,
+                         theta_speed_deg_s=args.speed, arcs=args.arcs, fit_method=args.fit_method,
+                         plan_method=args.method, subject_id=args.subject, sex=m.Sex(args.sex))
+
+
+def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
+                 result_timeout_s: float = RESULT_TIMEOUT_S,
+                 watch: Callable[[], str | None] | None = None) -> m.ScanResult | None:
+    """Send ``req``, show progress on stderr, wait for the imaging host's ScanResult.
+
+    Raises InputError when the control host rejects the request. Ctrl-C — or ``watch()``
+    returning a reason (polled twice a second) — sends ScanAbort and waits for the aborted
+    result. Returns None if no result arrived.
+    """
+    results: dict[str, m.ScanResult] = {}
+    got = threading.Event()
+    progress = _Progress()
+    current = {"scan_id": ""}
+
+    def on_result(r: m.ScanResult) -> None:
+        results[r.scan_id] = r
+        if r.scan_id == current["scan_id"]:
+            got.set()
+
+    def on_status(st: m.ScanStatus) -> None:
+        if st.scan_id == current["scan_id"]:
+            progress.show(st)
+
+    subs = [subscribe(session, conn.keys.scan_result, m.ScanResult, on_result),
+            subscribe(session, conn.keys.scan_status, m.ScanStatus, on_status)]
+    try:
+        reply = call(session, conn.keys.scan, req, m.ScanReply, REQUEST_TIMEOUT_S)
+        if not reply.accepted:
+            raise InputError("scan rejected: " + "; ".join(reply.reasons))
+        scan_id = current["scan_id"] = reply.scan_id
+        if scan_id in results:
+            got.set()
+        print(f"scan {scan_id} accepted", file=sys.stderr)
+        reason = None
+        try:
+            deadline = time.monotonic() + result_timeout_s
+            while not got.wait(0.5) and time.monotonic() < deadline:
+                reason = watch() if watch is not None else None
+                if reason:
+                    break
+        except KeyboardInterrupt:
+            reason = "operator abort (Ctrl-C)"
+        if reason and not got.is_set():
+            progress.done()
+            print(f"aborting scan {scan_id}: {reason}", file=sys.stderr)
+            try:
+                call(session, conn.keys.scan_abort,
+                     m.ScanAbort(rig_id=conn.rig_id, sender="cli", scan_id=scan_id, reason=reason), m.Ack, 5.0)
+            except SarcoscanError as exc:
+                print(f"abort request failed: {exc}", file=sys.stderr)
+            got.wait(60.0)
+        progress.done()
+        return results.get(scan_id)
+    finally:
+        for sub in subs:
+            sub.undeclare()  # type: ignore[no-untyped-call]
+
+
 def run(args: argparse.Namespace) -> int:
     conn = resolve(args)
-    a, b = _theta_range(args.theta)
-    req = m.ScanRequest(rig_id=conn.rig_id, sender="cli", z_mm=_floats(args.z, "--z"), theta_from_deg=a,
-                        theta_to_deg=b, dtheta_deg=args.dtheta, force_ref_n=args.force,
-                        theta_speed_deg_s=args.speed, arcs=args.arcs, fit_method=args.fit_method,
-                        plan_method=args.method, subject_id=args.subject, sex=m.Sex(args.sex))
+    req = build_request(args, conn.rig_id)
     with session_for(conn) as session:
         require_hosts(session, conn, ("control", "imaging"))
-        results: dict[str, m.ScanResult] = {}
-        got = threading.Event()
-        progress = _Progress()
-        scan_id = ""
-
-        def on_result(r: m.ScanResult) -> None:
-            results[r.scan_id] = r
-            if r.scan_id == scan_id:
-                got.set()
-
-        def on_status(st: m.ScanStatus) -> None:
-            if st.scan_id == scan_id:
-                progress.show(st)
-
-        subs = [subscribe(session, conn.keys.scan_result, m.ScanResult, on_result),
-                subscribe(session, conn.keys.scan_status, m.ScanStatus, on_status)]
-        try:
-            reply = call(session, conn.keys.scan, req, m.ScanReply, REQUEST_TIMEOUT_S)
-            if not reply.accepted:
-                raise InputError("scan rejected: " + "; ".join(reply.reasons))
-            scan_id = reply.scan_id
-            if scan_id in results:
-                got.set()
-            print(f"scan {scan_id} accepted", file=sys.stderr)
-            try:
-                if not got.wait(RESULT_TIMEOUT_S):
-                    raise InputError(f"no result for scan {scan_id} within {RESULT_TIMEOUT_S:g} s")
-            except KeyboardInterrupt:
-                progress.done()
-                print(f"interrupted: aborting scan {scan_id}", file=sys.stderr)
-                call(session, conn.keys.scan_abort, m.ScanAbort(rig_id=conn.rig_id, sender="cli", scan_id=scan_id,
-                                                                reason="operator abort (Ctrl-C)"), m.Ack, 5.0)
-                got.wait(60.0)
-            progress.done()
-        finally:
-            for s in subs:
-                s.undeclare()  # type: ignore[no-untyped-call]
-    result = results.get(scan_id)
+        result = execute_scan(session, conn, req)
     if result is None:
-        print(f"sarcoscan scan: scan {scan_id} ended without a result", file=sys.stderr)
+        print("sarcoscan scan: the scan ended without a result from the imaging host", file=sys.stderr)
         return 1
     summary: dict[str, Any] = dict(result.summary)
     if args.json:
         print_json(summary)
     else:
-        _print_summary(summary)
+        print_summary(summary)
     return 0 if result.status == "complete" else 1
 
 
-def _print_summary(s: dict[str, Any]) -> None:
+def print_summary(s: dict[str, Any]) -> None:
     t = s.get("thickness") or {}
     f = s.get("force") or {}
     print(f"scan {s.get('scan_id')}: {s.get('status')} {s.get('reason') or ''}".rstrip())
