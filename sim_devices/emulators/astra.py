@@ -30,10 +30,11 @@ import numpy as np
 import numpy.typing as npt
 import zenoh
 
+from shared_schema.codec import encode
 from shared_schema.keys import Keys
 from shared_schema.messages import CameraInfo, DepthFrame
 from shared_schema.robot import Robot
-from shared_schema.transport import put_message
+from shared_schema.transport import ENCODING
 from sim_devices.world.phantom import Phantom, line_ellipse_roots
 
 log = logging.getLogger(__name__)
@@ -202,13 +203,19 @@ class AstraEmulator:
         self._noise: DepthNoise | None = None
         self._key: tuple[float, ...] | None = None
         self._rendered_at = -math.inf
+        self._pub_depth: zenoh.Publisher | None = None
+        self._pub_info: zenoh.Publisher | None = None
         self.frames_published = 0
+        self.frames_skipped = 0   # no subscriber: the frame was not even noised
+        self.info_sent = 0
         self.renders = 0
         self.overruns = 0
 
     def start(self) -> None:
         """Render the scene and start publishing (daemon thread)."""
         self._refresh()
+        self._pub_depth = self.session.declare_publisher(self.keys.sim_depth, encoding=ENCODING)
+        self._pub_info = self.session.declare_publisher(self.keys.sim_info, encoding=ENCODING)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="astra", daemon=True)
         self._thread.start()
@@ -219,6 +226,10 @@ class AstraEmulator:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        for pub in (self._pub_depth, self._pub_info):
+            if pub is not None:
+                pub.undeclare()  # type: ignore[no-untyped-call]
+        self._pub_depth = self._pub_info = None
 
     def stall(self, stalled: bool) -> None:
         """Stop (True) or resume (False) publishing frames, as a hung USB camera would."""
@@ -262,13 +273,18 @@ class AstraEmulator:
 
     def _publish(self, next_info: float) -> None:
         stamp_ns = time.time_ns()
+        pub_depth, pub_info = self._pub_depth, self._pub_info
+        assert pub_depth is not None and pub_info is not None
+        if time.monotonic() >= next_info:
+            pub_info.put(encode(camera_info(self.robot, self.rig_id, seq=self.info_sent)))
+            self.info_sent += 1
+        if not pub_depth.matching_status:  # nobody listens: spare the CPU of noising 300 k pixels
+            self.frames_skipped += 1
+            return
         noise = self._refresh()
         cam = self.robot.camera
         frame = DepthFrame(rig_id=self.rig_id, sender=SENDER, seq=self.frames_published, stamp_ns=stamp_ns,
                            frame_seq=self.frames_published, depth_mm=noise.frame(self._rng),
                            fx_px=cam.fx_px, fy_px=cam.fy_px, cx_px=cam.cx_px, cy_px=cam.cy_px)
-        if time.monotonic() >= next_info:
-            put_message(self.session, self.keys.sim_info,
-                        camera_info(self.robot, self.rig_id, seq=int(self.frames_published // self.fps)))
-        put_message(self.session, self.keys.sim_depth, frame)
+        pub_depth.put(encode(frame))
         self.frames_published += 1

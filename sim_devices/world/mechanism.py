@@ -33,7 +33,7 @@ PSI_CABLE_STIFFNESS_NM_PER_DEG = 0.06
 PSI_MAX_STRETCH_DEG = 0.5
 """The cable's elastic stretch saturates here (deg): the cable pretension bounds it."""
 
-GRAVITY_M_S2 = 9.81
+GRAVITY_M_S2 = 9.80665  # standard gravity (the control host uses the same)
 MM_PER_M = 1000.0
 
 

@@ -18,7 +18,7 @@ from sim_devices.world.model import World
 from sim_devices.world.phantom import Phantom, Shape, load_phantom
 from sim_devices.world.tissue import VISCOUS_N_S_PER_MM, muscle_thickness_mm
 
-G = 9.81
+G = 9.80665
 
 
 def _centred(stiffness: float = 0.676) -> Phantom:

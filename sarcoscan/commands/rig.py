@@ -1,0 +1,44 @@
+"""``sarcoscan rig``: run the simulated rig until SIGINT/SIGTERM (DESIGN §6)."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from pathlib import Path
+
+from sarcoscan.service import run_until_signal
+from shared_schema.errors import InputError
+from shared_schema.keys import DEFAULT_RIG_ID
+from shared_schema.robot import load_robot
+from sim_devices.rig import DEFAULT_BIND, RigOptions, run_rig
+from sim_devices.world.phantom import load_phantom, shipped_phantoms
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--phantom", metavar="FILE.toml|NAME",
+                   help=f"phantom file or shipped name ({', '.join(shipped_phantoms())}; default ham_gelatin)")
+    p.add_argument("--rig-id", default=DEFAULT_RIG_ID, help="rig id in every Zenoh key (default rig0)")
+    p.add_argument("--bind", default=DEFAULT_BIND, metavar="ADDR",
+                   help="address every emulator binds to, on free ports (default 127.0.0.1)")
+    p.add_argument("--endpoints", metavar="FILE.json", help="write where each emulator listens (atomic)")
+    p.add_argument("--truth-log", metavar="FILE.jsonl", help="one JSON line of world truth per step")
+    p.add_argument("--speed-scale", type=float, default=1.0, metavar="S",
+                   help="scale the drives' velocity/acceleration limits (default 1)")
+    p.add_argument("--robot", metavar="FILE.toml",
+                   help="the world's own robot description (default: the shipped one)")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.speed_scale > 0.0:
+        raise InputError(f"--speed-scale must be > 0, got {args.speed_scale}")
+    options = RigOptions(
+        phantom=load_phantom(args.phantom), robot=load_robot(args.robot), rig_id=args.rig_id, bind=args.bind,
+        endpoints_path=Path(args.endpoints) if args.endpoints else None,
+        truth_log_path=Path(args.truth_log) if args.truth_log else None,
+        speed_scale=args.speed_scale,
+    )
+
+    def body(stop: threading.Event) -> None:
+        run_rig(options, stop)
+
+    return run_until_signal(body)
