@@ -336,10 +336,13 @@ class NetFtEmulator:
                 else:
                     pending += record
                     pending_n += 1
+                    if pending_n == stream.records_per_datagram:
+                        self._send(sock, bytes(pending), pending_n, stream.addr)
+                        pending, pending_n = bytearray(), 0
             if stream.remaining is not None:
                 stream.remaining -= due
             done = stream.remaining is not None and stream.remaining <= 0
-            if pending_n and (pending_n >= stream.records_per_datagram or done):
+            if pending_n and done:
                 self._send(sock, bytes(pending), pending_n, stream.addr)
                 pending, pending_n = bytearray(), 0
             if done:

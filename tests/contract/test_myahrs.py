@@ -346,3 +346,24 @@ def test_driver_times_out_on_silent_sensor(emulator: AhrsEmulator) -> None:
 def test_driver_missing_port_is_connection_error() -> None:
     with pytest.raises(DeviceConnectionError, match="cannot open"):
         AhrsDriver("/dev/does-not-exist-sarcoscan")
+
+
+@pytest.mark.timeout(30)
+def test_sdk_resync_sequence_then_driver_takes_over(port: serial.Serial, emulator: AhrsEmulator) -> None:
+    """The vendor SDK's start-up requests (PROTOCOLS.md §2.3) all answer OK; the sensor is left in
+    trigger mode, and the production driver still brings it to continuous $RPY."""
+    sdk = ["@mode", "@mode,T", "@divider", "@asc_out", "@bin_out", "@set_offset", "@calib,A", "@calib,G",
+           "@calib,M", "@version", "@id", "@sensitivity", "@baudrate", "@bin_out,EULER, IMU"]
+    for request in sdk:
+        name = request[1:].split(",")[0]
+        reply = ask(port, framed(request))
+        assert reply.startswith(f"~{name},OK".encode()), (request, reply)
+        assert split_frame(reply.rstrip(b"\r\n")) is not None
+    assert emulator.mode == "AT"
+    port.close()
+    drv = AhrsDriver(emulator.port, rate_hz=100)
+    try:
+        assert emulator.mode == "AC" and drv.divider == 1
+        assert abs(drv.wait_for_sample(5.0).roll_deg - TILT) <= 0.005 + 6 * RES_DEG
+    finally:
+        drv.close()
