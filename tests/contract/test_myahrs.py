@@ -367,3 +367,23 @@ def test_sdk_resync_sequence_then_driver_takes_over(port: serial.Serial, emulato
         assert abs(drv.wait_for_sample(5.0).roll_deg - TILT) <= 0.005 + 6 * RES_DEG
     finally:
         drv.close()
+
+
+@pytest.mark.timeout(30)
+def test_driver_survives_sensor_unplugged(world: TiltWorld, robot: Robot) -> None:
+    """The pty vanishing (an unplugged USB cable) ends the reader quietly; stale() then says so."""
+    emu = AhrsEmulator(world, robot)
+    emu.start()
+    drv = AhrsDriver(emu.port)
+    try:
+        drv.wait_for_sample(5.0)
+        emu.stop()
+        deadline = time.monotonic() + 5.0
+        while drv.stats.read_errors == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert drv.stats.read_errors == 1
+        time.sleep(0.3)
+        assert drv.stale(0.2) and drv.latest() is not None
+    finally:
+        drv.close()
+        emu.stop()
