@@ -60,6 +60,7 @@ TEMPERATURE_C = 35.5
 IDLE_POLL_S = 0.05                     # loop wake-up with nothing to do (bounds stop() latency)
 OUTPUT_LIMIT_BYTES = 8192
 READ_CHUNK_BYTES = 4096
+CORRUPT_XOR_MASK = 0xFF                # flips every checksum bit: never equals the right one
 MAX_LINE_BYTES = 512                   # longer garbage without a line end is discarded
 _COMMAND_NAME = re.compile(r"[A-Za-z_]+")
 PRODUCT = "myAHRS+"
@@ -443,7 +444,7 @@ class AhrsEmulator:
         body = ",".join(parts)
         frame = encode_frame(body)
         if corrupt:
-            bad = (checksum(body) ^ 0xFF)
+            bad = checksum(body) ^ CORRUPT_XOR_MASK
             frame = f"{body}{CHECKSUM_SEPARATOR}{bad:02X}{FRAME_END}".encode("ascii")
         self._send(frame)
         self._count("sentences_sent")

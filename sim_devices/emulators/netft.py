@@ -325,10 +325,9 @@ class NetFtEmulator:
                 continue
             if stream.remaining is not None:
                 due = min(due, stream.remaining)
-            counts = self._measure_counts(with_noise=False) if due > 1 else None
             for i in range(due):
                 # ft_sequence tells when the sample was due, so a late burst still reads 7000/s.
-                record = self._next_record(stream, first_slot_s + i * stream.period_s, counts)
+                record = self._next_record(stream, first_slot_s + i * stream.period_s)
                 if record is None:
                     continue
                 if stream.records_per_datagram == 1:
@@ -348,7 +347,7 @@ class NetFtEmulator:
             if done:
                 stream = None
 
-    def _next_record(self, stream: _Stream, sample_time_s: float, batch_counts: tuple[int, ...] | None) -> bytes | None:
+    def _next_record(self, stream: _Stream, sample_time_s: float) -> bytes | None:
         """Pack the next record of ``stream``, or None when the ``drop`` fault swallows it."""
         seq = stream.next_rdt_sequence
         stream.next_rdt_sequence = (seq + 1) & UINT32_MASK
@@ -357,21 +356,8 @@ class NetFtEmulator:
                 self._drop_pending -= 1
                 self._counts["records_dropped"] += 1
                 return None
-        if batch_counts is None:
-            counts = self._measure_counts(with_noise=True)
-        else:
-            # A late batch shares one snapshot; noise is still drawn per record.
-            counts = tuple(c + self._noise_counts(i) for i, c in enumerate(batch_counts))
+        counts = self._measure_counts(with_noise=True)
         return RDT_RECORD.pack(seq, self._ft_sequence(sample_time_s), 0, *counts)
-
-    def _noise_counts(self, axis: int) -> int:
-        if axis < 3:
-            sigma, res, cpu = self._force_noise_n, self._spec.force_resolution_n, self._spec.counts_per_force
-        else:
-            sigma, res, cpu = self._torque_noise_nm, TORQUE_RESOLUTION_NM, self._spec.counts_per_torque
-        if not sigma:
-            return 0
-        return round(round(self._rng.gauss(0.0, sigma) / res) * res * cpu)
 
     def _send(self, sock: socket.socket, payload: bytes, n_records: int, addr: Any) -> None:
         try:
