@@ -23,7 +23,6 @@ handful of vectorised numpy passes (≈ 2–4 ms at 512 × 127).
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -45,6 +44,7 @@ _TISSUE_INDEX: Final = MappingProxyType({t: i for i, t in enumerate(TISSUE_ORDER
 _AIR: Final = 0
 _TEXTURE_SEED: Final = 20201  # textures are fixed per geometry; per-frame variation comes from `rng`
 _MIN_AMPLITUDE: Final = 1e-6  # below −120 dB: keeps log10 finite
+DEFAULT_TRANSMISSION_LOSS_DB: Final = 0.5  # one-way loss at an interface missing from the table
 
 
 @dataclass(frozen=True)
@@ -232,21 +232,61 @@ def _textures(n_samples: int, n_lines: int, dz_mm: float, dx_mm: float, params: 
 
 
 def _convolve_axis(img: npt.NDArray[np.float32], kernel: npt.NDArray[np.float32], axis: int) -> npt.NDArray[np.float32]:
-    """Same-size convolution along one axis with edge replication (a few shifted multiply-adds)."""
+    """Same-size convolution along one axis, renormalised at the edges (a few shifted multiply-adds, no copies)."""
     half = len(kernel) // 2
-    pad = [(0, 0), (0, 0)]
-    pad[axis] = (half, half)
-    padded = np.pad(img, pad, mode="edge")
     n = img.shape[axis]
-    out = np.zeros_like(img)
-    for k, w in enumerate(kernel):
-        sl = padded[k:k + n, :] if axis == 0 else padded[:, k:k + n]
-        out += w * sl
+    out: npt.NDArray[np.float32] = img * kernel[half]
+    norm = np.full(n, kernel[half], dtype=np.float32)
+    for k in range(1, min(half, n - 1) + 1):
+        w = kernel[half + k]
+        if axis == 0:
+            out[k:] += w * img[:-k]
+            out[:-k] += w * img[k:]
+        else:
+            out[:, k:] += w * img[:, :-k]
+            out[:, :-k] += w * img[:, k:]
+        norm[k:] += w
+        norm[:-k] += w
+    out /= norm[:, None] if axis == 0 else norm[None, :]
     return out
 
 
 def _db_to_amp(db: npt.NDArray[np.float64] | list[float] | float) -> npt.NDArray[np.float64]:
     return np.power(10.0, np.asarray(db, dtype=np.float64) / 20.0)
+
+
+@dataclass(frozen=True)
+class _Tables:
+    """Per-tissue and per-interface lookup tables of one parameter set, indexed by ``TISSUE_ORDER``."""
+
+    backscatter: npt.NDArray[np.float32]       # linear amplitude
+    att_db_per_mm: npt.NDArray[np.float32]     # two-way dB per mm of depth
+    fibre_gain: npt.NDArray[np.float32]
+    septa_gain: npt.NDArray[np.float32]
+    peak_amp: npt.NDArray[np.float64]          # (upper, lower) → specular echo peak, linear
+    trans_db: npt.NDArray[np.float64]          # (upper, lower) → one-way transmission loss, dB
+    has_echo: npt.NDArray[np.bool_]            # (upper, lower) → an interface is rendered
+
+
+@functools.lru_cache(maxsize=8)
+def _tables(params: BmodeParams) -> _Tables:
+    acoustics = [params.acoustics[t] for t in TISSUE_ORDER]
+    backscatter = _db_to_amp([a.backscatter_db for a in acoustics]).astype(np.float32)
+    backscatter[_AIR] = 0.0
+    n = len(TISSUE_ORDER)
+    peak_amp = np.full((n, n), float(_db_to_amp(params.default_interface_db)))
+    trans_db = np.full((n, n), DEFAULT_TRANSMISSION_LOSS_DB)
+    has_echo = ~np.eye(n, dtype=bool)
+    for (upper, lower), (peak_db, loss_db) in params.interfaces.items():
+        i, j = _TISSUE_INDEX[upper], _TISSUE_INDEX[lower]
+        peak_amp[i, j], trans_db[i, j], has_echo[i, j] = float(_db_to_amp(peak_db)), loss_db, True
+    return _Tables(
+        backscatter=backscatter,
+        att_db_per_mm=np.array([2.0 * a.attenuation_db_cm_mhz * params.frequency_mhz / 10.0 for a in acoustics],
+                               dtype=np.float32),
+        fibre_gain=np.array([a.fibre_gain for a in acoustics], dtype=np.float32),
+        septa_gain=np.array([a.septa_gain for a in acoustics], dtype=np.float32),
+        peak_amp=peak_amp, trans_db=trans_db, has_echo=has_echo)
 
 
 def render_bmode(profiles: tuple[BeamProfile, ...] | list[BeamProfile], *, depth_mm: float = DEFAULT_DEPTH_MM,
@@ -257,7 +297,8 @@ def render_bmode(profiles: tuple[BeamProfile, ...] | list[BeamProfile], *, depth
 
     ``profiles`` gives, per scan line, the tissue segments (mm below the face); ``depth_mm`` is the imaged
     depth, ``aperture_mm`` the lateral field of view (both mm). A line that starts in ``AIR`` is not coupled
-    and shows only the noise floor. ``rng`` varies speckle and noise from frame to frame.
+    and shows only the noise floor; nothing below an air gap is seen. ``rng`` varies speckle and noise
+    from frame to frame.
     """
     n_lines = len(profiles)
     if n_lines < 1 or n_samples < 8 or not (depth_mm > 0.0 and math.isfinite(depth_mm)):
@@ -265,41 +306,32 @@ def render_bmode(profiles: tuple[BeamProfile, ...] | list[BeamProfile], *, depth
     dz = axial_spacing_mm(depth_mm, n_samples)
     dx = lateral_spacing_mm(aperture_mm, n_lines)
     tex = _textures(n_samples, n_lines, dz, dx, params)
-    tissue_idx, impulses = _tissue_map(profiles, n_samples, dz, params, tex, rng)
+    tab = _tables(params)
+    tissue_idx, impulses = _tissue_map(profiles, n_samples, dz, tab, tex, rng)
 
-    acoustics = [params.acoustics[t] for t in TISSUE_ORDER]
-    backscatter = _db_to_amp([a.backscatter_db for a in acoustics]).astype(np.float32)
-    backscatter[_AIR] = 0.0
-    # two-way attenuation per sample (dB) of each tissue, accumulated down the line
-    att_db = np.array([2.0 * a.attenuation_db_cm_mhz * params.frequency_mhz * dz / 10.0 for a in acoustics],
-                      dtype=np.float32)
-    fibre_gain = np.array([a.fibre_gain for a in acoustics], dtype=np.float32)
-    septa_gain = np.array([a.septa_gain for a in acoustics], dtype=np.float32)
+    def crop(field_: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        oy, ox = (int(v) for v in rng.integers(0, (n_samples, n_lines), size=2))
+        return field_[oy:oy + n_samples, ox:ox + n_lines]
 
-    oy, ox = (int(v) for v in rng.integers(0, (n_samples, n_lines), size=2))
-    fy, fx = (int(v) for v in rng.integers(0, (n_samples, n_lines), size=2))
-    sy, sx = (int(v) for v in rng.integers(0, (n_samples, n_lines), size=2))
-    ny_, nx_ = (int(v) for v in rng.integers(0, (n_samples, n_lines), size=2))
-    speckle = tex.speckle[oy:oy + n_samples, ox:ox + n_lines]
-    texture = (1.0 + fibre_gain[tissue_idx] * tex.fibre[fy:fy + n_samples, fx:fx + n_lines]
-               + septa_gain[tissue_idx] * tex.septa[sy:sy + n_samples, sx:sx + n_lines])
-    scatter = backscatter[tissue_idx] * speckle * texture
+    texture = 1.0 + tab.fibre_gain[tissue_idx] * crop(tex.fibre) + tab.septa_gain[tissue_idx] * crop(tex.septa)
+    scatter = tab.backscatter[tissue_idx] * crop(tex.speckle) * texture
 
-    # Depth attenuation (cumulative, evaluated at the sample above, so an interface echo sees the loss
-    # down to it) and the interface losses folded into the same dB ramp.
-    loss_db = np.cumsum(att_db[tissue_idx], axis=0) + impulses.loss_db
-    z_cm = (np.arange(n_samples, dtype=np.float32) * dz / 10.0)[:, None]
-    tgc_db = 2.0 * params.tgc_db_cm_mhz * params.frequency_mhz * z_cm + params.gain_db
+    # Depth attenuation accumulated down each line, plus the interface losses, against the TGC ramp.
+    loss_db = np.cumsum(tab.att_db_per_mm[tissue_idx] * np.float32(dz), axis=0) + impulses.loss_db
+    z_cm = (np.arange(n_samples, dtype=np.float32) * np.float32(dz / 10.0))[:, None]
+    tgc_db = np.float32(2.0 * params.tgc_db_cm_mhz * params.frequency_mhz) * z_cm + np.float32(params.gain_db)
     gain = np.power(np.float32(10.0), (tgc_db - loss_db) / np.float32(20.0))
     gain[tissue_idx == _AIR] = 0.0
 
-    envelope = scatter * gain + impulses.echo * gain
+    envelope = (scatter + impulses.echo) * gain
     envelope = _convolve_axis(envelope, tex.psf_axial, axis=0)
     envelope = _convolve_axis(envelope, tex.psf_lateral, axis=1)
-    envelope += np.float32(float(_db_to_amp(params.noise_floor_db))) * tex.noise[ny_:ny_ + n_samples, nx_:nx_ + n_lines]
-    db = 20.0 * np.log10(np.maximum(envelope, _MIN_AMPLITUDE))
-    scale = 255.0 / params.dynamic_range_db
-    return np.clip((db + params.dynamic_range_db) * scale, 0.0, 255.0).astype(np.uint8)
+    envelope += np.float32(float(_db_to_amp(params.noise_floor_db))) * crop(tex.noise)
+    db = np.float32(20.0) * np.log10(np.maximum(envelope, np.float32(_MIN_AMPLITUDE)))
+    scale = np.float32(255.0 / params.dynamic_range_db)
+    out: npt.NDArray[np.uint8] = np.clip((db + np.float32(params.dynamic_range_db)) * scale, 0.0, 255.0).astype(
+        np.uint8)
+    return out
 
 
 @dataclass(frozen=True)
@@ -308,46 +340,66 @@ class _Impulses:
     loss_db: npt.NDArray[np.float32]  # cumulative interface transmission loss (two-way dB)
 
 
+def _line_table(profiles: tuple[BeamProfile, ...] | list[BeamProfile], depth_mm: float,
+                ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.intp], npt.NDArray[np.float64]]:
+    """Per line: segment starts (padded with inf), tissue indices (padded AIR), end of the visible part (mm)."""
+    starts: list[list[float]] = []
+    ids: list[list[int]] = []
+    ends: list[float] = []
+    for profile in profiles:
+        line_starts: list[float] = []
+        line_ids: list[int] = []
+        end = 0.0
+        for seg in profile:
+            if seg.end_mm <= seg.start_mm or seg.start_mm >= depth_mm:
+                continue
+            if seg.tissue is Tissue.AIR:
+                break  # uncoupled from here on: air reflects everything, nothing deeper is seen
+            line_starts.append(max(seg.start_mm, 0.0))
+            line_ids.append(_TISSUE_INDEX[seg.tissue])
+            end = seg.end_mm
+        starts.append(line_starts)
+        ids.append(line_ids)
+        ends.append(end)
+    width = max(1, *(len(s) for s in starts))
+    start_arr = np.array([s + [math.inf] * (width - len(s)) for s in starts], dtype=np.float64)
+    id_arr = np.array([i + [_AIR] * (width - len(i)) for i in ids], dtype=np.intp)
+    return start_arr, id_arr, np.array(ends, dtype=np.float64)
+
+
 def _tissue_map(profiles: tuple[BeamProfile, ...] | list[BeamProfile], n_samples: int, dz: float,
-                params: BmodeParams, tex: _Textures, rng: np.random.Generator,
+                tab: _Tables, tex: _Textures, rng: np.random.Generator,
                 ) -> tuple[npt.NDArray[np.intp], _Impulses]:
-    """Per-pixel tissue index, the interface echoes and their cumulative losses."""
+    """Per-pixel tissue index, the interface echoes and their cumulative losses (vectorised over lines)."""
     n_lines = len(profiles)
-    tissue_idx = np.zeros((n_samples, n_lines), dtype=np.intp)
-    echo = np.zeros((n_samples, n_lines), dtype=np.float32)
-    loss = np.zeros((n_samples + 1, n_lines), dtype=np.float32)  # loss steps, accumulated below
+    starts, ids, ends = _line_table(profiles, n_samples * dz)
     rows = np.arange(n_samples, dtype=np.float64) * dz
+    lines = np.arange(n_lines)
+    # Segment index per pixel: count the segment starts at or above each row (row i is at depth i·dz).
+    first_row = np.clip(np.ceil(np.where(np.isfinite(starts), starts, n_samples * dz) / dz - 1e-9), 0, n_samples)
+    steps = np.zeros((n_samples + 1, n_lines), dtype=np.intp)
+    np.add.at(steps, (first_row.astype(np.intp), np.broadcast_to(lines[:, None], starts.shape)), 1)
+    seg = np.cumsum(steps[:n_samples], axis=0) - 1                               # (samples, lines)
+    tissue_idx = ids[lines[None, :], np.maximum(seg, 0)]
+    tissue_idx[(seg < 0) | (rows[:, None] >= ends[None, :])] = _AIR
+
+    # Interfaces between consecutive segments (the probe face itself has no echo here).
+    upper, lower, depth = ids[:, :-1], ids[:, 1:], starts[:, 1:]
+    valid = np.isfinite(depth) & tab.has_echo[upper, lower]
+    pos = np.where(valid, depth, 0.0) / dz
+    i0 = np.floor(pos).astype(np.intp)
+    frac = pos - i0
     ripple_row = int(rng.integers(0, tex.ripple.shape[0]))
     ripple_off = int(rng.integers(0, n_lines))
-    ripple = tex.ripple[ripple_row, ripple_off:ripple_off + n_lines]
-    depth_mm = n_samples * dz
-    for j, profile in enumerate(profiles):
-        segments = [s for s in profile if s.end_mm > s.start_mm and s.start_mm < depth_mm]
-        if not segments or segments[0].tissue is Tissue.AIR:
-            continue  # not coupled: this line stays AIR (noise floor only)
-        starts = np.array([max(s.start_mm, 0.0) for s in segments])
-        ids = np.array([_TISSUE_INDEX[s.tissue] for s in segments], dtype=np.intp)
-        seg = np.searchsorted(starts, rows, side="right") - 1
-        col = np.where(seg >= 0, ids[np.maximum(seg, 0)], _AIR)
-        last_end = segments[-1].end_mm
-        col[rows >= last_end] = _AIR
-        tissue_idx[:, j] = col
-        # the face/first-tissue interface (probe lens to gel or skin) has no echo of its own here
-        for upper, lower in itertools.pairwise(segments):
-            if lower.tissue is Tissue.AIR:
-                break  # an air gap inside the line reflects everything: nothing deeper is seen
-            peak_db, trans_db = params.interfaces.get((upper.tissue, lower.tissue),
-                                                      (params.default_interface_db, 0.5))
-            if upper.tissue is lower.tissue and (upper.tissue, lower.tissue) not in params.interfaces:
-                continue
-            pos = lower.start_mm / dz
-            i0 = math.floor(pos)
-            frac = pos - i0
-            amp = float(_db_to_amp(peak_db)) * tex.impulse_scale * float(ripple[j])
-            if 0 <= i0 < n_samples:
-                echo[i0, j] += amp * (1.0 - frac)
-            if 0 <= i0 + 1 < n_samples:
-                echo[i0 + 1, j] += amp * frac
-            step = min(max(i0 + 2, 0), n_samples)  # loss applies below the echo itself
-            loss[step, j] += 2.0 * trans_db
+    ripple = tex.ripple[ripple_row, ripple_off:ripple_off + n_lines].astype(np.float64)
+    amp = tab.peak_amp[upper, lower] * tex.impulse_scale * ripple[:, None]
+    line_of = np.broadcast_to(lines[:, None], depth.shape)
+    echo = np.zeros((n_samples, n_lines), dtype=np.float32)
+    for offset, weight in ((0, 1.0 - frac), (1, frac)):
+        row = i0 + offset
+        m = valid & (row >= 0) & (row < n_samples)
+        np.add.at(echo, (row[m], line_of[m]), (amp * weight)[m])
+    loss = np.zeros((n_samples + 1, n_lines), dtype=np.float32)
+    step = np.clip(i0 + 2, 0, n_samples)  # the loss applies below the echo itself
+    np.add.at(loss, (step[valid], line_of[valid]), 2.0 * tab.trans_db[upper, lower][valid])
     return tissue_idx, _Impulses(echo=echo, loss_db=np.cumsum(loss, axis=0)[:n_samples])
