@@ -29,7 +29,7 @@ from imaging_host.config import ImagingConfig
 from imaging_host.pose_tagger import PoseTagger
 from imaging_host.probe.igtl import IgtlProbeClient, ProbeFrame
 from imaging_host.record import STATUS_ABORTED, STATUS_COMPLETE, ScanRecordWriter, write_json_atomic
-from imaging_host.scan_summary import FrameThickness, thickness_stats
+from imaging_host.scan_summary import FrameThickness, frame_outcome, thickness_stats
 from imaging_host.screening import load_criteria, screen
 from imaging_host.surface import extract_surface
 from imaging_host.thickness import measure_thickness
@@ -359,8 +359,6 @@ class ImagingNode:
             deep_depth_mm=est.deep_depth_mm, confidence=est.confidence, reason=est.reason))
         if scan is None:
             return
-        in_sweep = tag is not None and tag.phase is m.ScanPhase.SWEEP and tag.scan_id == scan_id
-        in_contact = tag is not None and tag.force_n is not None and tag.force_n > 0.5
         line = {
             "stamp_ns": frame.stamp_ns,
             "frame_seq": frame.seq,
@@ -376,12 +374,13 @@ class ImagingNode:
                           "confidence": est.confidence, "reason": est.reason},
         }
         scan.writer.add_frame(frame.seq, image, line)
-        if in_sweep:
+        outcome = None
+        if tag is not None and tag.scan_id == scan_id:
+            outcome = frame_outcome(str(tag.phase), tag.force_n, theta, z, est.accepted, est.thickness_mm)
+        if outcome is not None:
             with self._lock:
                 if self._scan is scan:
-                    scan.frames.append((slice_index, FrameThickness(theta, z, est.accepted, est.thickness_mm,
-                                                                    in_contact)))
-
+                    scan.frames.append((slice_index, outcome))
 
 def _pose_json(p: m.JointPose) -> dict[str, float]:
     return {"z_mm": p.z_mm, "theta_deg": p.theta_deg, "r_mm": p.r_mm, "psi_deg": p.psi_deg}

@@ -58,3 +58,20 @@ def thickness_stats(frames: Iterable[FrameThickness], bin_deg: float = 10.0) -> 
         "n_frames_rejected": len(rejected),
         "n_frames_no_contact": sum(1 for f in rows if not f.in_contact),
     }
+
+
+CONTACT_FORCE_N = 0.5
+"""A frame whose tagged radial force is below this is counted as out of contact (N)."""
+
+
+def frame_outcome(phase: str | None, force_n: float | None, theta_deg: float | None, z_mm: float | None,
+                  accepted: bool, thickness_mm: float | None) -> FrameThickness | None:
+    """How one frame counts in the statistics; None when it was not taken during a sweep.
+
+    The same rule for live frames (the node) and recorded ones (replay), so a replay
+    reproduces the live table.
+    """
+    if phase != "sweep":
+        return None
+    in_contact = force_n is not None and force_n > CONTACT_FORCE_N
+    return FrameThickness(theta_deg, z_mm, accepted, thickness_mm, in_contact)
