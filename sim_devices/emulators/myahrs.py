@@ -57,6 +57,7 @@ MAG_UT_PER_COUNT = 0.3                 # raw magnetometer counts → µT (user g
 TEMP_C_PER_COUNT = 200.0 / 32767.0
 MAG_FIELD_NED_UT = (20.0, 0.0, 45.0)   # a mid-latitude Earth field in the world frame (chosen)
 TEMPERATURE_C = 35.5
+MAX_CATCHUP_S = 0.05                   # when later than this, give slots up instead of bursting them
 IDLE_POLL_S = 0.05                     # loop wake-up with nothing to do (bounds stop() latency)
 OUTPUT_LIMIT_BYTES = 8192
 READ_CHUNK_BYTES = 4096
@@ -321,13 +322,16 @@ class AhrsEmulator:
                 now = time.monotonic()
                 if now >= next_deadline:
                     period = self._period_s()
-                    late_slots = int((now - next_deadline) / period)
-                    if late_slots:
-                        # The sensor never catches up: a late sentence carries the current attitude.
-                        self._count("slots_skipped", late_slots)
-                    next_deadline += (late_slots + 1) * period
+                    due = int((now - next_deadline) / period) + 1
+                    # A starved loop sends the sentences it owes (the host sees the USB burst a
+                    # real sensor's also shows), up to MAX_CATCHUP_S worth; older slots are given up.
+                    burst = min(due, max(1, int(MAX_CATCHUP_S / period)))
+                    if due > burst:
+                        self._count("slots_skipped", due - burst)
+                    next_deadline += due * period
                     if not stalled:
-                        self._emit_data()
+                        for _ in range(burst):
+                            self._emit_data()
             else:
                 next_deadline = time.monotonic()
             if self._out and (writable or not writers):
