@@ -70,9 +70,12 @@ STATE_STEP_TIMEOUT_S = 1.0
 MODE_TIMEOUT_S = 1.0
 HANDSHAKE_TIMEOUT_S = 1.0
 MOVE_MARGIN_S = 2.0
-SHUTDOWN_WAIT_S = 0.5
-HEARTBEAT_LOSS_FACTOR = 4
-"""The master calls a drive lost after this many of its heartbeat periods without one."""
+SHUTDOWN_WAIT_S = 2.0
+HEARTBEAT_LOSS_FACTOR = 6
+"""The master calls a drive lost after this many of its heartbeat periods without one (and never
+sooner than the drives' own consumer timeout): long enough to ride out scheduling stalls."""
+GONE_AFTER_S = 1.0
+"""At shutdown, a drive silent this long is not asked anything (each SDO would only time out)."""
 
 _ENABLE_PATH: Mapping[DriveState, Command] = {
     DriveState.SWITCH_ON_DISABLED: Command.SHUTDOWN,
@@ -444,7 +447,8 @@ class Epos4Bus:
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         self.axes: dict[str, Epos4Axis] = {name: Epos4Axis(self, robot.joint(name)) for name in joints}
-        self.heartbeat_timeout_s = HEARTBEAT_LOSS_FACTOR * robot.can.heartbeat_producer_ms / 1000.0
+        self.heartbeat_timeout_s = max(HEARTBEAT_LOSS_FACTOR * robot.can.heartbeat_producer_ms,
+                                       robot.can.heartbeat_consumer_ms) / 1000.0
         self._heartbeat_task: Any = None
         self._connected = False
         self._closed = False
@@ -553,10 +557,10 @@ class Epos4Bus:
         deadline = time.monotonic() + SHUTDOWN_WAIT_S
         for ax in self.axes.values():
             while (ax.state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
-                   and time.monotonic() < deadline and ax.heartbeat_age_s() < self.heartbeat_timeout_s):
+                   and time.monotonic() < deadline and ax.heartbeat_age_s() < GONE_AFTER_S):
                 time.sleep(0.01)
         for ax in self.axes.values():
-            if ax.heartbeat_age_s() < self.heartbeat_timeout_s:
+            if ax.heartbeat_age_s() < GONE_AFTER_S:
                 try:
                     ax.stop_watching_master()
                 except DeviceError as exc:

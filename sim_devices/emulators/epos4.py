@@ -618,8 +618,13 @@ class Epos4Drive:
         remaining = self._ppm_target - self.position_inc
         v = self.velocity_inc_s
         direction = math.copysign(1.0, remaining) if remaining else 0.0
-        # Trapezoid: the fastest speed from which the decel still stops at the target.
-        v_allowed = min(vmax, math.sqrt(2.0 * decel * abs(remaining)))
+        # Trapezoid: the fastest speed at the end of this step from which the decel still stops
+        # at the target, counting the distance the step itself covers (average of old and new).
+        ahead = max(0.0, v * direction)
+        c = 2.0 * decel * abs(remaining) - decel * dt * ahead
+        disc = (decel * dt) ** 2 + 4.0 * c
+        v_stop = max(0.0, (math.sqrt(disc) - decel * dt) / 2.0) if disc > 0.0 else 0.0
+        v_allowed = min(vmax, v_stop)
         v_wanted = direction * v_allowed
         if v_wanted > v:
             v = min(v_wanted, v + (accel if v >= 0 else decel) * dt)
@@ -750,3 +755,38 @@ class DriveBusEmulator:
         """Where the control host finds this bus (python-can ``socketcand`` interface)."""
         return CanEndpoint(interface="socketcand", host=self.host, port=self.port, channel=self.channel,
                            node_ids={name: spec.node_id for name, spec in self.robot.joints.items()})
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the drive bus alone (for benches and manual tests): prints its endpoint as one JSON
+    line on stdout, then serves until SIGINT/SIGTERM."""
+    import argparse
+    import json
+    import signal
+    from dataclasses import asdict
+
+    from shared_schema.robot import load_robot
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=0)
+    parser.add_argument("--channel", default="can0")
+    parser.add_argument("--speed-scale", type=float, default=1.0)
+    parser.add_argument("--robot", default=None, help="robot description TOML (default: the shipped one)")
+    args = parser.parse_args(argv)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    emu = DriveBusEmulator(load_robot(args.robot), args.host, args.port, args.channel, args.speed_scale)
+    emu.start()
+    try:
+        print(json.dumps(asdict(emu.endpoint())), flush=True)
+        while not stop.wait(0.2):
+            pass
+    finally:
+        emu.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,129 @@
+"""CAN bench: the production EPOS4 driver against the drive emulator over socketcand (loopback).
+
+The emulator runs in its own process (as the rig does), so the numbers include two processes,
+TCP on loopback and python-can's socketcand interface. Measures: SDO expedited upload round
+trip, profile-position move time against the ideal trapezoid, and under SYNC (10 ms) the
+interval between TPDOs and the CSP tracking error on a 25 °/s θ ramp.
+
+    python -m bench.can [--samples 500] [--seconds 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import statistics
+import subprocess
+import sys
+import time
+from typing import Any
+
+from bench.common import report
+from control_host.drivers.epos4 import Epos4Bus
+from shared_schema.endpoints import CanEndpoint
+from shared_schema.robot import JointSpec, Robot, load_robot
+
+STATUSWORD = 0x6041
+
+
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
+
+
+def _ideal_move_s(spec: JointSpec, distance: float) -> float:
+    """Trapezoid time for ``distance`` at the joint's max velocity and acceleration (s)."""
+    v, a = spec.max_velocity, spec.max_accel
+    if distance <= v * v / a:
+        return 2.0 * math.sqrt(distance / a)
+    return distance / v + v / a
+
+
+def _start_emulator() -> tuple[subprocess.Popen[str], CanEndpoint]:
+    proc = subprocess.Popen([sys.executable, "-m", "sim_devices.emulators.epos4"],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    if not line:
+        proc.kill()
+        raise SystemExit("the drive emulator did not start")
+    data = json.loads(line)
+    return proc, CanEndpoint(**data)
+
+
+def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> list[list[Any]]:
+    """Run every measurement; rows of (measurement, n, p50, p99, max, unit)."""
+    rows: list[list[Any]] = []
+    bus = Epos4Bus.from_endpoint(robot, endpoint)
+    bus.connect()
+    try:
+        bus.enable_all()
+        z = bus.axis("z")
+        rtt = []
+        for _ in range(samples):
+            t0 = time.perf_counter()
+            z.node.sdo.upload(STATUSWORD, 0)
+            rtt.append((time.perf_counter() - t0) * 1e3)
+        rows.append(["SDO upload round trip", len(rtt), _pct(rtt, 0.5), _pct(rtt, 0.99), max(rtt), "ms"])
+
+        spec = robot.joint("z")
+        move_extra = []
+        for i in range(6):
+            target = 10.0 if i % 2 == 0 else 0.0
+            t0 = time.perf_counter()
+            z.move_to(target)
+            move_extra.append((time.perf_counter() - t0 - _ideal_move_s(spec, 10.0)) * 1e3)
+        rows.append([f"PPM 10 mm move: time beyond the ideal {_ideal_move_s(spec, 10.0):.2f} s", len(move_extra),
+                     _pct(move_extra, 0.5), _pct(move_extra, 0.99), max(move_extra), "ms"])
+
+        theta = bus.axis("theta")
+        arrivals: list[float] = []
+        theta.node.tpdo[1].add_callback(lambda _m: arrivals.append(time.perf_counter()))
+        theta.enter_csp()
+        start = theta.position()
+        speed = 25.0
+        errors = []
+        t0 = time.perf_counter()
+        while (elapsed := time.perf_counter() - t0) < seconds:
+            # a triangle wave of ±(speed·seconds/4) about the start, inside the limits
+            phase = (elapsed * speed) % 40.0
+            sent = theta.set_target(start + (phase if phase < 20.0 else 40.0 - phase))
+            errors.append(abs(theta.position() - sent))
+            time.sleep(0.005)
+        intervals = [(b - a) * 1e3 for a, b in itertools.pairwise(arrivals)]
+        rows.append(["TPDO interval under SYNC 10 ms", len(intervals), _pct(intervals, 0.5),
+                     _pct(intervals, 0.99), max(intervals), "ms"])
+        rows.append(["CSP tracking error, 25 deg/s ramp", len(errors), _pct(errors, 0.5), _pct(errors, 0.99),
+                     max(errors), "deg"])
+        rows.append(["CSP tracking error mean", len(errors), statistics.fmean(errors), "", "", "deg"])
+    finally:
+        bus.shutdown()
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Start the emulator, run the bench, print the table and write bench/results/can.json."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=500, help="SDO round trips")
+    parser.add_argument("--seconds", type=float, default=5.0, help="CSP run length")
+    args = parser.parse_args(argv)
+    robot = load_robot()
+    proc, endpoint = _start_emulator()
+    try:
+        rows = bench(robot, endpoint, args.samples, args.seconds)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    report("can", ["measurement", "n", "p50", "p99", "max", "unit"], rows,
+           extra={"transport": "socketcand over loopback TCP, emulator in a subprocess",
+                  "sync_period_ms": robot.can.sync_period_ms})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,178 @@
+"""Contract: the production EPOS4 driver against the emulated drives over socketcand."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+
+from control_host.drivers.cia402 import DriveState, EmcyCode, OpMode, emcy_text
+from control_host.drivers.epos4 import Epos4Bus
+from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError, SafetyLimitError
+from shared_schema.robot import JOINT_NAMES, Robot, load_robot
+from sim_devices.emulators.epos4 import DriveBusEmulator, State
+from sim_devices.emulators.socketcand import BusHub, SocketcandServer
+
+SPEED_SCALE = 10.0
+
+
+@pytest.fixture(scope="module")
+def robot() -> Robot:
+    return load_robot()
+
+
+@pytest.fixture
+def emulator(robot: Robot) -> Iterator[DriveBusEmulator]:
+    emu = DriveBusEmulator(robot, speed_scale=SPEED_SCALE)
+    emu.start()
+    try:
+        yield emu
+    finally:
+        emu.stop()
+
+
+@pytest.fixture
+def bus(emulator: DriveBusEmulator, robot: Robot) -> Iterator[Epos4Bus]:
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint())
+    try:
+        drives.connect()
+        drives.enable_all()
+        yield drives
+    finally:
+        drives.shutdown()
+
+
+def _wait(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.005)
+
+
+@pytest.mark.timeout(60)
+def test_all_four_enabled_at_home(bus: Epos4Bus, emulator: DriveBusEmulator, robot: Robot) -> None:
+    assert {j: bus.axis(j).state for j in JOINT_NAMES} == dict.fromkeys(JOINT_NAMES, DriveState.OPERATION_ENABLED)
+    assert all(d.state == State.OPERATION_ENABLED for d in emulator.drives.values())
+    for joint, value in bus.positions().items():
+        assert value == pytest.approx(robot.joint(joint).home, abs=robot.joint(joint).resolution)
+    assert bus.faults() == []
+    # the driver asked every drive to watch the master's heartbeat
+    assert all(d._consumer_node == 0x7F for d in emulator.drives.values())
+
+
+@pytest.mark.timeout(90)
+def test_ppm_moves_land_within_one_resolution_step(bus: Epos4Bus, emulator: DriveBusEmulator,
+                                                   robot: Robot) -> None:
+    targets = {"z": 42.37, "theta": 61.23, "r": 33.3, "psi": -17.1}
+    for joint, target in targets.items():
+        spec = robot.joint(joint)
+        sent = bus.axis(joint).move_to(target, velocity=spec.max_velocity)
+        assert sent == pytest.approx(target, abs=1.0 / spec.counts_per_unit)
+        assert bus.axis(joint).mode == OpMode.PROFILE_POSITION
+        assert abs(bus.positions()[joint] - target) <= spec.resolution
+        assert abs(emulator.motor_positions()[joint] - target) <= spec.resolution
+
+
+@pytest.mark.timeout(60)
+def test_commands_are_clamped_and_validated(bus: Epos4Bus, robot: Robot) -> None:
+    spec = robot.joint("psi")
+    assert bus.axis("psi").move_to(spec.max + 50.0) == pytest.approx(spec.max, abs=1.0 / spec.counts_per_unit)
+    assert bus.positions()["psi"] == pytest.approx(spec.max, abs=spec.resolution)
+    with pytest.raises(SafetyLimitError):
+        bus.axis("psi").move_to(math.nan)
+    with pytest.raises(SafetyLimitError):
+        bus.axis("psi").move_to(0.0, velocity=-1.0)
+    with pytest.raises(DeviceError, match="CSP"):
+        bus.axis("psi").set_target(0.0)
+
+
+@pytest.mark.timeout(60)
+def test_csp_tracks_a_ramp(bus: Epos4Bus, robot: Robot) -> None:
+    spec = robot.joint("theta")
+    for joint in JOINT_NAMES:
+        bus.axis(joint).enter_csp()
+        assert bus.axis(joint).mode == OpMode.CYCLIC_SYNC_POSITION
+    speed_deg_s = 25.0  # the paper's sweep speed
+    start = spec.home
+    errors = []
+    t0 = time.monotonic()
+    duration_s = 10.0 / speed_deg_s + 0.1
+    while (now := time.monotonic() - t0) < duration_s:
+        sent = bus.set_targets({"theta": min(start + 10.0, start + speed_deg_s * now),
+                                "z": robot.joint("z").home})["theta"]
+        errors.append(abs(bus.positions()["theta"] - sent))
+        time.sleep(0.01)
+    _wait(lambda: abs(bus.positions()["theta"] - (start + 10.0)) <= spec.resolution, what="CSP to settle")
+    # lag is about one or two SYNC periods at 25 °/s → ≈ 0.25–0.5°; allow for a loaded machine
+    assert sorted(errors)[len(errors) // 2] < 1.5
+    assert bus.set_targets({"theta": spec.max + 30.0})["theta"] == pytest.approx(spec.max, abs=0.01)
+
+
+@pytest.mark.timeout(60)
+def test_drive_fault_becomes_drive_fault_error(bus: Epos4Bus, emulator: DriveBusEmulator) -> None:
+    emulator.inject_drive_fault("r", 0x8611)
+    _wait(lambda: any(f.code == EmcyCode.FOLLOWING_ERROR for f in bus.faults()), what="EMCY")
+    fault = next(f for f in bus.faults() if f.code == EmcyCode.FOLLOWING_ERROR)
+    assert isinstance(fault, DriveFaultError) and fault.joint == "r"
+    assert "following error" in str(fault) and "0x8611" in str(fault)
+    _wait(lambda: bus.axis("r").state == DriveState.FAULT, what="FAULT state")
+    with pytest.raises(DriveFaultError) as exc:
+        bus.axis("r").move_to(30.0)
+    assert exc.value.code == 0x8611
+    bus.axis("r").fault_reset()
+    bus.axis("r").enable()
+    assert bus.faults() == []
+    assert bus.axis("r").move_to(50.0) == pytest.approx(50.0, abs=0.01)
+
+
+@pytest.mark.timeout(60)
+def test_heartbeat_loss_detected_both_ways(bus: Epos4Bus, emulator: DriveBusEmulator) -> None:
+    emulator.set_silent("psi", True)
+    _wait(lambda: any(f.joint == "psi" and f.code == EmcyCode.HEARTBEAT_ERROR for f in bus.faults()),
+          what="master-side heartbeat loss")
+    assert bus.heartbeat_age_s("psi") > bus.heartbeat_timeout_s
+    assert bus.heartbeat_age_s("z") < bus.heartbeat_timeout_s
+    # and the deaf drive, no longer hearing the master, quick-stopped itself into FAULT
+    _wait(lambda: emulator.drives["psi"].state == State.FAULT, what="drive-side consumer")
+    emulator.set_silent("psi", False)
+    _wait(lambda: bus.heartbeat_age_s("psi") < bus.heartbeat_timeout_s, what="heartbeat back")
+    _wait(lambda: bus.axis("psi").state == DriveState.FAULT, what="FAULT seen by the master")
+
+
+@pytest.mark.timeout(60)
+def test_shutdown_twice_leaves_drives_disabled(emulator: DriveBusEmulator, robot: Robot) -> None:
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint())
+    drives.connect()
+    drives.enable_all()
+    drives.axis("z").move_to(10.0)
+    drives.shutdown()
+    drives.shutdown()
+    assert all(d.state == State.SWITCH_ON_DISABLED for d in emulator.drives.values())
+    # the drives were told to stop watching before the master's heartbeat went away
+    time.sleep(0.5)
+    assert all(d.state == State.SWITCH_ON_DISABLED for d in emulator.drives.values())
+    with pytest.raises(DeviceError):
+        drives.connect()
+
+
+@pytest.mark.timeout(60)
+def test_no_drive_on_the_bus_is_a_clear_timeout(robot: Robot) -> None:
+    server = SocketcandServer(BusHub(), "127.0.0.1", 0, "can0")
+    server.start()
+    try:
+        drives = Epos4Bus(robot, {"interface": "socketcand", "host": "127.0.0.1", "port": server.port,
+                                  "channel": "can0"}, joints=("theta",))
+        with pytest.raises(DeviceTimeoutError, match="theta drive"):
+            drives.connect()
+        drives.shutdown()
+    finally:
+        server.stop()
+
+
+def test_emcy_texts() -> None:
+    assert "following error" in emcy_text(0x8611)
+    assert "heartbeat" in emcy_text(0x8130)
+    assert emcy_text(0x2399) == "current error"
+    assert emcy_text(0x0001) == "unknown error"
