@@ -45,6 +45,24 @@ def test_defaults_json(tmp_path: Path) -> None:
         assert p["arc"] == 0
 
 
+@pytest.mark.timeout(240)
+def test_fit_arcs_json_feeds_plan(tmp_path: Path) -> None:
+    """The user's pipeline: fit-arcs --json on the phantom example, its stdout as ARCS.json."""
+    points = Path(__file__).resolve().parents[2] / "examples" / "phantom_z105.csv"
+    fit = subprocess.run([sys.executable, "-m", "sarcoscan", "fit-arcs", str(points), "--json"],
+                         capture_output=True, text=True, timeout=120, check=False)
+    assert fit.returncode == 0, fit.stderr
+    arcs = json.loads(fit.stdout)["arcs"]
+    proc = run_plan(write(tmp_path, fit.stdout), "--method", "paper", "--json")
+    assert proc.returncode == 0, proc.stderr
+    poses = json.loads(proc.stdout)["poses"]
+    assert len(poses) == 165
+    a = arcs[0]
+    dist = [abs(math.hypot(p["x_mm"] - a["center_x_mm"], p["y_mm"] - a["center_y_mm"]) - a["radius_mm"])
+            for p in poses]
+    assert max(dist) < 1.5  # the paper's stepping: about 1 mm off at H = 30 (docs/notes)
+
+
 @pytest.mark.timeout(180)
 def test_options_and_single_arc_without_end_angles(tmp_path: Path) -> None:
     bare = {k: TABLE3_ARC[k] for k in ("center_x_mm", "center_y_mm", "radius_mm")}
@@ -73,8 +91,6 @@ def test_unreachable_range_names_the_limit(tmp_path: Path) -> None:
     assert proc.returncode == 2 and proc.stdout == ""
     err = proc.stderr.strip().splitlines()
     assert len(err) == 1 and "psi limit 30" in err[0] and "θ = " in err[0]
-    proc = run_plan(write(tmp_path, fit_arcs_doc(TABLE3_ARC)), "--theta", "10:90")
-    assert proc.returncode == 2 and "theta limit 20" in proc.stderr
 
 
 MALFORMED = [
@@ -94,13 +110,10 @@ BAD_ARGS = [
 
 
 @pytest.mark.timeout(180)
-def test_malformed_file_and_bad_argument_as_a_process(tmp_path: Path) -> None:
+def test_malformed_file_as_a_process(tmp_path: Path) -> None:
     proc = run_plan(write(tmp_path, "{not json"))
     assert proc.returncode == 2 and proc.stdout == ""
     assert len(proc.stderr.strip().splitlines()) == 1 and "not valid JSON" in proc.stderr
-    proc = run_plan(write(tmp_path, fit_arcs_doc(TABLE3_ARC)), "--dtheta", "0")
-    assert proc.returncode == 2 and proc.stdout == ""
-    assert len(proc.stderr.strip().splitlines()) == 1 and "--dtheta" in proc.stderr
 
 
 # The remaining cases go through the same entry point in-process (a subprocess each would cost
@@ -132,7 +145,11 @@ def test_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str], args:
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
 
-@pytest.mark.timeout(120)
-def test_missing_file(tmp_path: Path) -> None:
-    proc = run_plan(str(tmp_path / "nope.json"))
-    assert proc.returncode == 2 and "cannot read" in proc.stderr
+def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = main_in_process(capsys, str(tmp_path / "nope.json"))
+    assert code == 2 and out == "" and "cannot read" in err
+
+
+def test_theta_beyond_the_joint_names_the_limit(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, err = main_in_process(capsys, write(tmp_path, fit_arcs_doc(TABLE3_ARC)), "--theta", "10:90")
+    assert code == 2 and out == "" and "theta limit 20" in err and len(err.strip().splitlines()) == 1

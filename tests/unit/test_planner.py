@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +28,7 @@ from shared_schema.messages import Arc
 from shared_schema.robot import Robot, load_robot
 
 ROBOT = load_robot()
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 def arc(cx: float, cy: float, radius: float, from_deg: float = 0.0, to_deg: float = 180.0) -> Arc:
@@ -132,6 +135,30 @@ def test_arc_order_and_point_direction_do_not_matter() -> None:
     for p, q in zip(plan.poses, other.poses, strict=True):
         assert (p.r_mm, p.psi_deg) == pytest.approx((q.r_mm, q.psi_deg), abs=1e-12)
         assert p.arc == 1 - q.arc
+
+
+def test_plans_along_fit_arcs_output_of_the_pig_doll_example() -> None:
+    """The contract with imaging_host.arcfit: its arcs (from/to as it writes them) plan as a
+    surface. The doll's top is 16–20 mm from O, inside the r stroke, so r's lower limit is
+    lifted here."""
+    from imaging_host.arcfit import fit_arcs  # tests may import across packages
+    rows = np.loadtxt(EXAMPLES / "pigdoll_z100.csv", delimiter=",", skiprows=1)
+    fitted = list(fit_arcs(rows[:, :2], labels=rows[:, 2].astype(int)).arcs)
+    joints = dict(ROBOT.joints)
+    joints["r"] = dataclasses.replace(joints["r"], min=0.0)
+    robot = dataclasses.replace(ROBOT, joints=joints)
+    plan = plan_sweep(fitted, 45.0, 127.0, 0.5, robot=robot)
+    dist, angle = deviation(plan, fitted)
+    assert dist.max() < 0.01 and angle.max() < 0.01
+    used = [p.arc for p in plan.poses]
+    k = next(i for i in range(1, len(used)) if used[i] != used[i - 1])
+    # rows run left to right, so arc 1 (right) comes first in θ; one hand-over, to arc 0
+    assert used[:k] == [1] * k and used[k:] == [0] * (len(used) - k)
+    a, b = plan.poses[k - 1], plan.poses[k]
+    assert math.hypot(b.x_mm - a.x_mm, b.y_mm - a.y_mm) < 1.0  # near-tangent arcs: no big jump
+    with pytest.raises(PlanningError) as err:  # and with the real stroke it is out of reach
+        plan_sweep(fitted, 45.0, 127.0, 0.5, robot=ROBOT)
+    assert err.value.joint == "r" and err.value.limit == 20.0
 
 
 def test_reverse_sweep_gives_the_same_poses() -> None:
