@@ -203,12 +203,16 @@ class ScanSequencer:
                                    config.move_r_speed_mm_s, config.move_psi_speed_deg_s)
         self._n_slices = 1
         self._cycle = 0
+        self._progress = 0.0
 
     # ------------------------------------------------------------------ helpers
-    def _status(self, phase: ScanPhase, slice_index: int, within: float, message: str = "") -> None:
+    def _status(self, phase: ScanPhase, slice_index: int, within: float, message: str = "",
+                progress: float | None = None) -> None:
+        if progress is None:
+            progress = min(1.0, max(0.0, (slice_index + within) / self._n_slices))
+        self._progress = progress
         if self._on_status is None:
             return
-        progress = min(1.0, max(0.0, (slice_index + within) / self._n_slices))
         try:
             self._on_status(phase, progress, slice_index, message)
         except Exception:  # telemetry must never stop a scan half-way
@@ -255,7 +259,7 @@ class ScanSequencer:
         return m
 
     def _go_home(self) -> None:
-        self._status(ScanPhase.HOMING, self._n_slices - 1, 1.0, "going home")
+        self._status(ScanPhase.HOMING, self._n_slices - 1, 1.0, "going home", progress=self._progress)
         self._retract_r()
         home = JointPose(z_mm=self._robot.joint("z").home, theta_deg=self._robot.joint("theta").home,
                          r_mm=self._robot.joint("r").home, psi_deg=self._robot.joint("psi").home)
@@ -271,14 +275,14 @@ class ScanSequencer:
                 raise _Abort(Verdict(SafetyAction.NONE, FaultCode.PLAN_REJECTED,
                                      f"slice {i}: Z {z} mm outside [{spec_z.min:g}, {spec_z.max:g}] mm",
                                      self._clock.now_s()), "not moved")
-            self._status(ScanPhase.FITTING, i, 0.0, f"fitting arcs at Z {z:g} mm")
+            self._status(ScanPhase.FITTING, i, 0.0, f"fitting arcs at Z {z:g} mm", progress=0.0)
             try:
                 arcs = self._arc_source(z)
             except SarcoscanError as exc:
                 raise _Abort(Verdict(SafetyAction.NONE, FaultCode.ARCS_UNAVAILABLE,
                                      f"slice {i} (Z {z:g} mm): no arcs: {exc}", self._clock.now_s()),
                              "not moved") from None
-            self._status(ScanPhase.PLANNING, i, 0.0, f"planning Z {z:g} mm")
+            self._status(ScanPhase.PLANNING, i, 0.0, f"planning Z {z:g} mm", progress=0.0)
             try:
                 plan = self._planner(arcs, spec.theta_from_deg, spec.theta_to_deg, spec.dtheta_deg)
                 probe = ScanController(plan, z, self._cfg, self._robot, spec.force_ref_n, spec.theta_speed_deg_s)
@@ -332,8 +336,10 @@ class ScanSequencer:
             self._rig.quick_stop()
             status, reason, code, end_state = (ScanStatusCode.ABORTED, f"device error: {exc}",
                                                FaultCode.DEVICE_ERROR, "quick-stopped")
-        phase = ScanPhase.COMPLETE if status is ScanStatusCode.COMPLETE else ScanPhase.ABORTED
-        self._status(phase, self._n_slices - 1, 1.0, reason)
+        if status is ScanStatusCode.COMPLETE:
+            self._status(ScanPhase.COMPLETE, self._n_slices - 1, 1.0, "scan complete", progress=1.0)
+        else:  # progress stays where the scan stopped
+            self._status(ScanPhase.ABORTED, self._n_slices - 1, 1.0, reason, progress=self._progress)
         return self._outcome(status, reason, code, results, force_ref, timer, t_start, end_state)
 
     def _check_in_air_preflight(self) -> None:

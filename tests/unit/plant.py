@@ -75,6 +75,7 @@ class Plant:
         self.tare_n = 0.0
         self.sent: list[tuple[float, JointPose]] = []        # every CSP set-point received
         self.moves: list[tuple[float, JointPose]] = []       # every profile move target
+        self.move_starts: list[JointPose] = []               # where each profile move began
         self.biased_at: list[float] = []
         self._rng = np.random.default_rng(self.params.seed)
         self._frozen_ft: float | None = None
@@ -210,6 +211,8 @@ class Plant:
             raise DriveFaultError(f"plant: {j} drive in fault", code=self.drive_faults[j], joint=j)
         self.csp = False
         self.moves.append((self.t_s, pose))
+        self.move_starts.append(JointPose(z_mm=self.pos["z"], theta_deg=self.pos["theta"], r_mm=self.pos["r"],
+                                          psi_deg=self.pos["psi"]))
         self._set_targets(pose)
         t_end = self.t_s + timeout_s
         while any(abs(self.pos[j] - self.target[j]) > MOVE_TOL for j in JOINT_NAMES):

@@ -1,0 +1,266 @@
+"""The scan sequencer (Fig. 11) and the stiffness routine (§3.1) against the unit-test plant."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+import pytest
+
+from control_host.clock import ManualClock
+from control_host.config import ControlConfig, HomingMode
+from control_host.gravity import GravityModel
+from control_host.safety import ExternalSignals, FaultCode, outside_limits
+from control_host.sequencer import ScanOutcome, ScanSequencer, ScanSpec, ScanStatusCode, SequencerCycle
+from control_host.stiffness import run_stiffness
+from shared_schema.errors import FitError, InputError, PlanningError
+from shared_schema.messages import Arc, ScanPhase
+from shared_schema.robot import load_robot
+from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_planner
+
+ROBOT = load_robot()
+R_MAX = ROBOT.joint("r").max
+
+
+class Harness:
+    """A plant, a sequencer and everything they report."""
+
+    def __init__(self, config: ControlConfig | None = None, params: PlantParams | None = None,
+                 planner: Callable[..., RefPlan] | None = None,
+                 arc_source: Callable[[float], tuple[Arc, ...]] | None = None,
+                 on_cycle: Callable[[Harness, SequencerCycle], None] | None = None) -> None:
+        self.clock = ManualClock()
+        self.plant = Plant(self.clock, ROBOT, params or PlantParams())
+        self.signals = ExternalSignals()
+        self.status: list[tuple[ScanPhase, float, int, str]] = []
+        self.cycles: list[SequencerCycle] = []
+        self._user_cycle = on_cycle
+
+        def cycle(c: SequencerCycle) -> None:
+            self.cycles.append(c)
+            if self._user_cycle is not None:
+                self._user_cycle(self, c)
+
+        self.sequencer = ScanSequencer(
+            self.plant, self.clock, config or ControlConfig(), ROBOT, GravityModel(0.15),
+            arc_source or (lambda z: (PHANTOM_ARC,)), planner or exact_planner(ROBOT), signals=self.signals,
+            on_status=lambda *a: self.status.append(a), on_cycle=cycle)
+
+    def run(self, spec: ScanSpec) -> ScanOutcome:
+        return self.sequencer.run(spec)
+
+    def phases(self) -> list[ScanPhase]:
+        out: list[ScanPhase] = []
+        for phase, *_ in self.status:
+            if not out or out[-1] is not phase:
+                out.append(phase)
+        return out
+
+
+@pytest.mark.timeout(60)
+def test_two_slice_scan_completes_and_reports_per_slice_stats() -> None:
+    h = Harness()
+    outcome = h.run(ScanSpec(z_mm=(105.4, 130.0)))
+    assert outcome.status is ScanStatusCode.COMPLETE, outcome.reason
+    assert [s.z_mm for s in outcome.slices] == [105.4, 130.0]
+    for s in outcome.slices:
+        assert s.status is ScanStatusCode.COMPLETE and s.force is not None
+        assert abs(s.force.mean_n - 2.5) <= 0.05 and s.force.std_n <= 0.1
+        assert s.force.max_n < ControlConfig().force_limit_n
+        assert s.theta_first_deg == pytest.approx(45.0, abs=0.3) and s.theta_last_deg == pytest.approx(127.0, abs=0.3)
+        assert s.n_steps >= 164 and s.psi_error_max_deg is not None and s.psi_error_max_deg < 0.2
+    assert outcome.force is not None and outcome.force.n == sum(s.n_steps for s in outcome.slices)
+    assert outcome.loop.rate_hz == 50.0 and outcome.loop.overruns == 0
+    assert outcome.loop.period_p99_ms == pytest.approx(20.0)
+    assert outcome.end_state == "home"
+    assert h.plant.pos["r"] == pytest.approx(R_MAX, abs=0.1) and h.plant.pos["z"] == pytest.approx(0.0, abs=0.1)
+    # Fig. 11 order: fit + plan every slice first, then home, then per Z: move, position, approach, sweep, lift
+    per_slice = [ScanPhase.MOVING_Z, ScanPhase.POSITIONING, ScanPhase.APPROACH, ScanPhase.SWEEP, ScanPhase.LIFT_OFF]
+    assert h.phases() == [ScanPhase.FITTING, ScanPhase.PLANNING, ScanPhase.FITTING, ScanPhase.PLANNING,
+                          ScanPhase.HOMING, *per_slice, *per_slice, ScanPhase.HOMING, ScanPhase.COMPLETE]
+    progress = [p for _, p, _, _ in h.status]
+    assert progress == sorted(progress) and progress[-1] == 1.0
+    # every set-point and every move target inside the limits; CSP set-points at the slice's Z
+    assert all(not outside_limits(p, ROBOT) for _, p in h.plant.sent + h.plant.moves)
+    assert {round(p.z_mm, 1) for _, p in h.plant.sent} == {105.4, 130.0}
+    # the probe only ever travels in θ/ψ with r retracted: each move changes r or keeps r at its max
+    for start, (_, target) in zip(h.plant.move_starts, h.plant.moves, strict=True):
+        if abs(target.theta_deg - start.theta_deg) > 0.1 or abs(target.psi_deg - start.psi_deg) > 0.1:
+            assert target.r_mm == R_MAX and start.r_mm == pytest.approx(R_MAX, abs=0.1)
+    assert len(h.plant.biased_at) == 2                      # tared in air before each approach
+    states = {c.phase for c in h.cycles}
+    assert states == {ScanPhase.APPROACH, ScanPhase.SWEEP, ScanPhase.LIFT_OFF}
+    assert all(c.force_ref_n == 2.5 for c in h.cycles)
+
+
+@pytest.mark.timeout(60)
+def test_abort_mid_sweep_retracts_lifts_off_and_goes_home() -> None:
+    def abort_at_sweep_30(h: Harness, c: SequencerCycle) -> None:
+        if sum(x.phase is ScanPhase.SWEEP for x in h.cycles) == 30:
+            h.signals.request_abort("operator pressed stop")
+
+    h = Harness(on_cycle=abort_at_sweep_30)
+    outcome = h.run(ScanSpec(z_mm=(105.4, 130.0)))
+    assert outcome.status is ScanStatusCode.ABORTED and outcome.fault_code is FaultCode.SCAN_ABORT
+    assert "operator pressed stop" in outcome.reason
+    assert len(outcome.slices) == 1 and outcome.slices[0].status is ScanStatusCode.ABORTED
+    last_theta = outcome.slices[0].theta_last_deg
+    assert last_theta is not None and 45.0 < last_theta < 70.0       # stopped early in the sweep
+    retract = [c for c in h.cycles if c.phase is ScanPhase.RETRACTING]
+    assert retract and retract[-1].report.feedback.force_comp_n is not None
+    assert retract[-1].report.feedback.force_comp_n < ControlConfig().force_contact_n
+    assert outcome.end_state == "home" and h.plant.pos["r"] == pytest.approx(R_MAX, abs=0.1)
+    assert {round(p.z_mm, 1) for _, p in h.plant.sent} == {105.4}   # the second slice never started
+    assert h.phases()[-1] is ScanPhase.ABORTED
+
+
+@pytest.mark.timeout(60)
+def test_abort_from_another_thread_is_honoured() -> None:
+    in_sweep, abort_sent = threading.Event(), threading.Event()
+
+    def wait_for_the_operator(h: Harness, c: SequencerCycle) -> None:
+        if c.phase is ScanPhase.SWEEP and not in_sweep.is_set():
+            in_sweep.set()
+            assert abort_sent.wait(10.0)
+
+    h = Harness(on_cycle=wait_for_the_operator)
+
+    def operator() -> None:
+        if in_sweep.wait(30.0):
+            h.signals.request_abort("from the Zenoh thread")
+        abort_sent.set()
+
+    t = threading.Thread(target=operator, daemon=True)
+    t.start()
+    try:
+        outcome = h.run(ScanSpec(z_mm=(105.4,)))
+    finally:
+        abort_sent.set()
+        t.join(10.0)
+    assert outcome.fault_code is FaultCode.SCAN_ABORT and "from the Zenoh thread" in outcome.reason
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("bad_slice", [0, 1])
+def test_a_failing_plan_rejects_the_scan_before_anything_moves(bad_slice: int) -> None:
+    good = exact_planner(ROBOT)
+    calls: list[int] = []
+
+    def planner(arcs: tuple[Arc, ...], a: float, b: float, d: float) -> RefPlan:
+        calls.append(1)
+        if len(calls) - 1 == bad_slice:
+            raise PlanningError("psi would leave its limit at theta 130", joint="psi", limit=30.0)
+        return good(arcs, a, b, d)
+
+    h = Harness(planner=planner)
+    outcome = h.run(ScanSpec(z_mm=(105.4, 130.0)))
+    assert outcome.status is ScanStatusCode.ABORTED and outcome.fault_code is FaultCode.PLAN_REJECTED
+    assert f"slice {bad_slice}" in outcome.reason and "psi would leave" in outcome.reason
+    assert outcome.end_state == "not moved"
+    assert h.plant.moves == [] and h.plant.sent == []
+
+
+@pytest.mark.timeout(60)
+def test_a_plan_with_a_pose_outside_the_limits_is_rejected_too() -> None:
+    h = Harness(planner=lambda arcs, a, b, d: RefPlan((RefPose(80.0, 33.0, 0.0), RefPose(81.0, 33.0, 31.0))))
+    outcome = h.run(ScanSpec(z_mm=(105.4,)))
+    assert outcome.fault_code is FaultCode.PLAN_REJECTED and "psi 31.000" in outcome.reason
+    assert h.plant.moves == [] and h.plant.sent == []
+
+
+@pytest.mark.timeout(60)
+def test_no_arcs_and_stale_sensors_refuse_the_scan_before_anything_moves() -> None:
+    def no_arcs(z: float) -> tuple[Arc, ...]:
+        raise FitError("too few surface points (3)")
+
+    h = Harness(arc_source=no_arcs)
+    outcome = h.run(ScanSpec(z_mm=(105.4,)))
+    assert outcome.fault_code is FaultCode.ARCS_UNAVAILABLE and "too few surface points" in outcome.reason
+    assert h.plant.moves == []
+    h2 = Harness()
+    h2.plant.ahrs_stall_at_s = 0.0
+    h2.clock.advance(0.5)
+    outcome2 = h2.run(ScanSpec(z_mm=(105.4,)))
+    assert outcome2.fault_code is FaultCode.AHRS_STALE and outcome2.end_state == "not moved"
+    assert h2.plant.moves == [] and not h2.plant.quick_stopped
+
+
+@pytest.mark.timeout(60)
+def test_no_contact_aborts_and_goes_home() -> None:
+    h = Harness(params=PlantParams(center_y_mm=PHANTOM_ARC.center_y_mm - 25.0))
+    outcome = h.run(ScanSpec(z_mm=(105.4,)))
+    assert outcome.fault_code is FaultCode.NO_CONTACT and outcome.end_state == "home"
+    assert h.plant.max_true_force_n == 0.0
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(("mode", "valid", "homed"), [
+    (HomingMode.IF_INVALID, False, 1), (HomingMode.IF_INVALID, True, 0),
+    (HomingMode.ALWAYS, True, 1), (HomingMode.NEVER, False, 0)])
+def test_homing_is_configurable(mode: HomingMode, valid: bool, homed: int) -> None:
+    h = Harness(config=ControlConfig(homing=mode))
+    h.plant.positions_valid = valid
+    outcome = h.run(ScanSpec(z_mm=(105.4,), theta_from_deg=80.0, theta_to_deg=100.0))
+    assert outcome.status is ScanStatusCode.COMPLETE
+    assert h.plant.homed_count == homed
+
+
+def test_scan_spec_and_force_ref_are_validated() -> None:
+    with pytest.raises(InputError, match="at least one Z"):
+        ScanSpec(z_mm=())
+    with pytest.raises(InputError, match="δθ"):
+        ScanSpec(z_mm=(100.0,), dtheta_deg=0.0)
+    with pytest.raises(InputError, match="F_ref"):
+        Harness().run(ScanSpec(z_mm=(100.0,), force_ref_n=8.0))
+
+
+@pytest.mark.timeout(60)
+def test_scan_at_a_requested_force_and_speed() -> None:
+    h = Harness()
+    outcome = h.run(ScanSpec(z_mm=(105.4,), theta_from_deg=60.0, theta_to_deg=110.0, dtheta_deg=1.0,
+                             force_ref_n=3.5, theta_speed_deg_s=10.0))
+    assert outcome.status is ScanStatusCode.COMPLETE and outcome.force is not None
+    assert abs(outcome.force.mean_n - 3.5) <= 0.05 and outcome.force_ref_n == 3.5
+    assert outcome.slices[0].n_steps >= 50.0 / 10.0 * 50   # 5 s of sweep at 50 Hz
+
+
+# ----------------------------------------------------------------------------- stiffness (§3.1, Eq. 20)
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(("k_n_per_mm", "limited"), [(0.676, True), (0.3, False)])
+def test_stiffness_within_ten_percent_of_the_plant(k_n_per_mm: float, limited: bool) -> None:
+    clock = ManualClock()
+    plant = Plant(clock, ROBOT, PlantParams(stiffness_n_per_mm=k_n_per_mm, ft_noise_n=0.01))
+    cfg = ControlConfig()
+    out = run_stiffness(plant, clock, cfg, ROBOT, GravityModel(0.15), z_mm=105.4, push_mm=10.0)
+    assert out.ok, out.reason
+    assert out.stiffness_n_per_mm is not None and out.push_mm is not None and out.force_final_n is not None
+    assert abs(out.stiffness_n_per_mm - k_n_per_mm) <= 0.1 * k_n_per_mm
+    assert out.limited_by_force is limited
+    if limited:   # 10 mm of 0.676 N/mm would be 6.8 N: the push stops at 90 % of the 6 N limit
+        assert out.push_mm < 10.0 and out.force_final_n <= cfg.force_limit_n
+    else:
+        assert out.push_mm == pytest.approx(10.0, abs=0.1)
+    assert out.force_initial_n is not None and abs(out.force_initial_n) < cfg.force_contact_n
+    assert plant.max_true_force_n < cfg.force_limit_n
+    assert plant.pos["r"] == pytest.approx(R_MAX, abs=0.1)        # lifted off at the end
+    thetas = {round(p.theta_deg, 6) for _, p in plant.sent}
+    assert thetas == {90.0} and {p.psi_deg for _, p in plant.sent} == {0.0}
+
+
+@pytest.mark.timeout(60)
+def test_stiffness_routine_aborts_safely_on_a_stale_ft_stream() -> None:
+    clock = ManualClock()
+    plant = Plant(clock, ROBOT)
+    cfg = ControlConfig()
+    sent_count: list[int] = []
+
+    def on_cycle(report: object) -> None:
+        sent_count.append(1)
+        if len(sent_count) == 200:
+            plant.ft_stall_at_s = clock.now_s()
+
+    out = run_stiffness(plant, clock, cfg, ROBOT, GravityModel(0.15), z_mm=105.4, on_cycle=on_cycle)
+    assert not out.ok and out.fault_code is FaultCode.FT_STALE
+    assert plant.contact_force_n() == 0.0 and plant.quick_stopped
