@@ -94,7 +94,13 @@ class AhrsStats:
 
 
 class AhrsDriver:
-    """A myAHRS+ on a serial port, streaming roll/pitch/yaw at ``rate_hz`` (Hz)."""
+    """A myAHRS+ on a serial port, streaming roll/pitch/yaw at ``rate_hz`` (Hz).
+
+    The sensor can only divide its maximum rate (100 Hz) by an integer, so the rate it runs at
+    is the nearest ``max_rate / N``; ``self.rate_hz`` and ``self.divider`` say which. Raises
+    DeviceConnectionError if the port cannot be opened or a start-up request is refused, and
+    DeviceTimeoutError if the sensor does not answer within ``timeout_s`` (s).
+    """
 
     def __init__(self, port: str, baudrate: int = DEFAULT_BAUDRATE, rate_hz: float = DEFAULT_MAX_RATE_HZ,
                  timeout_s: float = 2.0) -> None:
