@@ -19,7 +19,7 @@ joint, the limit and the θ). Angles in the public API are degrees, lengths mm.
 from __future__ import annotations
 
 import enum
-import json
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -72,7 +72,7 @@ class PlannedPose:
     y_mm: float
     phi_deg: float
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_json(self) -> dict[str, Any]:
         """The pose as the ``plan --json`` pose object."""
         return {"theta_deg": self.theta_deg, "r_mm": self.r_mm, "psi_deg": self.psi_deg,
                 "arc": self.arc, "x_mm": self.x_mm, "y_mm": self.y_mm, "phi_deg": self.phi_deg}
@@ -86,14 +86,23 @@ class Plan:
     probe_offset_mm: float
     poses: tuple[PlannedPose, ...] = field(repr=False)
 
-    def to_dict(self) -> dict[str, Any]:
+    def __post_init__(self) -> None:
+        if not self.poses:
+            raise PlanningError("a plan needs at least one pose")
+        steps = np.diff(self._theta_key)
+        if (steps <= 0.0).any():
+            raise PlanningError("a plan's θ must run monotonically in one direction")
+
+    @functools.cached_property
+    def _theta_key(self) -> np.ndarray[Any, Any]:
+        # θ (deg) times the sweep's direction: increasing along the sweep, for bisection
+        thetas = np.array([p.theta_deg for p in self.poses])
+        return thetas if thetas[-1] >= thetas[0] else -thetas
+
+    def to_json(self) -> dict[str, Any]:
         """The ``plan --json`` object: ``{"method", "probe_offset_mm", "poses": [...]}``."""
         return {"method": str(self.method), "probe_offset_mm": self.probe_offset_mm,
-                "poses": [p.to_dict() for p in self.poses]}
-
-    def to_json(self) -> str:
-        """:meth:`to_dict` serialised as one JSON object."""
-        return json.dumps(self.to_dict(), allow_nan=False)
+                "poses": [p.to_json() for p in self.poses]}
 
 
 # --------------------------------------------------------------------------- θ grid and arcs
@@ -327,10 +336,8 @@ def interpolate(plan: Plan, theta_deg: float) -> PlannedPose:
     x, y, φ by forward kinematics, the arc of the pose at or before θ in sweep order. Raises
     :class:`PlanningError` outside the planned range."""
     poses = plan.poses
-    thetas = np.array([p.theta_deg for p in poses])
-    sign = 1.0 if thetas[-1] >= thetas[0] else -1.0
-    key = sign * thetas
-    t = sign * theta_deg
+    key = plan._theta_key
+    t = theta_deg if poses[-1].theta_deg >= poses[0].theta_deg else -theta_deg
     if not (key[0] - _GRID_TOL_DEG <= t <= key[-1] + _GRID_TOL_DEG):
         lo, hi = sorted((poses[0].theta_deg, poses[-1].theta_deg))
         limit = lo if theta_deg < lo else hi

@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     arcs = load_arcs(args.arcs)
     plan = plan_sweep(arcs, theta_from, theta_to, dtheta, method=args.method, robot=robot)
     if args.json:
-        print_json(plan.to_dict())
+        print_json(plan.to_json())
     else:
         _print_table(plan)
     return 0

@@ -392,7 +392,15 @@ def test_interpolate_reverse_plan_and_out_of_range() -> None:
 
 
 def test_plan_json_shape() -> None:
-    doc = json.loads(_plan().to_json())
+    doc = json.loads(json.dumps(_plan().to_json(), allow_nan=False))
     assert set(doc) == {"method", "probe_offset_mm", "poses"}
     assert doc["method"] == "exact" and doc["probe_offset_mm"] == 30.0
     assert set(doc["poses"][0]) == {"theta_deg", "r_mm", "psi_deg", "arc", "x_mm", "y_mm", "phi_deg"}
+
+
+def test_plan_rejects_empty_and_non_monotone_poses() -> None:
+    poses = _plan().poses
+    with pytest.raises(PlanningError):
+        Plan(PlanMethod.EXACT, 30.0, ())
+    with pytest.raises(PlanningError):
+        Plan(PlanMethod.EXACT, 30.0, (poses[0], poses[2], poses[1]))
