@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import threading
 import time
 from collections.abc import Sequence
@@ -63,11 +64,14 @@ def bench_render(rows: list[list[Any]], n_frames: int) -> None:
         rng = np.random.default_rng(0)
         render_bmode(profiles, depth_mm=DEPTH_MM, n_samples=n_samples, rng=rng)  # texture cache
         times = []
+        cpu0 = time.process_time()
         for _ in range(n_frames):
             t0 = time.perf_counter()
             render_bmode(profiles, depth_mm=DEPTH_MM, n_samples=n_samples, rng=rng)
             times.append(time.perf_counter() - t0)
+        cpu_ms = 1e3 * (time.process_time() - cpu0) / n_frames
         mean, p95 = _stats_ms(times)
+        rows.append(["render CPU time mean", f"{n_samples}x127", cpu_ms, "ms", n_frames])
         rows.append(["render time mean", f"{n_samples}x127", mean, "ms", n_frames])
         rows.append(["render time p95", f"{n_samples}x127", p95, "ms", n_frames])
         rows.append(["render rate", f"{n_samples}x127", 1e3 / mean, "fps", n_frames])
@@ -80,14 +84,16 @@ def bench_thickness(rows: list[list[Any]], n_frames: int) -> dict[str, Any]:
     for label, params in (("normal image", BmodeParams()), ("poor image", _poor_params())):
         rng = np.random.default_rng(42)
         errors, sup_errors, times, rejected = [], [], [], 0
+        cpu_s = 0.0
         for _ in range(n_frames):
             case = _random_case(rng)
             profiles = layered_profiles(fat_mm=case["fat_mm"], muscle_mm=case["muscle_mm"], radius_mm=case["radius_mm"],
                                         tilt_deg=case["tilt_deg"], gel_mm=case["gel_mm"])
             img = render_bmode(profiles, depth_mm=DEPTH_MM, n_samples=512, rng=rng, params=params)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             est = measure_thickness(img, dz, dx)
             times.append(time.perf_counter() - t0)
+            cpu_s += time.process_time() - c0
             if est.accepted and est.thickness_mm is not None and est.superficial_depth_mm is not None:
                 errors.append(est.thickness_mm - case["muscle_mm"])
                 sup_errors.append(est.superficial_depth_mm - (case["gel_mm"] + SKIN_MM + case["fat_mm"]))
@@ -95,6 +101,7 @@ def bench_thickness(rows: list[list[Any]], n_frames: int) -> dict[str, Any]:
                 rejected += 1
         err = np.asarray(errors)
         mean, p95 = _stats_ms(times)
+        rows.append(["thickness CPU time mean", label, 1e3 * cpu_s / n_frames, "ms", n_frames])
         rows.append(["thickness time mean", label, mean, "ms", n_frames])
         rows.append(["thickness time p95", label, p95, "ms", n_frames])
         rows.append(["thickness bias", label, float(err.mean()), "mm", len(err)])
@@ -172,7 +179,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     bench_render(rows, args.frames)
     accuracy = bench_thickness(rows, args.frames)
     bench_stream(rows, args.stream_s)
-    report("ultrasound", COLUMNS, rows, extra={"accuracy": accuracy})
+    load = os.getloadavg()[0]
+    report("ultrasound", COLUMNS, rows, extra={"accuracy": accuracy, "loadavg_1min": load})
+    print(f"(1-min load average during the run: {load:.1f} on {os.cpu_count()} CPUs; wall times include waiting)")
     return 0
 
 

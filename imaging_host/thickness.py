@@ -205,18 +205,19 @@ def _best_pair(profile: npt.NDArray[np.float32], ridges: list[_Ridge], dz: float
                p: ThicknessParams) -> tuple[_Ridge, _Ridge, float] | None:
     """The highest-scoring plausible (superficial, deep) ridge pair and the muscle level between them."""
     gap = round(p.ridge_halfwidth_mm / dz)
+    prefix = np.concatenate(([0.0], np.cumsum(profile, dtype=np.float64)))  # O(1) mean of any row range
     best: tuple[float, _Ridge, _Ridge, float] | None = None
     for i, s in enumerate(ridges):
         if s.row * dz < p.min_superficial_mm:
             continue
+        brightest_inside = -math.inf
         for d in ridges[i + 1:]:
+            inside_max, brightest_inside = brightest_inside, max(brightest_inside, d.height)
             thickness = (d.row - s.row) * dz
-            if not p.min_thickness_mm <= thickness <= p.max_thickness_mm:
+            lo, hi = s.row + gap, d.row - gap
+            if not p.min_thickness_mm <= thickness <= p.max_thickness_mm or hi <= lo:
                 continue
-            inside = profile[s.row + gap:d.row - gap]
-            if inside.size == 0:
-                continue
-            muscle = float(np.median(inside))
+            muscle = float(prefix[hi] - prefix[lo]) / (hi - lo)
             rise_s, rise_d = s.height - muscle, d.height - muscle
             if min(rise_s, rise_d) < p.min_ridge_height:
                 continue
@@ -226,7 +227,7 @@ def _best_pair(profile: npt.NDArray[np.float32], ridges: list[_Ridge], dz: float
                 continue  # brighter tissue above the fascia or below the deep boundary than inside: not muscle
             # A ridge inside rising more than half as high as the weaker boundary means this pair skips a
             # boundary (e.g. skin entry echo + bone with the fascia in between); fibre streaks stay lower.
-            intruder = max(0.0, float(inside.max()) - muscle - 0.5 * min(rise_s, rise_d))
+            intruder = max(0.0, inside_max - muscle - 0.5 * min(rise_s, rise_d))
             score = rise_s + rise_d + fat_contrast + shadow_contrast - 3.0 * intruder
             if best is None or score > best[0]:
                 best = (score, s, d, muscle)

@@ -66,6 +66,7 @@ class IgtlCounters:
     clients_total: int        # since start
     client_errors: int        # clients dropped on a send error or timeout
     render_s_total: float     # time spent rendering + packing
+    render_errors: int        # frames not sent because the world or the renderer raised (see ``last_error``)
 
 
 class _Client:
@@ -143,6 +144,7 @@ class IgtlEmulator:
         self._counts: dict[str, float] = {f: 0 for f in IgtlCounters.__dataclass_fields__}
         self._clients: list[_Client] = []
         self._stalled = False
+        self._last_error = ""
         self._stop = threading.Event()
         self._listener: socket.socket | None = None
         self._threads: list[threading.Thread] = []
@@ -245,6 +247,12 @@ class IgtlEmulator:
             counts["clients_connected"] = len(self._clients)
         return IgtlCounters(**{k: (v if k == "render_s_total" else int(v)) for k, v in counts.items()})  # type: ignore[arg-type]
 
+    @property
+    def last_error(self) -> str:
+        """The last render error (empty if none)."""
+        with self._lock:
+            return self._last_error
+
     def _count(self, name: str, n: float = 1) -> None:
         with self._lock:
             self._counts[name] += n
@@ -296,7 +304,16 @@ class IgtlEmulator:
                 continue
             if not clients:
                 continue
-            data = self._render_message()
+            try:
+                data = self._render_message()
+            except Exception as exc:  # a world/render bug must not end the stream silently: log, count, go on
+                text = f"{type(exc).__name__}: {exc}"
+                with self._lock:
+                    self._counts["render_errors"] += 1
+                    repeated, self._last_error = text == self._last_error, text
+                if not repeated:  # once per distinct error, not 30 tracebacks a second
+                    log.exception("IGTL frame render failed")
+                continue
             for c in clients:
                 try:
                     c.frames.put_nowait(data)

@@ -349,3 +349,22 @@ def test_emulator_lifecycle(world: LayeredWorld, robot: Robot) -> None:
         emu.stop()
     with pytest.raises(ValueError):
         IgtlEmulator(world, robot, fps=0.0)
+
+
+class _BrokenWorld(LayeredWorld):
+    def beam_profiles(self, n_lines: int, aperture_mm: float, depth_mm: float) -> tuple[BeamProfile, ...]:
+        raise RuntimeError("phantom not loaded")
+
+
+@pytest.mark.timeout(60)
+def test_render_errors_are_counted_and_the_server_keeps_serving(
+        robot: Robot, make_client: Callable[..., IgtlProbeClient]) -> None:
+    emu = IgtlEmulator(_BrokenWorld(), robot)
+    emu.start()
+    try:
+        client = make_client(emu.port)
+        _wait(lambda: emu.counters().render_errors >= 3)
+        assert "phantom not loaded" in emu.last_error
+        assert client.connected and client.stats().frames_received == 0
+    finally:
+        emu.stop()
