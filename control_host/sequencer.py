@@ -20,6 +20,7 @@ import math
 import statistics
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from control_host.clock import Clock
 from control_host.config import ControlConfig, HomingMode
@@ -44,7 +45,7 @@ from control_host.safety import (
     outside_limits,
 )
 from shared_schema.errors import DeviceError, InputError, SarcoscanError
-from shared_schema.messages import Arc, JointPose, ScanPhase
+from shared_schema.messages import Arc, ControlState, JointPose, ScanPhase
 from shared_schema.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -150,6 +151,27 @@ class ScanOutcome:
     duration_s: float
     end_state: str                        # "home", "retracted, quick-stopped", "quick-stopped", "not moved"
 
+    def summary(self) -> dict[str, Any]:
+        """The control side of the scan summary (DESIGN §6 keys: force, psi_tracking_error_deg, loop, slices)."""
+        force = self.force
+        return {
+            "status": self.status.value, "reason": self.reason,
+            "fault_code": self.fault_code.value if self.fault_code is not None else None,
+            "force": {"ref_n": self.force_ref_n, "mean_n": force.mean_n if force else None,
+                      "std_n": force.std_n if force else None, "max_n": force.max_n if force else None},
+            "psi_tracking_error_deg": {"mean": self.psi_error_mean_deg, "max": self.psi_error_max_deg},
+            "loop": {"rate_hz": self.loop.rate_hz, "period_p99_ms": self.loop.period_p99_ms,
+                     "overruns": self.loop.overruns},
+            "slices": [{"z_mm": s.z_mm, "status": s.status.value, "reason": s.reason, "n_steps": s.n_steps,
+                        "theta_range_deg": ([s.theta_first_deg, s.theta_last_deg]
+                                            if s.theta_first_deg is not None else None),
+                        "force": ({"mean_n": s.force.mean_n, "std_n": s.force.std_n, "max_n": s.force.max_n}
+                                  if s.force else None),
+                        "psi_tracking_error_deg": {"mean": s.psi_error_mean_deg, "max": s.psi_error_max_deg}}
+                       for s in self.slices],
+            "duration_s": self.duration_s, "end_state": self.end_state,
+        }
+
 
 @dataclass(frozen=True)
 class SequencerCycle:
@@ -159,6 +181,19 @@ class SequencerCycle:
     slice_index: int
     phase: ScanPhase
     force_ref_n: float
+
+
+def control_state(cycle: SequencerCycle, rig_id: str, sender: str, scan_id: str, seq: int,
+                  stamp_ns: int) -> ControlState:
+    """The ControlState message of one cycle (the node publishes it; ``stamp_ns`` epoch ns)."""
+    r = cycle.report
+    measured = r.measurements.joints if r.measurements.joints is not None else r.command.pose
+    return ControlState(
+        rig_id=rig_id, sender=sender, seq=seq, stamp_ns=stamp_ns, scan_id=scan_id, cycle=r.cycle,
+        phase=cycle.phase, commanded=r.sent if r.sent is not None else r.command.pose, measured=measured,
+        planned=r.command.planned, psi_ahrs_deg=r.feedback.psi_ahrs_deg, force_raw_n=r.feedback.force_axial_n,
+        force_comp_n=r.feedback.force_comp_n, force_ref_n=cycle.force_ref_n, loop_period_ms=r.period_s * 1e3,
+        overruns=r.overruns, safety=r.verdict.state, safety_reason=r.verdict.reason)
 
 
 class _Abort(Exception):

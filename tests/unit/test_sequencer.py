@@ -11,10 +11,18 @@ from control_host.clock import ManualClock
 from control_host.config import ControlConfig, HomingMode
 from control_host.gravity import GravityModel
 from control_host.safety import ExternalSignals, FaultCode, outside_limits
-from control_host.sequencer import ScanOutcome, ScanSequencer, ScanSpec, ScanStatusCode, SequencerCycle
+from control_host.sequencer import (
+    ScanOutcome,
+    ScanSequencer,
+    ScanSpec,
+    ScanStatusCode,
+    SequencerCycle,
+    control_state,
+)
 from control_host.stiffness import run_stiffness
+from shared_schema.codec import decode, encode
 from shared_schema.errors import FitError, InputError, PlanningError
-from shared_schema.messages import Arc, ScanPhase
+from shared_schema.messages import Arc, ControlState, SafetyState, ScanPhase
 from shared_schema.robot import load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_planner
 
@@ -91,6 +99,13 @@ def test_two_slice_scan_completes_and_reports_per_slice_stats() -> None:
     states = {c.phase for c in h.cycles}
     assert states == {ScanPhase.APPROACH, ScanPhase.SWEEP, ScanPhase.LIFT_OFF}
     assert all(c.force_ref_n == 2.5 for c in h.cycles)
+    # what the node publishes: a ControlState per cycle and the summary, both wire-ready
+    msg = control_state(h.cycles[300], "rig0", "control", "scan-1", 300, 1_700_000_000_000_000_000)
+    assert decode(encode(msg), ControlState) == msg
+    assert msg.safety is SafetyState.OK and msg.force_ref_n == 2.5 and msg.loop_period_ms == pytest.approx(20.0)
+    summary = outcome.summary()
+    assert summary["force"]["ref_n"] == 2.5 and summary["loop"]["overruns"] == 0
+    assert summary["slices"][1]["theta_range_deg"][0] == pytest.approx(45.0, abs=0.3)
 
 
 @pytest.mark.timeout(60)
