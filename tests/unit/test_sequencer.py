@@ -10,6 +10,8 @@ import pytest
 from control_host.clock import ManualClock
 from control_host.config import ControlConfig, HomingMode
 from control_host.gravity import GravityModel
+from control_host.loop import PlanLike
+from control_host.planner import Plan, plan_sweep
 from control_host.safety import ExternalSignals, FaultCode, outside_limits
 from control_host.sequencer import (
     ScanOutcome,
@@ -34,7 +36,7 @@ class Harness:
     """A plant, a sequencer and everything they report."""
 
     def __init__(self, config: ControlConfig | None = None, params: PlantParams | None = None,
-                 planner: Callable[..., RefPlan] | None = None,
+                 planner: Callable[..., PlanLike] | None = None,
                  arc_source: Callable[[float], tuple[Arc, ...]] | None = None,
                  on_cycle: Callable[[Harness, SequencerCycle], None] | None = None) -> None:
         self.clock = ManualClock()
@@ -279,3 +281,19 @@ def test_stiffness_routine_aborts_safely_on_a_stale_ft_stream() -> None:
     out = run_stiffness(plant, clock, cfg, ROBOT, GravityModel(0.15), z_mm=105.4, on_cycle=on_cycle)
     assert not out.ok and out.fault_code is FaultCode.FT_STALE
     assert plant.contact_force_n() == 0.0 and plant.quick_stopped
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("method", ["exact", "paper"])
+def test_the_real_planner_drives_the_sequencer(method: str) -> None:
+    def planner(arcs: tuple[Arc, ...], a: float, b: float, d: float) -> Plan:
+        return plan_sweep(arcs, a, b, d, method=method, robot=ROBOT)
+
+    reference = exact_planner(ROBOT)((PHANTOM_ARC,), 45.0, 127.0, 0.5)
+    real = plan_sweep((PHANTOM_ARC,), 45.0, 127.0, 0.5, method="exact", robot=ROBOT)
+    # the plant's geometry and the planner's agree (the plant is a fair judge of normality)
+    assert max(abs(p.r_mm - q.r_mm) for p, q in zip(reference.poses, real.poses, strict=True)) < 1e-6
+    h = Harness(planner=planner)
+    outcome = h.run(ScanSpec(z_mm=(105.4,)))
+    assert outcome.status is ScanStatusCode.COMPLETE, outcome.reason
+    assert outcome.force is not None and abs(outcome.force.mean_n - 2.5) <= 0.05 and outcome.force.std_n <= 0.1
