@@ -115,6 +115,7 @@ class Epos4Axis:
         self._controlword = int(Command.DISABLE_VOLTAGE)
         self._target_inc = self._position_inc
         self._profile_velocity_rpm: int | None = None
+        self.identity: dict[str, Any] = {}
 
     def __repr__(self) -> str:
         return f"<Epos4Axis {self.joint} node {self.spec.node_id}>"
@@ -133,8 +134,10 @@ class Epos4Axis:
             raise DeviceConnectionError(
                 f"{self.joint} drive (node {self.spec.node_id}) is not a CiA 402 drive "
                 f"(0x1000 = 0x{device_type:08X}); check the node id")
-        return {"device_type": device_type, "name": self._sdo_read(Obj.DEVICE_NAME),
-                "software_version": self._sdo_read(Obj.SOFTWARE_VERSION)}
+        self.identity = {"device_type": device_type, "name": self._sdo_read(Obj.DEVICE_NAME),
+                         "hardware_version": self._sdo_read(Obj.HARDWARE_VERSION),
+                         "software_version": self._sdo_read(Obj.SOFTWARE_VERSION)}
+        return self.identity
 
     def configure(self, master_heartbeat_ms: int, consumer_ms: int, producer_ms: int) -> None:
         """In PRE-OPERATIONAL: map RPDO1/TPDO1, write limits, profile ramps and heartbeats (SDO)."""
@@ -444,6 +447,7 @@ class Epos4Bus:
     def __init__(self, robot: Robot, can_kwargs: Mapping[str, Any], joints: Iterable[str] = JOINT_NAMES) -> None:
         self.robot = robot
         self.can_kwargs = dict(can_kwargs)
+        self.can_kwargs.setdefault("bitrate", robot.can.bitrate)  # ignored by socketcand / virtual
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         self.axes: dict[str, Epos4Axis] = {name: Epos4Axis(self, robot.joint(name)) for name in joints}

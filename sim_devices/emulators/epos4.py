@@ -38,6 +38,7 @@ from canopen import SdoAbortedError
 from canopen.pdo import PdoMap
 
 from shared_schema.endpoints import CanEndpoint
+from shared_schema.errors import ConfigError
 from shared_schema.robot import JOINT_NAMES, CanSpec, JointSpec, Robot
 from sim_devices.emulators.epos4_od import (
     SECONDS_PER_MINUTE,
@@ -184,7 +185,7 @@ class Epos4Drive:
     def __init__(self, spec: JointSpec, can_spec: CanSpec, hub: BusHub, channel: str,
                  speed_scale: float = 1.0) -> None:
         if not (speed_scale > 0.0 and math.isfinite(speed_scale)):
-            raise ValueError(f"speed_scale must be a finite number > 0, got {speed_scale}")
+            raise ConfigError(f"speed_scale must be a finite number > 0, got {speed_scale}")
         self.spec = spec
         self.node_id = spec.node_id
         self.speed_scale = speed_scale
@@ -290,8 +291,9 @@ class Epos4Drive:
                 if self.mode == Mode.PROFILE_POSITION:
                     if self._set_point_ack:
                         sw |= Sw.SET_POINT_ACK
-                    if self._ppm_target is None and self._ppm_pending is None:
-                        sw |= Sw.TARGET_REACHED
+                    halted = bool(self._cw & Cw.HALT) and self.velocity_inc_s == 0.0
+                    if halted or (self._ppm_target is None and self._ppm_pending is None):
+                        sw |= Sw.TARGET_REACHED  # with halt: "velocity reached zero" (CiA 402)
                 elif self.mode == Mode.CYCLIC_SYNC_POSITION:
                     sw |= Sw.SET_POINT_ACK
             elif self.state in (State.SWITCHED_ON, State.READY_TO_SWITCH_ON, State.SWITCH_ON_DISABLED):

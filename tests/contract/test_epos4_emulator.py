@@ -8,6 +8,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import canopen
 import pytest
@@ -15,7 +16,7 @@ from canopen.profiles.p402 import BaseNode402
 
 from shared_schema.robot import Robot, load_robot
 from sim_devices.emulators.epos4 import DriveBusEmulator, State
-from sim_devices.emulators.epos4_od import DEVICE_TYPE_CIA402, build_od
+from sim_devices.emulators.epos4_od import DEVICE_TYPE_CIA402, build_od, export_eds
 
 SPEED_SCALE = 10.0
 MASTER_ID = 0x7F
@@ -274,3 +275,79 @@ def test_can_silent_node_neither_talks_nor_listens(emulator: DriveBusEmulator, n
     node.sdo.RESPONSE_TIMEOUT = 1.0
     assert node.sdo[0x1000].raw == DEVICE_TYPE_CIA402
     assert node.nmt.wait_for_heartbeat(2.0) == "OPERATIONAL"
+
+
+@pytest.mark.timeout(60)
+def test_heartbeat_producer_follows_0x1017(emulator: DriveBusEmulator, network: canopen.Network,
+                                           robot: Robot) -> None:
+    node = _node402(network, robot, "theta")
+    beats: list[float] = []
+    node.nmt.add_heartbeat_callback(lambda state: beats.append(time.monotonic()))
+    node.sdo[0x1017].raw = 20
+    time.sleep(0.1)
+    beats.clear()
+    time.sleep(1.0)
+    assert len(beats) >= 25, f"{len(beats)} heartbeats in 1 s at a 20 ms period"
+    node.sdo[0x1017].raw = 0
+    time.sleep(0.1)
+    beats.clear()
+    time.sleep(0.3)
+    assert beats == [], "0x1017 = 0 stops the heartbeat"
+
+
+@pytest.mark.timeout(60)
+def test_csp_is_bounded_by_the_velocity_limit(emulator: DriveBusEmulator, network: canopen.Network,
+                                              robot: Robot) -> None:
+    spec = robot.joint("theta")
+    node = _node402(network, robot, "theta")
+    _configure(node, network)
+    home = spec.to_counts(spec.home)
+    _send(node, 0x06, home)
+    node.state = "OPERATION ENABLED"
+    node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+    jump_deg = 60.0
+    goal = spec.to_counts(spec.home + jump_deg)
+    t0 = time.monotonic()
+    _send(node, CW_ENABLE, goal)
+    _wait(lambda: node.tpdo_values[0x6064] == goal, what="CSP to reach a far target")
+    elapsed = time.monotonic() - t0
+    # the drive may not go faster than 0x607F (scaled): a slow machine only makes this longer
+    assert elapsed >= 0.9 * jump_deg / (spec.max_velocity * SPEED_SCALE)
+
+
+@pytest.mark.timeout(60)
+def test_ppm_relative_and_halt(emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
+    spec = robot.joint("r")
+    node = _node402(network, robot, "r")
+    _configure(node, network)
+    node.state = "OPERATION ENABLED"
+    node.op_mode = "PROFILED POSITION"
+    home = spec.to_counts(spec.home)
+    step = -spec.to_counts(5.0)
+    cw_relative = 0x40
+    _send(node, CW_ENABLE | CW_NEW_SET_POINT | cw_relative, step)
+    _wait(lambda: bool(node.statusword & SW_ACK))
+    _send(node, CW_ENABLE | cw_relative, step)
+    _wait(lambda: bool(node.statusword & SW_TARGET_REACHED) and not node.statusword & SW_ACK, what="arrival")
+    assert node.tpdo_values[0x6064] == home + step
+    # halt (bit 8) mid-move: the drive stops short of the target and reports target reached (stopped)
+    far = spec.to_counts(spec.min)
+    _send(node, CW_ENABLE | CW_NEW_SET_POINT, far)
+    _wait(lambda: bool(node.statusword & SW_ACK))
+    _send(node, CW_ENABLE)
+    _wait(lambda: node.tpdo_values[0x6064] < home + step, what="motion")
+    _send(node, CW_ENABLE | 0x100)
+    _wait(lambda: bool(node.statusword & SW_TARGET_REACHED), what="halt to report standstill")
+    time.sleep(0.05)  # let the TPDO that carried the bit finish updating the cached position
+    stopped = node.tpdo_values[0x6064]
+    time.sleep(0.1)
+    assert far < node.tpdo_values[0x6064] == stopped < home + step
+
+
+def test_exported_eds_round_trips(tmp_path: Path, robot: Robot) -> None:
+    spec = robot.joint("psi")
+    path = export_eds(spec, tmp_path / "epos4_psi.eds")
+    od = canopen.import_od(str(path), node_id=spec.node_id)
+    assert od[0x1000].default == DEVICE_TYPE_CIA402
+    assert od[0x607D][2].default == spec.to_counts(spec.max)
+    assert {0x6040, 0x6041, 0x6060, 0x6061, 0x6064, 0x607A, 0x1016, 0x1017, 0x1A00} <= set(od.keys())
