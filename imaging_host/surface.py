@@ -124,8 +124,8 @@ class SurfaceParams:
 class _FrameSurface:
     """One frame's thigh points (after outliers) and its reference profile, robot mm."""
 
-    x_mm: FloatArray
-    y_mm: FloatArray
+    points: _BandPoints
+    origin_mm: tuple[float, float]   # the camera's X, Y: where the rays start
     profile_x_mm: FloatArray
     profile_y_mm: FloatArray
     n_band: int
@@ -148,6 +148,24 @@ def band_points(frame: DepthImage, z_mm: float, band_mm: float) -> tuple[FloatAr
     Computes Z for the whole frame first (one multiply-add in float32) and X, Y only for the
     pixels in the band, which is what keeps a 640×480 frame within a few milliseconds.
     """
+    band = _band(frame, z_mm, band_mm)
+    return band.x_mm, band.y_mm
+
+
+@dataclass(frozen=True, eq=False)
+class _BandPoints:
+    """Band points (robot X, Y in mm) with the X-Y direction of the ray each was seen along."""
+
+    x_mm: FloatArray
+    y_mm: FloatArray
+    ray_x: FloatArray
+    ray_y: FloatArray
+
+    def take(self, mask: npt.NDArray[np.bool_]) -> _BandPoints:
+        return _BandPoints(self.x_mm[mask], self.y_mm[mask], self.ray_x[mask], self.ray_y[mask])
+
+
+def _band(frame: DepthImage, z_mm: float, band_mm: float) -> _BandPoints:
     rx, ry, rz = frame.camera.robot_rays()
     tx, ty, tz = frame.camera.position_mm
     d = frame.depth_mm.astype(np.float32)
@@ -157,7 +175,9 @@ def band_points(frame: DepthImage, z_mm: float, band_mm: float) -> tuple[FloatAr
     # depth 0 gives offset |z - tz|; exclude it explicitly in case that is inside the band
     idx = np.flatnonzero((offset <= np.float32(band_mm)) & (frame.depth_mm != 0))
     dd = frame.depth_mm.ravel()[idx].astype(np.float64)
-    return tx + dd * rx.ravel()[idx], ty + dd * ry.ravel()[idx]
+    ray_x = rx.ravel()[idx].astype(np.float64)
+    ray_y = ry.ravel()[idx].astype(np.float64)
+    return _BandPoints(tx + dd * ray_x, ty + dd * ray_y, ray_x, ray_y)
 
 
 def view_z_range_mm(frame: DepthImage) -> tuple[float, float] | None:
@@ -290,13 +310,15 @@ def _outliers(x: FloatArray, y: FloatArray, prof_x: FloatArray, prof_y: FloatArr
     return np.asarray(np.abs(normal_residual - med) > max(k * sigma, min_mm))
 
 
-def _frame_surface(x: FloatArray, y: FloatArray, z_mm: float, p: SurfaceParams) -> _FrameSurface:
+def _frame_surface(band: _BandPoints, origin_mm: tuple[float, float], z_mm: float,
+                   p: SurfaceParams) -> _FrameSurface:
     """One frame's band points → its thigh points without outliers, and its reference profile."""
+    x, y = band.x_mm, band.y_mm
     thigh, prof_x, prof_y = _select_thigh(x, y, z_mm, p)
-    tx, ty = x[thigh], y[thigh]
-    outlier = _outliers(tx, ty, prof_x, prof_y, p.outlier_k, p.min_outlier_mm)
-    return _FrameSurface(x_mm=tx[~outlier], y_mm=ty[~outlier], profile_x_mm=prof_x, profile_y_mm=prof_y,
-                         n_band=int(x.size), n_not_thigh=int(x.size - tx.size),
+    kept = band.take(thigh)
+    outlier = _outliers(kept.x_mm, kept.y_mm, prof_x, prof_y, p.outlier_k, p.min_outlier_mm)
+    return _FrameSurface(points=kept.take(~outlier), origin_mm=origin_mm, profile_x_mm=prof_x,
+                         profile_y_mm=prof_y, n_band=int(x.size), n_not_thigh=int(x.size - kept.x_mm.size),
                          n_outliers=int(np.count_nonzero(outlier)))
 
 
@@ -327,14 +349,29 @@ def _binning_circle(surfaces: Sequence[_FrameSurface]) -> tuple[float, float, fl
     return float(cx), float(cy), float(r)
 
 
-def _surface_bins(x: FloatArray, y: FloatArray, circle: tuple[float, float, float] | None,
-                  bin_mm: float) -> IntArray:
-    """Bin index of each point along the surface, increasing with X, each bin ~``bin_mm`` long."""
+def _surface_bins(points: _BandPoints, origin_mm: tuple[float, float],
+                  circle: tuple[float, float, float] | None, bin_mm: float) -> IntArray:
+    """Bin index of each point along the surface, increasing with X, each bin ~``bin_mm`` long.
+
+    A point is binned by where its *ray* meets the provisional circle, not by where its noisy
+    depth put it: depth noise moves a point along its ray, so binning by the point itself would
+    sort the points by their noise where the rays graze the flanks (the farther, deeper points
+    landing in the outer bins) and pull the flanks inwards. Binning by the ray keeps each bin's
+    mean unbiased. Rays that pass beside the circle use their closest approach to its centre.
+    """
     if circle is None:
-        return np.floor(x / bin_mm).astype(np.intp)
+        return np.floor(points.x_mm / bin_mm).astype(np.intp)
     cx, cy, r = circle
+    ox, oy = origin_mm[0] - cx, origin_mm[1] - cy
+    dx, dy = points.ray_x, points.ray_y
+    a = dx * dx + dy * dy
+    b = ox * dx + oy * dy                      # half the linear coefficient
+    c = ox * ox + oy * oy - r * r
+    disc = b * b - a * c
+    t = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0.0))) / a, -b / a)
+    hx, hy = ox + t * dx, oy + t * dy
     # angle from +Y towards +X: 0 on top, ±90° at the sides, wraps only at the (unseen) bottom
-    angle = np.arctan2(x - cx, y - cy)
+    angle = np.arctan2(hx, hy)
     return np.floor(angle / (bin_mm / r)).astype(np.intp)
 
 
@@ -375,25 +412,27 @@ def extract_surface(frames: Sequence[DepthImage], z_mm: float, *, band_mm: float
     first_error: FitError | None = None
     n_band = n_rejected = 0
     for i, frame in enumerate(frames):
-        x, y = band_points(frame, z_mm, band_mm)
-        n_band += x.size
-        if x.size == 0:
+        band = _band(frame, z_mm, band_mm)
+        n_band += band.x_mm.size
+        if band.x_mm.size == 0:
             continue
+        origin = frame.camera.position_mm
         try:
-            surfaces.append((i, _frame_surface(x, y, z_mm, p)))
+            surfaces.append((i, _frame_surface(band, (origin[0], origin[1]), z_mm, p)))
         except FitError as exc:  # this frame shows no thigh; the others may (median over frames)
             first_error = first_error or exc
-            n_rejected += x.size
+            n_rejected += band.x_mm.size
     if n_band == 0:
         _raise_empty_band(frames, z_mm, band_mm)
     if not surfaces:
         assert first_error is not None
         raise first_error
     circle = _binning_circle([s for _, s in surfaces])
-    x = np.concatenate([s.x_mm for _, s in surfaces])
-    y = np.concatenate([s.y_mm for _, s in surfaces])
-    frame_of = np.concatenate([np.full(s.x_mm.size, i, dtype=np.intp) for i, s in surfaces])
-    px, py = _median_over_frames(_surface_bins(x, y, circle, bin_mm), frame_of, x, y, len(frames))
+    bins = np.concatenate([_surface_bins(s.points, s.origin_mm, circle, bin_mm) for _, s in surfaces])
+    x = np.concatenate([s.points.x_mm for _, s in surfaces])
+    y = np.concatenate([s.points.y_mm for _, s in surfaces])
+    frame_of = np.concatenate([np.full(s.points.x_mm.size, i, dtype=np.intp) for i, s in surfaces])
+    px, py = _median_over_frames(bins, frame_of, x, y, len(frames))
     order = np.argsort(px, kind="stable")
     px, py = px[order], py[order]
     if px.size < min_points:
