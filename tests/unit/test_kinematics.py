@@ -43,12 +43,11 @@ def test_forward_broadcasts_over_arrays() -> None:
 def test_jacobian_matches_finite_differences(r: float, th: float, ps: float, h: float) -> None:
     step = (1e-5, 1e-7, 1e-7)  # mm, rad, rad
     jac = kin.jacobian(r, th, ps, h)
-    q = np.array([r, th, ps])
     for col in range(3):
-        dq = np.zeros(3)
+        dq = [0.0, 0.0, 0.0]
         dq[col] = step[col]
-        plus = np.array(kin.forward(*(q + dq), h))
-        minus = np.array(kin.forward(*(q - dq), h))
+        plus = np.array(kin.forward(r + dq[0], th + dq[1], ps + dq[2], h), dtype=np.float64)
+        minus = np.array(kin.forward(r - dq[0], th - dq[1], ps - dq[2], h), dtype=np.float64)
         numeric = (plus - minus) / (2 * step[col])
         assert jac[:, col] == pytest.approx(numeric, abs=1e-5)
 

@@ -243,12 +243,14 @@ def test_paper_printed_eq5_barely_changes_the_stepping() -> None:
 
 
 def _eq17(r: float, th: float, ps: float, dth: float, x_next: float, y_next: float, psi_next: float,
-          h: float) -> np.ndarray:
+          h: float) -> kin.FloatArray:
     """Eq. 16–17 with the true J⁻¹ (second row nulled, δθ added)."""
     j_n = kin.jacobian_inverse(r, th, ps, h)
     j_n[1, :] = 0.0
     dphi = (math.pi / 2 - (th + dth + psi_next)) - (math.pi / 2 - (th + ps))
-    return j_n @ np.array([x_next - r * math.cos(th), y_next - r * math.sin(th), dphi]) + [0.0, dth, 0.0]
+    delta = np.array([x_next - r * math.cos(th), y_next - r * math.sin(th), dphi])
+    step: kin.FloatArray = j_n @ delta + np.array([0.0, dth, 0.0])
+    return step
 
 
 def _eq19_row1_printed(r: float, th: float, ps: float, dth: float, x_next: float, x_i: float,
