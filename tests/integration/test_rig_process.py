@@ -1,0 +1,160 @@
+"""The rig as a real process: endpoints file, truth log, rig-fault over Zenoh, clean SIGTERM stop."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sarcoscan.cli import main
+from sim_devices.launch import RigProcess
+from sim_devices.truth import TRUTH_FIELDS
+
+RIG_ID = "itest-rig"
+
+
+def _no_nan(token: str) -> Any:
+    raise AssertionError(f"truth log holds {token}, which is not JSON (use null)")
+
+
+def _truth_lines(path: Path) -> list[dict[str, Any]]:
+    lines = path.read_text(encoding="utf-8").splitlines()
+    # the last line may be half-written while the rig runs
+    out = []
+    for line in lines:
+        try:
+            out.append(json.loads(line, parse_constant=_no_nan))
+        except json.JSONDecodeError:
+            assert line is lines[-1], f"bad line in the middle of the truth log: {line!r}"
+    return out
+
+
+def _last_truth_line(path: Path) -> dict[str, Any]:
+    """The newest complete line of the truth log (reads only the file's tail)."""
+    with path.open("rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        fh.seek(max(0, fh.tell() - 8192))
+        tail = fh.read().decode("utf-8").splitlines()
+    for line in reversed(tail[1:] if len(tail) > 1 else tail):
+        try:
+            rec: dict[str, Any] = json.loads(line, parse_constant=_no_nan)
+            return rec
+        except json.JSONDecodeError:
+            continue
+    raise AssertionError("no complete line in the truth log's tail")
+
+
+def _wait_for(predicate: Any, timeout_s: float = 30.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def _rig_fault(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "sarcoscan", "rig-fault", *args],
+                          capture_output=True, text=True, timeout=timeout_s, check=False)
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RigProcess]:
+    proc = RigProcess(tmp_path_factory.mktemp("rig"), rig_id=RIG_ID)
+    with proc:
+        yield proc
+
+
+@pytest.mark.timeout(120)
+def test_endpoints_file_says_where_every_device_listens(rig: RigProcess) -> None:
+    ep = rig.endpoints
+    assert ep.rig_id == RIG_ID and ep.pid == rig.pid
+    assert ep.zenoh_listen and all(e.startswith("tcp/127.0.0.1:") for e in ep.zenoh_listen)
+    assert ep.can.interface == "socketcand" and ep.can.node_ids == {"z": 1, "theta": 2, "r": 3, "psi": 4}
+    assert ep.ahrs.baudrate == 115200 and Path(ep.ahrs.port).exists()
+    for host, port in ((ep.can.host, ep.can.port), (ep.igtl.host, ep.igtl.port),
+                       (ep.netft.host, ep.netft.http_port)):
+        assert host == "127.0.0.1" and port > 0
+        with socket.create_connection((host, port), timeout=10.0):
+            pass  # it listens
+    assert ep.netft.rdt_port > 0
+    raw = json.loads(rig.endpoints_path.read_text(encoding="utf-8"))
+    assert set(raw) >= {"rig_id", "zenoh", "can", "netft", "ahrs", "igtl"}
+
+
+@pytest.mark.timeout(120)
+def test_truth_log_has_one_line_per_step_with_the_contract_fields(rig: RigProcess) -> None:
+    assert rig.truth_log_path is not None
+    assert _wait_for(lambda: rig.truth_log_path.stat().st_size > 20_000)  # type: ignore[union-attr]
+    lines = _truth_lines(rig.truth_log_path)
+    for rec in lines:
+        assert tuple(rec) == TRUTH_FIELDS
+    stamps = [rec["t_s"] for rec in lines]
+    assert all(b > a for a, b in itertools.pairwise(stamps))
+    assert abs(stamps[-1] - time.time()) < 60.0   # Unix epoch seconds
+    home = lines[-1]   # drives at home: the probe is retracted, out of contact
+    assert home["contact"] is False and home["force_n"] == 0.0
+    assert home["indentation_mm"] is None and home["muscle_thickness_mm"] is None
+    assert home["r_mm"] == pytest.approx(60.0, abs=0.01) and home["theta_deg"] == pytest.approx(90.0, abs=0.01)
+
+
+@pytest.mark.timeout(180)
+def test_rig_fault_injects_reports_and_refuses(rig: RigProcess, capsys: pytest.CaptureFixture[str]) -> None:
+    assert rig.truth_log_path is not None
+    ep = str(rig.endpoints_path)
+    ok = _rig_fault("tissue_stiffen:2:0.5", "--endpoints", ep)  # the real console command, as a process
+    assert ok.returncode == 0, ok.stderr
+    assert "tissue_stiffen:2:0.5" in ok.stdout
+    # the rest in-process (same code path, without paying a Python start-up per call)
+    assert main(["rig-fault", "ft_stall", "--endpoints", ep]) == 0
+
+    def logged() -> bool:
+        last = _last_truth_line(rig.truth_log_path)  # type: ignore[arg-type]
+        return {"ft_stall", "tissue_stiffen:2:0.5"} <= set(last["faults"])
+
+    assert _wait_for(logged)
+    capsys.readouterr()
+    assert main(["rig-fault", "patient_move:5", "--endpoints", ep]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "patient_move" in err
+    assert main(["rig-fault", "can_silent:elbow", "--endpoints", ep]) == 2
+    assert "joint must be one of" in capsys.readouterr().err
+    assert main(["rig-fault", "clear", "--endpoints", ep]) == 0
+    assert _wait_for(lambda: _last_truth_line(rig.truth_log_path)["faults"] == [])  # type: ignore[arg-type]
+    capsys.readouterr()
+    assert main(["rig-fault", "clear", "--endpoints", ep, "--rig-id", "no-such-rig", "--timeout", "2"]) == 2
+    assert "no rig 'no-such-rig' answered" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(180)
+def test_sigterm_stops_the_rig_cleanly(tmp_path: Path) -> None:
+    rig = RigProcess(tmp_path, rig_id="itest-stop", truth_log=True)
+    with rig:
+        pid = rig.pid
+        assert rig.truth_log_path is not None
+        assert _wait_for(lambda: rig.truth_log_path.stat().st_size > 5_000)  # type: ignore[union-attr]
+    assert rig.returncode == 0, rig.stderr_text()
+    with pytest.raises(ProcessLookupError):
+        os.killpg(pid, 0)   # nothing left in the rig's process group
+    assert "Traceback" not in rig.stderr_text()
+    lines = _truth_lines(rig.truth_log_path)
+    assert lines and lines[-1]["t_s"] > lines[0]["t_s"]  # flushed and closed
+
+
+@pytest.mark.timeout(120)
+def test_a_bad_phantom_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "sarcoscan", "rig", "--phantom", "no_such_phantom",
+                          "--endpoints", str(tmp_path / "ep.json")],
+                         capture_output=True, text=True, timeout=60, check=False)
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1 and "no phantom 'no_such_phantom'" in out.stderr
+    assert not (tmp_path / "ep.json").exists()
