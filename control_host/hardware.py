@@ -116,6 +116,10 @@ class HardwareRig:
         speeds = JointSpeeds(*(self.robot.joint(j).max_velocity / 2 for j in JOINT_NAMES))
         self.move_to(_pose(home), speeds, timeout_s)
 
+    def recover(self) -> None:
+        """Reset drive faults (rising edge of bit 7) and bring every drive back to OPERATION ENABLED."""
+        self.bus.enable_all(reset_faults=True)
+
     def quick_stop(self) -> None:
         """Quick stop on every drive that answers; never raises."""
         try:

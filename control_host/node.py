@@ -49,6 +49,10 @@ IDLE_STATE_PERIOD_S = 0.1
 class ClosableRig(RigIO, Protocol):
     """A RigIO that owns device connections."""
 
+    def recover(self) -> None:
+        """Reset drive faults and re-enable the drives (the operator's action before a new scan)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -269,6 +273,7 @@ class ControlNode:
                 self._queue_state(job.scan_id, c)
 
             self._status(job, m.ScanPhase.HOMING, 0.0, 0, "scan accepted")
+            rig.recover()  # a fault of an earlier scan (or an EStop) must not carry over silently
             sequencer = ScanSequencer(rig, self.clock, self.config.control, self.robot, self.gravity,
                                       arc_source=lambda z: job.arcs[z], planner=self._plan(req),
                                       signals=self.signals, on_status=on_status, on_cycle=on_cycle)

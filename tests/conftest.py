@@ -1,0 +1,130 @@
+"""Shared fixtures: one simulated rig and one pair of hosts, real processes on loopback.
+
+The tests that allow it share them (session scope) to keep the suite short; a test that kills
+a host restarts it through :meth:`System.restart`. Every process started here is ended here,
+by PID, even when a test fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sarcoscan.procs import Child
+from sim_devices.launch import RigProcess
+
+CLI_TIMEOUT_S = 240.0
+
+# Rerun's viewer/CLI must never phone home from a test run.
+os.environ.setdefault("RERUN_TELEMETRY", "0")
+
+
+def run_cli(*args: str, timeout_s: float = CLI_TIMEOUT_S, check: bool = False) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m sarcoscan ARGS`` as a subprocess (the installed code), capturing output."""
+    proc = subprocess.run([sys.executable, "-m", "sarcoscan", *args], capture_output=True, text=True,
+                          timeout=timeout_s, stdin=subprocess.DEVNULL)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"sarcoscan {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Every complete JSON line of a file (a line being written is skipped)."""
+    rows = []
+    with open(path, encoding="utf-8") as fh:
+        for line in fh:
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return rows
+
+
+@dataclass
+class System:
+    """A running rig with its two hosts."""
+
+    tmp: Path
+    rig: RigProcess
+    records: Path
+    children: dict[str, Child] = field(default_factory=dict)
+
+    @property
+    def endpoints(self) -> str:
+        return str(self.rig.endpoints_path)
+
+    def cli(self, *args: str, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
+        """A client command against this rig (``--endpoints`` added)."""
+        return run_cli(*args, "--endpoints", self.endpoints, timeout_s=timeout_s)
+
+    def start(self, name: str) -> Child:
+        """Start (or restart) the imaging or control host."""
+        old = self.children.get(name)
+        if old is not None:
+            old.stop()
+        if name == "imaging":
+            args = ["imaging-host", "--endpoints", self.endpoints, "--records", str(self.records),
+                    "--phantom", "ham_gelatin"]
+        else:
+            args = ["control-host", "--endpoints", self.endpoints]
+        child = Child(name, args, self.tmp / "logs")
+        self.children[name] = child
+        return child
+
+    def wait_ready(self, timeout_s: float = 60.0) -> None:
+        """Wait until both hosts' liveliness tokens are visible (via a client command)."""
+        proc = run_cli("rig-fault", "clear", "--endpoints", self.endpoints)
+        assert proc.returncode == 0, proc.stderr
+        from sarcoscan.client import Connection, require_hosts, session_for
+
+        ep = self.rig.endpoints
+        conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
+        with session_for(conn) as session:
+            require_hosts(session, conn, ("control", "imaging"), timeout_s)
+
+    def truth(self, t0_s: float, t1_s: float) -> list[dict[str, Any]]:
+        """Truth-log rows with t0 ≤ t_s ≤ t1 (Unix seconds)."""
+        assert self.rig.truth_log_path is not None
+        return [r for r in read_jsonl(self.rig.truth_log_path) if t0_s <= r["t_s"] <= t1_s]
+
+    def stop(self) -> None:
+        for name in ("control", "imaging"):
+            child = self.children.pop(name, None)
+            if child is not None:
+                child.stop()
+        self.rig.stop()
+
+
+@pytest.fixture(scope="session")
+def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[System]:
+    """The shared rig + imaging host + control host."""
+    tmp = tmp_path_factory.mktemp("system")
+    rig = RigProcess(tmp)
+    rig.start()
+    sys_ = System(tmp=tmp, rig=rig, records=tmp / "scans")
+    try:
+        sys_.start("imaging")
+        sys_.start("control")
+        sys_.wait_ready()
+        yield sys_
+    finally:
+        sys_.stop()
+
+
+def wait_until(predicate: Any, timeout_s: float, what: str) -> None:
+    """Poll until ``predicate()`` is true, else fail naming ``what``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")

@@ -1,0 +1,230 @@
+"""Each safety reaction, triggered through ``sarcoscan rig-fault`` or by killing a process,
+judged by the rig's truth log (the world's own force), on the shared rig and hosts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from tests.conftest import System, read_jsonl, run_cli, wait_until
+
+pytestmark = pytest.mark.timeout(900)
+
+FORCE_LIMIT_N = 6.0          # the control host's default force_limit_n
+FORCE_MARGIN_N = 0.5         # DESIGN §6: "true force never above the limit + 0.5 N"
+
+
+class RunningScan:
+    """A ``sarcoscan scan`` in the background, with its record folder once it appears."""
+
+    def __init__(self, system: System, *extra: str) -> None:
+        self.system = system
+        before = set(system.records.glob("*")) if system.records.exists() else set()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sarcoscan", "scan", "--endpoints", system.endpoints, "--json", *extra],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+        def new_record() -> bool:
+            fresh = set(system.records.glob("*")) - before if system.records.exists() else set()
+            self.record = next(iter(fresh), None)  # type: ignore[assignment]
+            return self.record is not None
+
+        wait_until(new_record, 60, "the scan record to appear")
+
+    def wait_for_phase(self, phase: str, min_cycles: int = 10, timeout_s: float = 60) -> float:
+        """Wait until ``min_cycles`` ControlStates of ``phase`` are on disk; returns the newest stamp (s)."""
+        path = self.record / "control.jsonl"
+
+        def enough() -> bool:
+            return path.exists() and sum(1 for c in read_jsonl(path) if c["phase"] == phase) >= min_cycles
+
+        wait_until(enough, timeout_s, f"{min_cycles} {phase} cycles")
+        return time.time()
+
+    def finish(self, timeout_s: float = 120) -> tuple[int, dict[str, Any]]:
+        out, err = self.proc.communicate(timeout=timeout_s)
+        summary = json.loads(out) if out.strip() else {}
+        return self.proc.returncode, {**summary, "_stderr": err}
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+@pytest.fixture
+def clean_rig(system: System) -> Iterator[System]:
+    """The shared system, with every fault cleared before and after the test."""
+    run_cli("rig-fault", "clear", "--endpoints", system.endpoints, check=True)
+    yield system
+    run_cli("rig-fault", "clear", "--endpoints", system.endpoints)
+
+
+def _fault(system: System, name: str) -> float:
+    t = time.time()
+    proc = run_cli("rig-fault", name, "--endpoints", system.endpoints)
+    assert proc.returncode == 0, proc.stderr
+    return t
+
+
+def _assert_safe_end(system: System, t_fault: float, *, released: bool = True, settle_s: float = 10.0) -> None:
+    """After the fault: the true force never above limit + margin, and (if ``released``) back below 0.2 N."""
+
+    def let_go() -> bool:
+        last = system.truth(time.time() - 0.5, time.time())
+        return bool(last) and all(r["force_n"] < 0.2 for r in last)
+
+    if released:
+        wait_until(let_go, settle_s, "the probe to be released (true force < 0.2 N)")
+    rows = system.truth(t_fault - 0.1, time.time())
+    assert rows, "no truth rows after the fault"
+    peak = max(r["force_n"] for r in rows)
+    assert peak <= FORCE_LIMIT_N + FORCE_MARGIN_N, f"true force reached {peak:.2f} N"
+
+
+@pytest.mark.parametrize("fault, reason", [("ft_stall", "F/T"), ("ahrs_stall", "AHRS")])
+def test_stale_sensor_retracts(clean_rig: System, fault: str, reason: str) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        t = _fault(clean_rig, fault)
+        code, summary = scan.finish()
+        assert code == 1 and summary["status"] == "aborted"
+        assert reason in summary["reason"]
+        _assert_safe_end(clean_rig, t)
+    finally:
+        scan.kill()
+
+
+def test_drive_fault_retracts_and_stops(clean_rig: System) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        t = _fault(clean_rig, "drive_fault:theta")
+        code, summary = scan.finish()
+        assert code == 1 and summary["status"] == "aborted"
+        assert "theta" in summary["reason"]
+        _assert_safe_end(clean_rig, t)
+    finally:
+        scan.kill()
+
+
+def test_silent_drive_stops_motion(clean_rig: System) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        t = _fault(clean_rig, "can_silent:z")
+        code, summary = scan.finish()
+        assert code == 1 and summary["status"] == "aborted"
+        assert "z" in summary["reason"] and "heartbeat" in summary["reason"].lower()
+        # Z did not move during the sweep, so r can still retract: the probe is released
+        _assert_safe_end(clean_rig, t)
+    finally:
+        scan.kill()
+
+
+@pytest.mark.parametrize("fault", ["tissue_stiffen:3:0.5", "patient_move:8:10"])
+def test_force_disturbances_stay_below_the_limit(clean_rig: System, fault: str) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        t = _fault(clean_rig, fault)
+        code, summary = scan.finish()
+        assert code in (0, 1), summary.get("_stderr")
+        _assert_safe_end(clean_rig, t)
+    finally:
+        scan.kill()
+
+
+def test_estop_stops_the_rig(clean_rig: System) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        t = time.time()
+        proc = clean_rig.cli("estop", "--reason", "test")
+        assert proc.returncode == 0, proc.stderr
+        code, summary = scan.finish()
+        assert code == 1 and "stop" in summary["reason"].lower()
+        rows = clean_rig.truth(t, time.time())
+        assert max(r["force_n"] for r in rows) <= FORCE_LIMIT_N + FORCE_MARGIN_N
+        time.sleep(1.0)
+        late = clean_rig.truth(time.time() - 0.5, time.time())
+        assert max(r["theta_deg"] for r in late) - min(r["theta_deg"] for r in late) < 0.2, "θ still moving"
+    finally:
+        scan.kill()
+
+
+def test_abort_lifts_off_and_marks_the_record(clean_rig: System) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        t = time.time()
+        scan.proc.send_signal(signal.SIGINT)            # what Ctrl-C does: ScanAbort
+        code, summary = scan.finish()
+        assert code == 1 and summary["status"] == "aborted"
+        on_disk = json.loads((scan.record / "scan.json").read_text())
+        assert on_disk["status"] == "aborted"
+        _assert_safe_end(clean_rig, t)
+    finally:
+        scan.kill()
+
+
+def test_imaging_host_killed_mid_scan(clean_rig: System) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep", min_cycles=40)
+        imaging = clean_rig.children["imaging"]
+        t = time.time()
+        os.kill(imaging.pid, signal.SIGKILL)
+        imaging.proc.wait(timeout=10)
+        code, _ = scan.finish()
+        assert code != 0
+        _assert_safe_end(clean_rig, t)
+        # the record a crash leaves: scan.json still says running, every older frame readable
+        on_disk = json.loads((scan.record / "scan.json").read_text())
+        assert on_disk["status"] == "running"
+        frames = [f for f in read_jsonl(scan.record / "frames.jsonl") if f["stamp_ns"] / 1e9 < t - 1.0]
+        assert frames, "no frame older than one second was on disk"
+        import cv2
+
+        for f in frames:
+            img = cv2.imread(str(scan.record / f["file"]), cv2.IMREAD_UNCHANGED)
+            assert img is not None and img.ndim == 2
+        report = run_cli("report", str(scan.record), "--json", check=True)
+        assert json.loads(report.stdout)["status"] == "running"
+        assert "Incomplete" in (scan.record / "report.html").read_text()
+    finally:
+        scan.kill()
+        clean_rig.start("imaging")
+        clean_rig.wait_ready()
+
+
+def test_control_host_killed_mid_scan(clean_rig: System) -> None:
+    scan = RunningScan(clean_rig)
+    try:
+        scan.wait_for_phase("sweep")
+        control = clean_rig.children["control"]
+        t = time.time()
+        os.kill(control.pid, signal.SIGKILL)
+        control.proc.wait(timeout=10)
+        # the imaging host closes the record as aborted when the control host's token goes
+        wait_until(lambda: json.loads((scan.record / "scan.json").read_text())["status"] == "aborted", 30,
+                   "the record to be closed as aborted")
+        # the drives quick-stop on their own when the master's heartbeat stops (0x1016)
+        time.sleep(1.5)
+        late = clean_rig.truth(time.time() - 0.5, time.time())
+        assert max(r["theta_deg"] for r in late) - min(r["theta_deg"] for r in late) < 0.2, "θ still moving"
+        rows = clean_rig.truth(t, time.time())
+        assert max(r["force_n"] for r in rows) <= FORCE_LIMIT_N + FORCE_MARGIN_N
+    finally:
+        scan.kill()
+        clean_rig.start("control")
+        clean_rig.wait_ready()

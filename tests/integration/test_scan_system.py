@@ -1,0 +1,79 @@
+"""A full scan with real processes on loopback, judged by the rig's own truth log."""
+
+from __future__ import annotations
+
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from tests.conftest import System, read_jsonl
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _sweep_window(record: Path) -> tuple[float, float]:
+    stamps = [c["stamp_ns"] for c in read_jsonl(record / "control.jsonl") if c["phase"] == "sweep"]
+    assert stamps, "no sweep cycles recorded"
+    return min(stamps) / 1e9, max(stamps) / 1e9
+
+
+@pytest.fixture(scope="module")
+def paper_scan(system: System) -> dict[str, Any]:
+    """One scan with the paper's settings (θ 45→127°, δθ 0.5°, 2.5 N) on the ham-gelatin phantom."""
+    proc = system.cli("scan", "--z", "105.4", "--sex", "male", "--subject", "T001", "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary: dict[str, Any] = json.loads(proc.stdout)
+    return summary
+
+
+def test_scan_completes_with_a_record(paper_scan: dict[str, Any]) -> None:
+    s = paper_scan
+    assert s["status"] == "complete", s["reason"]
+    record = Path(s["files"]["record"])
+    on_disk = json.loads((record / "scan.json").read_text())
+    assert on_disk["status"] == "complete" and on_disk["scan_id"] == s["scan_id"]
+    assert (record / "report.html").stat().st_size > 10_000
+    assert len(list((record / "frames").glob("*.png"))) >= 50
+    assert s["slices"][0]["arcs"], "the arcs used must be in the summary"
+    assert s["slices"][0]["n_steps"] == 165           # 45 → 127 by 0.5, both ends
+    assert s["screening"]["result"] in ("below_cutoff", "above_cutoff")
+    assert len({s["hosts"][h]["pid"] for h in ("rig", "imaging", "control")}) == 3
+
+
+def test_force_normal_and_theta_from_the_truth(system: System, paper_scan: dict[str, Any]) -> None:
+    t0, t1 = _sweep_window(Path(paper_scan["files"]["record"]))
+    rows = [r for r in system.truth(t0, t1) if r["contact"]]
+    assert len(rows) > 100
+    force = [r["force_n"] for r in rows]
+    normal = [r["normal_error_deg"] for r in rows if r["normal_error_deg"] is not None]
+    theta = [r["theta_deg"] for r in system.truth(t0 - 0.5, t1 + 0.5)]
+    mean_f, sd_f = statistics.fmean(force), statistics.pstdev(force)
+    print(f"true force {mean_f:.3f} ± {sd_f:.3f} N, normal p95 {np.percentile(normal, 95):.2f}°, "
+          f"θ {min(theta):.2f}…{max(theta):.2f}°")
+    assert abs(mean_f - 2.5) <= 0.05
+    assert sd_f <= 0.1
+    assert float(np.percentile(normal, 95)) <= 1.5
+    assert min(theta) <= 45.5 and max(theta) >= 126.5
+    assert paper_scan["psi_tracking_error_deg"]["mean"] is not None
+
+
+def test_thickness_against_the_truth(system: System, paper_scan: dict[str, Any]) -> None:
+    record = Path(paper_scan["files"]["record"])
+    frames = [f for f in read_jsonl(record / "frames.jsonl") if f["phase"] == "sweep"]
+    truth = [r for r in system.truth(*_sweep_window(record)) if r["contact"]]
+    t_truth = np.array([r["t_s"] for r in truth])
+    true_mm = np.array([r["muscle_thickness_mm"] for r in truth])
+    in_contact = [f for f in frames if f["force_n"] is not None and f["force_n"] > 0.5]
+    measured = [f for f in in_contact if f["thickness"]["accepted"]]
+    assert len(in_contact) >= 50
+    assert len(measured) >= 0.9 * len(in_contact), f"{len(measured)} of {len(in_contact)} measured"
+    errors = [f["thickness"]["thickness_mm"] - float(np.interp(f["stamp_ns"] / 1e9, t_truth, true_mm))
+              for f in measured]
+    bias, sd = statistics.fmean(errors), statistics.pstdev(errors)
+    print(f"thickness error {bias:+.3f} ± {sd:.3f} mm over {len(errors)} frames")
+    assert abs(bias) <= 0.3
+    assert sd <= 0.5
