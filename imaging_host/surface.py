@@ -20,12 +20,16 @@ the thigh):
 4. **Outliers** (per frame): residuals normal to a local reference profile (the per-bin
    median), with a robust scale (MAD); points beyond ``outlier_k`` robust sigmas (at least
    ``min_outlier_mm``) are dropped.
-5. **Binning along the surface**: points are binned by their polar angle about a provisional
-   centre (an algebraic circle fit of each frame's profile, median over frames), with an
-   angular step that makes each bin ``bin_mm`` long on the surface. Unlike X bins, this keeps
-   bins short on the steep flanks, where an X bin would span a long, curved stretch whose mean
-   lies inside the surface. The default 4 mm gives 30–45 points on the shipped phantoms (the
-   paper extracted 29 and 32). Each bin is the mean of its points per frame, then the median
+5. **Binning along the surface**: points are binned by polar angle about a provisional circle
+   (an algebraic circle fit of each frame's profile, median over frames), with an angular step
+   that makes each bin ``bin_mm`` long on the surface. Unlike X bins, this keeps bins short on
+   the steep flanks, where an X bin would span a long, curved stretch whose mean lies inside
+   the surface. The angle is that of the point where the pixel's *ray* meets the provisional
+   circle, not that of the noisy point: depth noise moves a point along its ray, so binning by
+   the point would sort the grazing flanks by their noise and pull them inwards (measured on
+   the rig's frames: radius −0.24 mm, centre +0.27 mm high; by ray: −0.05 / +0.04 mm). The
+   default 4 mm gives 35–50 points on the shipped phantoms (the paper extracted 29 and 32),
+   with the flanks seen down to ~75° from the top. Each bin is the mean of its points per frame, then the median
    over frames; a bin is kept when at least half the frames saw it, so one frame in which the
    subject moved, or that shows no thigh at all, does not move the result.
 

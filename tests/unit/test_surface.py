@@ -343,3 +343,20 @@ def test_rig_frames_of_an_ellipse_phantom_follow_its_surface_with_1_and_auto_arc
               f"rms {np.sqrt(np.mean(dist ** 2)):.2f} mm")
     assert errors["auto"].max() < 1.0                               # piecewise arcs follow the ellipse
     assert np.sqrt(np.mean(errors["auto"] ** 2)) <= np.sqrt(np.mean(errors[1] ** 2)) + 0.05
+
+
+@pytest.mark.timeout(180)
+def test_depth_noise_does_not_shrink_the_fitted_circle_on_rig_frames() -> None:
+    # Depth noise moves points along their rays; binned by the noisy point, the grazing flanks
+    # were pulled inwards (radius −0.22 mm on average before binning by ray). Fixed seeds: deterministic.
+    phantom = load_phantom("ham_gelatin")
+    radius_err, centre_y_err = [], []
+    for trial in range(6):
+        rng = np.random.default_rng(700 + trial)
+        frames = [DepthImage(render_depth_mm(ROBOT, phantom, rng), MODEL) for _ in range(N_RIG_FRAMES)]
+        arc = fit_arcs(extract_surface(frames, phantom.z_center_mm).points_mm(), arcs=1).arcs[0]
+        radius_err.append(arc.radius_mm - phantom.semi_x_mm)
+        centre_y_err.append(arc.center_y_mm - phantom.center_y_mm)
+    print(f"\nradius error mean {np.mean(radius_err):+.3f} mm, centre Y error mean {np.mean(centre_y_err):+.3f} mm")
+    assert abs(float(np.mean(radius_err))) < 0.12
+    assert abs(float(np.mean(centre_y_err))) < 0.12
