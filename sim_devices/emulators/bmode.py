@@ -100,6 +100,7 @@ class BmodeParams:
     fibre_density_per_mm2: float = 0.25
     septa_density_per_mm2: float = 0.05
     boundary_ripple: float = 0.25           # lateral brightness variation of boundary echoes (fraction)
+    specular_width_deg: float = 12.0        # boundary echoes fall as exp(−½(incidence/width)²) off normal
     default_interface_db: float = -14.0     # echo of a tissue change missing from the table
     acoustics: MappingProxyType[Tissue, TissueAcoustics] = field(default_factory=_default_acoustics)
     interfaces: MappingProxyType[tuple[Tissue, Tissue], tuple[float, float]] = field(
@@ -110,6 +111,7 @@ class BmodeParams:
                      self.tgc_db_cm_mhz, self.psf_axial_sigma_mm, self.psf_lateral_sigma_mm,
                      self.speckle_axial_sigma_mm, self.speckle_lateral_sigma_mm, self.fibre_length_mm,
                      self.fibre_density_per_mm2, self.septa_density_per_mm2, self.boundary_ripple,
+                     self.specular_width_deg,
                      self.default_interface_db, tuple(self.acoustics.items()),
                      tuple(self.interfaces.items())))
 
@@ -292,13 +294,14 @@ def _tables(params: BmodeParams) -> _Tables:
 def render_bmode(profiles: tuple[BeamProfile, ...] | list[BeamProfile], *, depth_mm: float = DEFAULT_DEPTH_MM,
                  n_samples: int = DEFAULT_N_SAMPLES, rng: np.random.Generator,
                  params: BmodeParams = DEFAULT_PARAMS,
-                 aperture_mm: float = DEFAULT_APERTURE_MM) -> npt.NDArray[np.uint8]:
+                 aperture_mm: float = DEFAULT_APERTURE_MM, incidence_deg: float = 0.0) -> npt.NDArray[np.uint8]:
     """Render one 8-bit B-mode frame, shape ``(n_samples, len(profiles))``: rows axial (from the face), columns lines.
 
     ``profiles`` gives, per scan line, the tissue segments (mm below the face); ``depth_mm`` is the imaged
     depth, ``aperture_mm`` the lateral field of view (both mm). A line that starts in ``AIR`` is not coupled
     and shows only the noise floor; nothing below an air gap is seen. ``rng`` varies speckle and noise
-    from frame to frame.
+    from frame to frame. ``incidence_deg`` — the angle between beam and skin normal — weakens the specular
+    boundary echoes (fascia, cortex), not the diffuse speckle.
     """
     n_lines = len(profiles)
     if n_lines < 1 or n_samples < 8 or not (depth_mm > 0.0 and math.isfinite(depth_mm)):
@@ -307,7 +310,9 @@ def render_bmode(profiles: tuple[BeamProfile, ...] | list[BeamProfile], *, depth
     dx = lateral_spacing_mm(aperture_mm, n_lines)
     tex = _textures(n_samples, n_lines, dz, dx, params)
     tab = _tables(params)
-    tissue_idx, impulses = _tissue_map(profiles, n_samples, dz, tab, tex, rng)
+    specular = (math.exp(-0.5 * (incidence_deg / params.specular_width_deg) ** 2)
+                if params.specular_width_deg > 0.0 else 1.0)
+    tissue_idx, impulses = _tissue_map(profiles, n_samples, dz, tab, tex, rng, specular)
 
     def crop(field_: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         oy, ox = (int(v) for v in rng.integers(0, (n_samples, n_lines), size=2))
@@ -368,7 +373,7 @@ def _line_table(profiles: tuple[BeamProfile, ...] | list[BeamProfile], depth_mm:
 
 
 def _tissue_map(profiles: tuple[BeamProfile, ...] | list[BeamProfile], n_samples: int, dz: float,
-                tab: _Tables, tex: _Textures, rng: np.random.Generator,
+                tab: _Tables, tex: _Textures, rng: np.random.Generator, specular: float = 1.0,
                 ) -> tuple[npt.NDArray[np.intp], _Impulses]:
     """Per-pixel tissue index, the interface echoes and their cumulative losses (vectorised over lines)."""
     n_lines = len(profiles)
@@ -392,7 +397,7 @@ def _tissue_map(profiles: tuple[BeamProfile, ...] | list[BeamProfile], n_samples
     ripple_row = int(rng.integers(0, tex.ripple.shape[0]))
     ripple_off = int(rng.integers(0, n_lines))
     ripple = tex.ripple[ripple_row, ripple_off:ripple_off + n_lines].astype(np.float64)
-    amp = tab.peak_amp[upper, lower] * tex.impulse_scale * ripple[:, None]
+    amp = tab.peak_amp[upper, lower] * (tex.impulse_scale * specular) * ripple[:, None]
     line_of = np.broadcast_to(lines[:, None], depth.shape)
     echo = np.zeros((n_samples, n_lines), dtype=np.float32)
     for offset, weight in ((0, 1.0 - frac), (1, frac)):

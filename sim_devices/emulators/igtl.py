@@ -326,7 +326,8 @@ class IgtlEmulator:
         snap = self._world.snapshot()
         profiles = self._world.beam_profiles(self._n_lines, self._aperture_mm, self._depth_mm)
         image = render_bmode(profiles, depth_mm=self._depth_mm, n_samples=self._n_samples, rng=self._rng,
-                             params=self._params, aperture_mm=self._aperture_mm)
+                             params=self._params, aperture_mm=self._aperture_mm,
+                             incidence_deg=snap.normal_error_deg or 0.0)
         data = image_message_bytes(image, self.axial_spacing_mm, self.lateral_spacing_mm, snap.t_s,
                                    self._device_name)
         with self._lock:

@@ -368,3 +368,20 @@ def test_render_errors_are_counted_and_the_server_keeps_serving(
         assert client.connected and client.stats().frames_received == 0
     finally:
         emu.stop()
+
+
+@pytest.mark.timeout(60)
+def test_header_version_2_with_metadata_is_read(raw_server: Callable[[bytes], int],
+                                                make_client: Callable[..., IgtlProbeClient]) -> None:
+    """PlusServer (OpenIGTLink 3) sends version-2 headers: extended header + metadata after the content."""
+    image = np.arange(40 * 20, dtype=np.uint8).reshape(1, 40, 20)
+    message = pyigtl.ImageMessage(image, ijk_to_world_matrix=np.diag([0.3, 0.1, 1.0, 1.0]),
+                                  timestamp=1_700_000_001.5, device_name="Image_Reference")
+    message.header_version = 2
+    message.metadata = {"ProbeId": "SP-L01", "DepthMm": "60"}
+    port = raw_server(message.pack())
+    frame = _frames(make_client(port, device_name="Image_Reference"), 1)[0]
+    assert np.array_equal(frame.image, image[0])
+    assert frame.axial_spacing_mm == pytest.approx(0.1, rel=1e-6)
+    assert frame.lateral_spacing_mm == pytest.approx(0.3, rel=1e-6)
+    assert frame.stamp_ns == pytest.approx(1_700_000_001_500_000_000, abs=1_000)

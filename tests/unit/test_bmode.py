@@ -118,3 +118,13 @@ def test_bad_arguments() -> None:
         render_bmode((), depth_mm=DEPTH_MM, n_samples=N_SAMPLES, rng=np.random.default_rng(0))
     with pytest.raises(ValueError):
         render_bmode(no_contact(), depth_mm=0.0, n_samples=N_SAMPLES, rng=np.random.default_rng(0))
+
+
+def test_oblique_incidence_weakens_boundary_echoes_not_speckle() -> None:
+    profiles = layered_profiles(fat_mm=8.0, muscle_mm=25.0)
+    fascia = _rows(1.5 + 8.0 - 0.2, 1.5 + 8.0 + 0.2)
+    muscle = _rows(12.0, 30.0)
+    normal = _render(profiles, seed=3).astype(float)
+    oblique = _render(profiles, seed=3, incidence_deg=20.0).astype(float)
+    assert oblique[fascia].mean() < normal[fascia].mean() - 30.0
+    assert oblique[muscle].mean() == pytest.approx(normal[muscle].mean(), abs=3.0)
