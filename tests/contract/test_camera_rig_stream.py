@@ -1,13 +1,15 @@
 """The simulated rig's depth stream read through RigDepthStream, over real Zenoh sessions on loopback.
 
 Session ``a`` plays the rig (it publishes DepthFrame/CameraInfo with the real codec on the real
-keys); session ``b`` is the imaging host's, connected to ``a``'s listening endpoint.
+keys — hand-made messages, and at the end the rig's own Astra emulator); session ``b`` is the
+imaging host's, connected to ``a``'s listening endpoint.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import time
 from collections.abc import Callable, Iterator
 
@@ -16,14 +18,18 @@ import numpy.typing as npt
 import pytest
 import zenoh
 
+from imaging_host.arcfit import fit_arcs
 from imaging_host.camera.astra_openni2 import AstraOpenNI2
 from imaging_host.camera.base import CameraModel, DepthCamera, read_frames
 from imaging_host.camera.rig_stream import RigDepthStream
+from imaging_host.surface import extract_surface
 from shared_schema.errors import DeviceConnectionError, DeviceTimeoutError
 from shared_schema.keys import Keys
 from shared_schema.messages import CameraInfo, DepthFrame
 from shared_schema.robot import load_robot
 from shared_schema.transport import close_session, listen_endpoints, make_config, open_session, put_message
+from sim_devices.emulators.astra import AstraEmulator
+from sim_devices.world.phantom import load_phantom
 
 RIG = "camtest"
 KEYS = Keys(RIG)
@@ -184,3 +190,25 @@ def test_astra_without_openni_is_a_clear_connection_error() -> None:
         pytest.skip("openni is installed here: this checks the message when it is not")
     with pytest.raises(DeviceConnectionError, match=r"pip install 'sarcoscan\[astra\]'"):
         AstraOpenNI2(CameraModel.from_spec(SPEC))
+
+
+@pytest.mark.timeout(120)
+def test_the_rig_astra_emulator_through_the_stream_gives_the_phantom(
+        pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    """End to end: the rig's own Astra emulator publishing → RigDepthStream → surface → arc."""
+    a, b = pair
+    robot = load_robot()
+    phantom = load_phantom("ham_gelatin")
+    emulator = AstraEmulator(robot, lambda: phantom, a, "camtest-astra", fps=10.0, seed=3)
+    with RigDepthStream(b, "camtest-astra") as stream:
+        emulator.start()
+        try:
+            frames = read_frames(stream, 5, timeout_s=20.0)
+        finally:
+            emulator.stop()
+        assert stream.camera_info is not None                # the emulator sends it for late joiners
+        assert len({f.frame_seq for f in frames}) == 5
+        np.testing.assert_allclose(frames[0].camera.matrix(), np.array(robot.camera.robot_from_camera()))
+        arc = fit_arcs(extract_surface(frames, phantom.z_center_mm).points_mm(), arcs=1).arcs[0]
+        assert math.hypot(arc.center_x_mm - phantom.center_x_mm, arc.center_y_mm - phantom.center_y_mm) < 1.0
+        assert abs(arc.radius_mm - phantom.semi_x_mm) < 1.0
