@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m sarcoscan.example
+	$(VENV)/bin/sarcoscan demo
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -43,17 +43,25 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full parser with every subcommand's arguments."""
+def _chosen_command(argv: Sequence[str]) -> str | None:
+    """The subcommand named in ``argv`` (the first word that is one), without importing anything."""
+    return next((a for a in argv if a in COMMANDS), None)
+
+
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    """The parser; only the chosen subcommand's module is imported (so ``fit-arcs`` starts fast)."""
     common = _Parser(add_help=False)
     common.add_argument("--log-level", default="warning",
                         choices=["debug", "info", "warning", "error"], help="logging verbosity (stderr)")
     parser = _Parser(prog="sarcoscan", description=__doc__.splitlines()[0], parents=[common])
     parser.add_argument("--version", action="version", version=f"sarcoscan {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    chosen = _chosen_command(argv)
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text, parents=[common])
         p.add_argument("--version", action="version", version=f"sarcoscan {__version__}")
+        if name != chosen:
+            continue
         try:
             mod = importlib.import_module(f"sarcoscan.commands.{module}")
         except ModuleNotFoundError as exc:
@@ -69,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level.upper()), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
