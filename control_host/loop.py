@@ -35,7 +35,8 @@ from shared_schema.robot import Robot
 
 log = logging.getLogger(__name__)
 
-MAX_STEP_DT_S = 0.1               # a longer gap (a stall) is integrated as this long, s
+MAX_STEP_DT_S = 0.1               # a longer gap (a stall) is integrated as this long, s (retract)
+MAX_STEP_PERIODS = 2.0            # θ, the approach and the PI advance at most this many periods per cycle
 ARRIVE_TOL_MM = 0.5               # measured r this close to a retract goal counts as arrived
 THETA_ARRIVE_TOL_DEG = 0.3        # measured θ this close to the sweep end ends the sweep
 SWEEP_END_WAIT_S = 0.5            # … or this long after the command reached the end
@@ -456,13 +457,15 @@ class ScanController:
         self._update_psi_offset(dt, meas, feedback)
         force = feedback.force_comp_n
 
-        if self._retractor is not None:
+        if self._retractor is not None:  # moving away from the skin: catch up after a stall
             pose, finished, timed_out = self._retractor.step(t_s, dt, meas, feedback)
             if finished:
                 self._phase = ControlPhase.DONE
             self._last_pose = pose
             return Command(pose, planned, ControlPhase.RETRACT, self._corr, self._psi_off, self.progress(),
                            done=finished, quick_stop=timed_out)
+        # toward the skin or along it: after a stall, do not jump (a CSP step is a jerk to the drive)
+        dt = min(dt, MAX_STEP_PERIODS * cfg.period_s)
 
         if self._phase is ControlPhase.APPROACH:
             self._approach(t_s, dt, force)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from control_host.clock import ManualClock
+from control_host.clock import ManualClock, MonotonicClock, set_timer_slack_ns
 from control_host.config import ControlConfig
 from control_host.gravity import GravityModel
 from control_host.loop import (
@@ -48,7 +48,8 @@ def phantom_plan(theta_from: float = 45.0, theta_to: float = 127.0, dtheta: floa
 
 
 def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTIC,
-             plan: RefPlan | None = None, stiffen: tuple[float, float, float] | None = None) -> Run:
+             plan: RefPlan | None = None, stiffen: tuple[float, float, float] | None = None,
+             stall_at_sweep_cycle: tuple[int, float] | None = None) -> Run:
     """Position at the stand-off, tare, then run the controller to the end in CSP."""
     config = config or ControlConfig()
     clock = ManualClock()
@@ -68,6 +69,10 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
 
     def on_cycle(report: CycleReport) -> None:
         run.reports.append(report)
+        n_sweep = sum(r.command.phase is ControlPhase.SWEEP for r in run.reports)
+        if stall_at_sweep_cycle is not None and n_sweep == stall_at_sweep_cycle[0] \
+                and report.command.phase is ControlPhase.SWEEP:
+            clock.advance(stall_at_sweep_cycle[1])   # the machine stalls (TECH-NOTES §4)
         run.true_force_n.append((report.command.phase, plant.contact_force_n()))
         if report.command.phase is ControlPhase.SWEEP:
             _, psi_plan = track.at(plant.pos["theta"])
@@ -196,3 +201,33 @@ def test_loop_timer_counts_overruns_and_skips_missed_slots() -> None:
     stats = timer.stats()
     assert stats.n_cycles == 3 and stats.period_max_ms == pytest.approx(51.0)
     assert stats.rate_hz == 50.0
+
+
+@pytest.mark.timeout(60)
+def test_a_stall_does_not_make_theta_jump_and_counts_as_overrun() -> None:
+    cfg = ControlConfig()
+    run = run_scan(cfg, stall_at_sweep_cycle=(50, 0.2))     # 200 ms without a cycle mid-sweep
+    assert run.end.completed
+    sweep = [r for r in run.reports if r.command.phase is ControlPhase.SWEEP]
+    steps = [b.command.pose.theta_deg - a.command.pose.theta_deg for a, b in itertools.pairwise(sweep)]
+    assert max(steps) <= 2 * cfg.theta_speed_deg_s * cfg.period_s + 1e-9   # at most two cycles' worth
+    assert max(r.period_s for r in run.reports) == pytest.approx(0.2, abs=1e-6)
+    assert run.reports[-1].overruns == 1
+    forces = run.controller.stats.force_n
+    assert statistics.pstdev(forces) <= 0.1
+
+
+def test_clocks() -> None:
+    manual = ManualClock(5.0)
+    manual.sleep_until(4.0)
+    assert manual.now_s() == 5.0                   # never backwards
+    manual.sleep_until(5.5)
+    manual.advance(0.25)
+    assert manual.now_s() == 5.75
+    with pytest.raises(ValueError):
+        manual.advance(-1.0)
+    real = MonotonicClock(spin_s=0.0005)
+    deadline = real.now_s() + 0.01
+    real.sleep_until(deadline)
+    assert real.now_s() >= deadline                 # absolute deadline, never early
+    assert isinstance(set_timer_slack_ns(1), bool)
