@@ -194,6 +194,26 @@ def test_outliers_are_removed() -> None:
 
 
 @pytest.mark.timeout(60)
+def test_mixed_pixels_at_the_silhouette_are_not_taken_for_the_surface() -> None:
+    # Real structured-light cameras report depths between the two surfaces at a depth edge.
+    frames = []
+    for f in frames_of(HAM, table_y_mm=TABLE_Y_MM, seed=4):
+        d = f.depth_mm.astype(np.int32)
+        left, right = d[:, :-1], d[:, 1:]
+        edge = np.abs(left - right) > 30
+        mixed = d.copy()
+        mixed[:, :-1][edge] = (left[edge] + right[edge]) // 2     # the near side of each edge pixel pair
+        frames.append(DepthImage(mixed.astype(np.uint16), MODEL))
+    bx, by = band_points(frames[0], 105.4, 2.0)
+    floating = (np.abs(radial_error(bx, by, HAM)) > 3) & (by > TABLE_Y_MM + 3)
+    assert floating.sum() > 10                                         # they are there, in the band
+    surf = extract_surface(frames, 105.4)
+    assert np.max(np.abs(radial_error(surf.x_mm, surf.y_mm, HAM))) < 1.0
+    cx, cy, r = fit_circle(surf.x_mm, surf.y_mm)
+    assert math.hypot(cx - HAM.cx_mm, cy - HAM.cy_mm) < 1.0 and abs(r - HAM.semi_x_mm) < 1.0
+
+
+@pytest.mark.timeout(60)
 def test_median_over_frames_ignores_one_bad_frame() -> None:
     frames = frames_of(HAM, n=5, table_y_mm=TABLE_Y_MM)
     moved = Prism(HAM.cx_mm + 15.0, HAM.cy_mm + 8.0, HAM.semi_x_mm, HAM.semi_y_mm)
