@@ -278,7 +278,9 @@ class AstraEmulator:
         if time.monotonic() >= next_info:
             pub_info.put(encode(camera_info(self.robot, self.rig_id, seq=self.info_sent)))
             self.info_sent += 1
-        if not pub_depth.matching_status:  # nobody listens: spare the CPU of noising 300 k pixels
+        # zenoh 1.10's stub says bool, but the property returns a MatchingStatus (always truthy)
+        status: object = pub_depth.matching_status
+        if not bool(getattr(status, "matching", status)):  # nobody listens: spare noising 300 k pixels
             self.frames_skipped += 1
             return
         noise = self._refresh()
