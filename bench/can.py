@@ -17,8 +17,11 @@ import math
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
+
+import can
 
 from bench.common import report
 from control_host.drivers.epos4 import Epos4Bus
@@ -26,6 +29,44 @@ from shared_schema.endpoints import CanEndpoint
 from shared_schema.robot import JointSpec, Robot, load_robot
 
 STATUSWORD = 0x6041
+SYNC_COB_ID = 0x080
+TPDO1_COB_BASE = 0x180
+
+
+class Sniffer:
+    """A third socketcand client that records (server timestamp, id) of every frame it hears."""
+
+    def __init__(self, endpoint: CanEndpoint) -> None:
+        self.bus = can.Bus(interface="socketcand", host=endpoint.host, port=endpoint.port,
+                           channel=endpoint.channel)
+        self.frames: list[tuple[float, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(timeout=0.1)
+            if msg is not None:
+                self.frames.append((msg.timestamp, msg.arbitration_id))
+
+    def close(self) -> None:
+        """Stop recording and close the connection."""
+        self._stop.set()
+        self._thread.join(2.0)
+        self.bus.shutdown()
+
+    def sync_to_tpdo_ms(self, node_id: int) -> list[float]:
+        """For each TPDO1 of ``node_id``: ms since the SYNC before it (server clock)."""
+        latencies = []
+        last_sync: float | None = None
+        for stamp, can_id in self.frames:
+            if can_id == SYNC_COB_ID:
+                last_sync = stamp
+            elif can_id == TPDO1_COB_BASE + node_id and last_sync is not None:
+                latencies.append((stamp - last_sync) * 1e3)
+                last_sync = None
+        return latencies
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -79,6 +120,7 @@ def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> 
                      _pct(move_extra, 0.5), _pct(move_extra, 0.99), max(move_extra), "ms"])
 
         theta = bus.axis("theta")
+        sniffer = Sniffer(endpoint)
         arrivals: list[float] = []
         theta.node.tpdo[1].add_callback(lambda _m: arrivals.append(time.perf_counter()))
         theta.enter_csp()
@@ -92,6 +134,10 @@ def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> 
             sent = theta.set_target(start + (phase if phase < 20.0 else 40.0 - phase))
             errors.append(abs(theta.position() - sent))
             time.sleep(0.005)
+        sniffer.close()
+        latency = sniffer.sync_to_tpdo_ms(theta.spec.node_id)
+        rows.append(["SYNC -> TPDO1 at the server (drive latency)", len(latency), _pct(latency, 0.5),
+                     _pct(latency, 0.99), max(latency), "ms"])
         intervals = [(b - a) * 1e3 for a, b in itertools.pairwise(arrivals)]
         rows.append(["TPDO interval under SYNC 10 ms", len(intervals), _pct(intervals, 0.5),
                      _pct(intervals, 0.99), max(intervals), "ms"])

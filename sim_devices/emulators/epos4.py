@@ -60,6 +60,8 @@ HEARTBEAT_BASE = 0x700
 FUNCTION_MASK = 0x780
 NODE_MASK = 0x7F
 RPDO_SYNC_MAX_TRANS = 240
+COMM_AREA_FIRST = 0x1000
+COMM_AREA_LAST = 0x1FFF
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_PARAM_INCOMPATIBLE = 0x06040043
 POSITION_EPS_INC = 0.5
@@ -491,8 +493,16 @@ class Epos4Drive:
             return
         command = data[0]
         if command in (canopen.nmt.NMT_COMMANDS["RESET"], canopen.nmt.NMT_COMMANDS["RESET COMMUNICATION"]):
-            if command == canopen.nmt.NMT_COMMANDS["RESET"]:
-                with self._lock:
+            reset_node = command == canopen.nmt.NMT_COMMANDS["RESET"]
+            with self._lock:
+                # Back to the defaults: every object (reset node) or the communication area
+                # 0x1000–0x1FFF (reset communication); the master must configure again.
+                for index in list(self.node.data_store):
+                    if reset_node or COMM_AREA_FIRST <= index <= COMM_AREA_LAST:
+                        del self.node.data_store[index]
+                self._configure_consumer(0)
+                self._pdo_dirty = True
+                if reset_node:
                     self._disable(State.SWITCH_ON_DISABLED)
                     self.mode = Mode.NONE
             self.node.nmt.send_command(canopen.nmt.NMT_COMMANDS["RESET"])

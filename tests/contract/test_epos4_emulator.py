@@ -351,3 +351,20 @@ def test_exported_eds_round_trips(tmp_path: Path, robot: Robot) -> None:
     assert od[0x1000].default == DEVICE_TYPE_CIA402
     assert od[0x607D][2].default == spec.to_counts(spec.max)
     assert {0x6040, 0x6041, 0x6060, 0x6061, 0x6064, 0x607A, 0x1016, 0x1017, 0x1A00} <= set(od.keys())
+
+
+@pytest.mark.timeout(60)
+def test_nmt_reset_node_boots_with_factory_settings(emulator: DriveBusEmulator, network: canopen.Network,
+                                                    robot: Robot) -> None:
+    node = _node402(network, robot, "z")
+    _configure(node, network)
+    node.state = "OPERATION ENABLED"
+    node.sdo[0x1016][1].raw = (MASTER_ID << 16) | 200
+    states: list[int] = []
+    node.nmt.add_heartbeat_callback(states.append)
+    node.nmt.state = "RESET"
+    _wait(lambda: 0 in states, what="the boot-up frame")
+    assert node.nmt.wait_for_heartbeat(2.0) == "PRE-OPERATIONAL"
+    assert node.sdo[0x1016][1].raw == 0, "reset node turns the heartbeat consumer off again"
+    assert node.sdo[0x1A00][0].raw == 2, "PDO mapping back to the factory layout"
+    assert node.sdo[0x6041].raw & 0x4F == 0x40, "SWITCH ON DISABLED after a reset"
