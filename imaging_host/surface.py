@@ -69,7 +69,7 @@ MAX_PROVISIONAL_RADIUS_MM = 5000.0  # beyond this the profile is flat: bin in X 
 
 @dataclass(frozen=True, eq=False)
 class SurfacePoints:
-    """The surface of the thigh at ``z_mm``: points ordered along it (ascending X), robot mm.
+    """The surface of the thigh at ``z_mm``: points ordered along it from −X to +X, robot mm.
 
     ``pixels_in_band`` counts, over all frames, the valid pixels whose robot Z lay in the band;
     of those, ``pixels_used`` made the points, ``pixels_not_thigh`` belonged to other objects
@@ -406,8 +406,9 @@ def extract_surface(frames: Sequence[DepthImage], z_mm: float, *, band_mm: float
                     params: SurfaceParams | None = None) -> SurfacePoints:
     """The thigh's surface at robot ``z_mm`` (mm) from one or more depth frames (module docstring).
 
-    Returns points ordered along the surface by ascending X, one per ``bin_mm`` of surface,
-    each the median over frames. Raises InputError for bad arguments or a Z outside the view,
+    Returns points ordered along the surface from −X to +X (by angle about the thigh's centre,
+    which stays in surface order even past the equator of a thigh seen obliquely), one per
+    ``bin_mm`` of surface, each the median over frames. Raises InputError for bad arguments or a Z outside the view,
     FitError when no thigh is seen at that Z or fewer than ``min_points`` points remain.
     """
     _check_args(frames, z_mm, band_mm, bin_mm, min_points)
@@ -437,8 +438,7 @@ def extract_surface(frames: Sequence[DepthImage], z_mm: float, *, band_mm: float
     y = np.concatenate([s.points.y_mm for _, s in surfaces])
     frame_of = np.concatenate([np.full(s.points.x_mm.size, i, dtype=np.intp) for i, s in surfaces])
     px, py = _median_over_frames(bins, frame_of, x, y, len(frames))
-    order = np.argsort(px, kind="stable")
-    px, py = px[order], py[order]
+    # bins come out in increasing angle (or X): that is the order along the surface
     if px.size < min_points:
         raise FitError(f"too few surface points at Z = {z_mm:g} mm: {px.size} (need at least {min_points}); "
                        f"the thigh is barely visible there")

@@ -223,6 +223,17 @@ def test_median_over_frames_ignores_one_bad_frame() -> None:
 
 
 @pytest.mark.timeout(60)
+@pytest.mark.parametrize("shift_x_mm", [-110.0, 110.0])
+def test_a_thigh_off_to_one_side_is_seen_past_its_equator_on_the_near_side(shift_x_mm: float) -> None:
+    side = Prism(HAM.cx_mm + shift_x_mm, HAM.cy_mm, HAM.semi_x_mm, HAM.semi_y_mm)
+    surf = extract_surface(frames_of(side, n=3, table_y_mm=TABLE_Y_MM), 105.4)
+    assert np.all(np.diff(np.arctan2(surf.x_mm - side.cx_mm, surf.y_mm - side.cy_mm)) > 0)  # surface order
+    assert np.max(np.abs(radial_error(surf.x_mm, surf.y_mm, side))) < 1.0
+    near_side = -np.sign(shift_x_mm) * np.degrees(np.arctan2(surf.x_mm - side.cx_mm, surf.y_mm - side.cy_mm))
+    assert near_side.max() > 85                                         # seen obliquely, down its near flank
+
+
+@pytest.mark.timeout(60)
 def test_without_a_table_and_with_a_single_frame() -> None:
     surf = extract_surface(frames_of(HAM, n=1), 105.4)
     assert surf.n_frames == 1 and surf.pixels_not_thigh == 0
