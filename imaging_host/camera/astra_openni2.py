@@ -54,6 +54,7 @@ class AstraOpenNI2:
         self._device: Any = None
         self._stream: Any = None
         self._last_index: int | None = None
+        self._initialized = False
         # OpenNI2 is a C library behind ctypes: any of its failures arrives as its own exception
         # type (OpenNIError) or as OSError from the loader, so each step converts what it raises.
         try:
@@ -61,6 +62,7 @@ class AstraOpenNI2:
                 self._openni2.initialize()
             else:
                 self._openni2.initialize(redist_dir)
+            self._initialized = True
         except Exception as exc:
             raise DeviceConnectionError(
                 f"cannot load the OpenNI2 runtime{'' if redist_dir is None else ' from ' + redist_dir}: {exc}; "
@@ -116,9 +118,12 @@ class AstraOpenNI2:
     def close(self) -> None:
         """Stop the stream, close the device and unload OpenNI2; safe to call twice."""
         stream, device = self._stream, self._device
+        unload = self._openni2.unload if self._initialized else None
         self._stream = self._device = None
+        self._initialized = False
         for what, action in (("stop stream", getattr(stream, "stop", None)),
-                             ("close device", getattr(device, "close", None))):
+                             ("close device", getattr(device, "close", None)),
+                             ("unload OpenNI2", unload)):
             if action is None:
                 continue
             try:
