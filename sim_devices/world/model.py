@@ -4,7 +4,9 @@ Each step reads the drives' motor positions (a :class:`MotorSource`), turns them
 positions (end stops, the ψ cable), places the probe (paper Eq. 3), and computes the contact,
 the force, what the F/T sensor and the AHRS feel, and the true muscle thickness under the probe.
 The step thread keeps absolute deadlines (``t_k = t_0 + k/rate``) so the rate does not drift;
-a late step is simply taken late (counted in ``overruns``), never skipped silently. Snapshots
+a late step is taken late. After a stall longer than ``RESYNC_PERIODS`` periods (the machine was
+busy) the schedule restarts from now instead of firing the missed steps in a burst — each is
+counted in ``overruns``. Snapshots
 are immutable and swapped under a lock, so :meth:`World.snapshot` is thread-safe and cheap.
 """
 
@@ -35,6 +37,9 @@ DEFAULT_RATE_HZ = 250.0
 MIN_RATE_HZ = 200.0
 RATE_FILTER_TAU_S = 0.02
 """Low-pass time constant of the indentation rate (s): the drives' positions arrive in steps."""
+
+RESYNC_PERIODS = 5
+"""A step later than this many periods restarts the schedule (no burst of catch-up steps)."""
 
 FRAME_TILT_OFFSET_DEG = 90.0  # AHRS roll = θ + ψ − 90 (DESIGN §5)
 
@@ -142,8 +147,9 @@ class World:
             if delay > 0.0:
                 if self._stop.wait(delay):
                     break
-            elif delay < -period:
+            elif delay < -RESYNC_PERIODS * period:
                 self.overruns += 1
+                start, k = time.monotonic(), 0
             try:
                 self.step()
             except Exception:  # a broken step must not kill the world silently: log and go on
