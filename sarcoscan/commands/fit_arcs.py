@@ -4,6 +4,8 @@ POINTS.csv: header ``x,y`` or ``x,y,arc`` (integer arc label per row: the paper'
 clustering), then one point per row in mm, in order along the surface. Default: the labels if
 given, else one arc. ``--arcs`` with a labelled file must repeat the number of labels (anything
 else is a conflict, exit 2): silently overriding the labels would hide which clustering ran.
+Row indices in the output (``first_index``/``last_index``) count data rows from 0, the first
+row after the header; blank lines are skipped and not counted.
 """
 
 from __future__ import annotations
