@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import random
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
 from shared_schema.errors import InputError
 from shared_schema.robot import Robot, load_robot
 from sim_devices.faults import FaultName, make_fault, parse_fault
+from sim_devices.truth import TRUTH_FIELDS, TruthLog, truth_record
 from sim_devices.world.interfaces import Tissue, WorldSnapshot
 from sim_devices.world.mechanism import PsiCable, StaticMotors
 from sim_devices.world.model import World
@@ -292,3 +296,31 @@ def test_world_thread_steps_with_unix_time(robot: Robot) -> None:
     n = world.steps
     time.sleep(0.1)
     assert world.steps == n  # stopped
+
+
+@pytest.mark.timeout(30)
+def test_truth_log_writes_nulls_and_flushes_while_running(robot: Robot, tmp_path: Path) -> None:
+    clock = Clock()
+    motors = StaticMotors(robot, z=105.0, theta=90.0, r=60.0, psi=0.0)
+    log = TruthLog(tmp_path / "truth.jsonl", flush_period_s=0.1)
+    log.start()
+    try:
+        world = World(robot, _centred(), motors, clock=clock, on_step=log.push)
+        clock.t += 0.004
+        world.step()
+        motors.set(r=31.0)
+        _settle(world, clock)
+        nan_snap = replace(world.snapshot(), normal_error_deg=math.nan)
+        log.push(nan_snap)
+        deadline = time.monotonic() + 20.0
+        while log.lines_written < 9 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.5)  # > the flush period: the lines are on disk before close
+        lines = [json.loads(x) for x in (tmp_path / "truth.jsonl").read_text(encoding="utf-8").splitlines()]
+    finally:
+        log.close()
+    assert len(lines) == 9 and all(tuple(rec) == TRUTH_FIELDS for rec in lines)
+    assert lines[1]["contact"] is False and lines[1]["indentation_mm"] is None
+    assert lines[-2]["contact"] is True and lines[-2]["force_n"] == pytest.approx(0.676 * 2.0)
+    assert lines[-2]["muscle_thickness_mm"] > 0 and lines[-1]["normal_error_deg"] is None  # NaN → null
+    assert truth_record(nan_snap)["faults"] == []
