@@ -11,6 +11,7 @@ unequal spacing, Gaussian noise along the ray (depth) and across it. Run from th
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -73,6 +74,7 @@ def _ray_hit(piece: ArcPiece, alpha_rad: float) -> tuple[float, npt.NDArray[np.f
     return t, p
 
 
+@functools.cache  # a fine scan of 24001 rays: computed once per piece
 def _visible_alphas(piece: ArcPiece) -> tuple[float, float]:
     """Column-angle interval (rad) over which the camera sees ``piece``."""
     grid = np.radians(np.linspace(-60.0, 60.0, 24001))
