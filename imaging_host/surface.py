@@ -125,6 +125,19 @@ class SurfaceParams:
 
 
 @dataclass(frozen=True, eq=False)
+class _BandPoints:
+    """Band points (robot X, Y in mm) with the X-Y direction of the ray each was seen along."""
+
+    x_mm: FloatArray
+    y_mm: FloatArray
+    ray_x: FloatArray
+    ray_y: FloatArray
+
+    def take(self, mask: npt.NDArray[np.bool_]) -> _BandPoints:
+        return _BandPoints(self.x_mm[mask], self.y_mm[mask], self.ray_x[mask], self.ray_y[mask])
+
+
+@dataclass(frozen=True, eq=False)
 class _FrameSurface:
     """One frame's thigh points (after outliers) and its reference profile, robot mm."""
 
@@ -154,19 +167,6 @@ def band_points(frame: DepthImage, z_mm: float, band_mm: float) -> tuple[FloatAr
     """
     band = _band(frame, z_mm, band_mm)
     return band.x_mm, band.y_mm
-
-
-@dataclass(frozen=True, eq=False)
-class _BandPoints:
-    """Band points (robot X, Y in mm) with the X-Y direction of the ray each was seen along."""
-
-    x_mm: FloatArray
-    y_mm: FloatArray
-    ray_x: FloatArray
-    ray_y: FloatArray
-
-    def take(self, mask: npt.NDArray[np.bool_]) -> _BandPoints:
-        return _BandPoints(self.x_mm[mask], self.y_mm[mask], self.ray_x[mask], self.ray_y[mask])
 
 
 def _band(frame: DepthImage, z_mm: float, band_mm: float) -> _BandPoints:
