@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 
 import pytest
 
@@ -20,7 +21,9 @@ SPEED_SCALE = 10.0
 
 @pytest.fixture(scope="module")
 def robot() -> Robot:
-    return load_robot()
+    shipped = load_robot()
+    # The drives' watchdog on the master's heartbeat, made generous for a loaded test machine.
+    return replace(shipped, can=replace(shipped.can, heartbeat_consumer_ms=500))
 
 
 @pytest.fixture

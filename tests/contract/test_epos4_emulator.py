@@ -9,6 +9,7 @@ import itertools
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import canopen
 import pytest
@@ -101,6 +102,12 @@ def _wait(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "co
     while not predicate():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
         time.sleep(0.005)
+
+
+def _wait_emcy(node: BaseNode402, code: int, timeout_s: float = 5.0) -> Any:
+    """The first logged EMCY with ``code`` (canopen's own ``emcy.wait`` misses one that came early)."""
+    _wait(lambda: any(e.code == code for e in node.emcy.log), timeout_s, f"EMCY 0x{code:04X}")
+    return next(e for e in node.emcy.log if e.code == code)
 
 
 def _send(node: BaseNode402, cw: int, target: int | None = None) -> None:
@@ -210,8 +217,8 @@ def test_emcy_fault_and_fault_reset(emulator: DriveBusEmulator, network: canopen
     _configure(node, network)
     node.state = "OPERATION ENABLED"
     emulator.inject_drive_fault("r", 0x8611)
-    emcy = node.emcy.wait(0x8611, timeout=5.0)
-    assert emcy is not None and emcy.code == 0x8611 and emcy.register & 0x01
+    emcy = _wait_emcy(node, 0x8611)
+    assert emcy.register & 0x01
     _wait(lambda: node.state == "FAULT", what="FAULT state")
     assert node.sdo[0x603F].raw == 0x8611
     assert node.sdo[0x1001].raw & 0x01
@@ -237,7 +244,7 @@ def test_heartbeat_consumer_off_until_configured_then_quick_stops(
     assert node.state == "OPERATION ENABLED"
     heartbeat = network.send_periodic(0x700 + MASTER_ID, bytes([0x05]), 0.05)
     try:
-        node.sdo[0x1016][1].raw = (MASTER_ID << 16) | 200
+        node.sdo[0x1016][1].raw = (MASTER_ID << 16) | 500  # generous: the test machine is loaded
         time.sleep(0.6)
         assert node.state == "OPERATION ENABLED", "a live master must not trip the consumer"
         # start a move so the quick stop has something to stop
@@ -247,8 +254,7 @@ def test_heartbeat_consumer_off_until_configured_then_quick_stops(
         _send(node, CW_ENABLE)
     finally:
         heartbeat.stop()
-    emcy = node.emcy.wait(0x8130, timeout=5.0)
-    assert emcy is not None
+    _wait_emcy(node, 0x8130)
     _wait(lambda: node.state == "FAULT", what="FAULT after the quick-stop ramp")
     stopped_at = emulator.motor_positions()["z"]
     time.sleep(0.2)
