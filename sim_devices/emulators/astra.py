@@ -46,7 +46,7 @@ NOISE_BASE_MM = 1.2          # σ_z at 0.4 m
 NOISE_QUAD_PER_MM = 1.9e-6   # 0.0019 m⁻¹ → 1.9e-6 mm⁻¹ on (z − 400 mm)²
 NOISE_REF_MM = 400.0
 INFO_PERIOD_S = 1.0          # CameraInfo is re-sent this often, for late subscribers
-RERENDER_MIN_S = 0.2         # a moving scene is re-rendered at most this often (a render is ~0.1 s)
+RERENDER_MIN_S = 0.5         # a moving scene is re-rendered at most this often (a render is ~0.1 s)
 SENDER = "rig.astra"
 
 FloatImage = npt.NDArray[np.float64]
