@@ -70,9 +70,13 @@ class ControlHostConfig:
     ahrs: AhrsSettings = field(default_factory=AhrsSettings)
     control: ControlConfig = field(default_factory=ControlConfig)
     rig_pid: int = 0
+    realtime_priority: int = 20     # SCHED_FIFO priority of the whole process (0: normal scheduling)
+    lock_memory: bool = False       # mlockall: no page faults in the loop (set on the lab PC)
 
     def __post_init__(self) -> None:
         check_rig_id(self.rig_id)
+        if not 0 <= self.realtime_priority <= 99:
+            raise ConfigError(f"realtime_priority must be 0 (off) to 99, got {self.realtime_priority}")
 
     def with_endpoints(self, ep: RigEndpoints) -> ControlHostConfig:
         """Point every device and the Zenoh session at the (simulated) rig of ``ep``."""
@@ -111,7 +115,7 @@ def load_control_host_config(path: str | Path | None = None) -> ControlHostConfi
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"control host config {path} is not valid TOML: {exc}") from None
     base = Path(path).resolve().parent
-    known = {"rig_id", "robot_file", "zenoh", "can", "netft", "ahrs", "control"}
+    known = {"rig_id", "robot_file", "zenoh", "can", "netft", "ahrs", "control", "realtime_priority", "lock_memory"}
     unknown = set(data) - known
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}")
@@ -127,4 +131,5 @@ def load_control_host_config(path: str | Path | None = None) -> ControlHostConfi
         can=_table(CanSettings, data.get("can"), f"{where} [can]"),
         netft=_table(NetFtSettings, data.get("netft"), f"{where} [netft]"),
         ahrs=_table(AhrsSettings, data.get("ahrs"), f"{where} [ahrs]"),
-        control=control)
+        control=control, realtime_priority=int(data.get("realtime_priority", 20)),
+        lock_memory=bool(data.get("lock_memory", False)))

@@ -50,10 +50,12 @@ def _chosen_command(argv: Sequence[str]) -> str | None:
 
 def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     """The parser; only the chosen subcommand's module is imported (so ``fit-arcs`` starts fast)."""
+    levels = ["debug", "info", "warning", "error"]
+    parser = _Parser(prog="sarcoscan", description=__doc__.splitlines()[0])
+    parser.add_argument("--log-level", default="warning", choices=levels, help="logging verbosity (stderr)")
+    # the same option after the subcommand; SUPPRESS so it does not reset a value given before it
     common = _Parser(add_help=False)
-    common.add_argument("--log-level", default="warning",
-                        choices=["debug", "info", "warning", "error"], help="logging verbosity (stderr)")
-    parser = _Parser(prog="sarcoscan", description=__doc__.splitlines()[0], parents=[common])
+    common.add_argument("--log-level", default=argparse.SUPPRESS, choices=levels, help="logging verbosity (stderr)")
     parser.add_argument("--version", action="version", version=f"sarcoscan {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     chosen = _chosen_command(argv)

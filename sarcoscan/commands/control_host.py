@@ -9,6 +9,7 @@ import threading
 from control_host.hardware import HardwareRig
 from control_host.host_config import load_control_host_config
 from control_host.node import ControlNode
+from sarcoscan.realtime import enable_realtime
 from sarcoscan.service import run_until_signal
 from shared_schema.endpoints import load_endpoints
 from shared_schema.robot import load_robot
@@ -26,6 +27,8 @@ def run(args: argparse.Namespace) -> int:
     if args.endpoints:
         config = config.with_endpoints(load_endpoints(args.endpoints))
     robot = load_robot(config.robot_file or None)
+    # before any thread exists, so the loop, the receivers and Zenoh's threads all inherit it
+    enable_realtime(config.realtime_priority, config.lock_memory)
 
     def body(stop: threading.Event) -> None:
         node = ControlNode(config, robot, lambda: HardwareRig(config, robot))
