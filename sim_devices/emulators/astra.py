@@ -142,14 +142,15 @@ class DepthNoise:
         self._risky = np.flatnonzero(valid & (p_drop > 0.0))   # only these need a dropout draw
         self._risky_p = p_drop.ravel()[self._risky]
         self.clean_u16 = np.rint(self.clean_f32).astype(np.uint16)
+        self.clean_half_f32 = self.clean_f32 + np.float32(0.5)
 
     def frame(self, rng: np.random.Generator) -> DepthImage:
         """One noisy frame (uint16 mm, 0 = no data)."""
         img = rng.standard_normal(self.clean_f32.shape, dtype=np.float32)
         img *= self.sigma_f32
-        img += self.clean_f32
-        np.rint(img, out=img)
-        np.clip(img, 0.0, 65535.0, out=img)
+        img += self.clean_half_f32
+        # valid depths are 350..1000 mm and σ ≈ 1.2 mm, invalid pixels are exactly 0.5: no clipping
+        # is needed, and truncating (clean + 0.5 + noise) rounds to the nearest mm
         out = img.astype(np.uint16)
         if self._risky.size:
             drop = self._risky[rng.random(self._risky.size) < self._risky_p]

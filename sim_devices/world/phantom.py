@@ -282,6 +282,8 @@ _OPTIONAL = ("radius_mm", "semi_x_mm", "semi_y_mm", "skin_mm", "table_y_mm", *_M
 
 def _validate(p: Phantom) -> None:
     where = p.source or p.name
+    if not isinstance(p.shape, Shape):
+        raise ConfigError(f"phantom {where}: shape must be a Shape (cylinder or ellipse), got {p.shape!r}")
     for name in ("center_x_mm", "center_y_mm", "semi_x_mm", "semi_y_mm", "length_mm", "z_center_mm",
                  "stiffness_n_per_mm", "skin_mm", "fat_mm", "muscle_mm", *_MODULI):
         value = getattr(p, name)
