@@ -19,7 +19,7 @@ from imaging_host.camera.base import CameraModel, DepthImage, as_matrix4
 from imaging_host.surface import SurfacePoints, back_project, band_points, extract_surface
 from shared_schema.errors import ConfigError, FitError, InputError
 from shared_schema.robot import load_robot
-from sim_devices.emulators.astra import render_depth_mm
+from sim_devices.emulators.astra import DepthNoise, render_clean, render_depth_mm
 from sim_devices.world.phantom import Phantom, load_phantom, shipped_phantoms
 
 MODEL = CameraModel.from_spec(load_robot().camera)
@@ -311,11 +311,26 @@ N_RIG_FRAMES = 5
 
 
 @functools.cache
+def _rig_camera(name: str) -> DepthNoise:
+    """The rig's camera model of one phantom: rendered once, fresh noise and dropouts per frame."""
+    return DepthNoise(ROBOT, render_clean(ROBOT, load_phantom(name)))
+
+
+def rig_frames(name: str, n: int, seed: int) -> list[DepthImage]:
+    """``n`` frames of the shipped phantom ``name`` as the simulated rig's Astra renders them."""
+    rng = np.random.default_rng(seed)
+    return [DepthImage(_rig_camera(name).frame(rng), MODEL) for _ in range(n)]
+
+
+@functools.cache
 def rig_surface(name: str) -> tuple[Phantom, SurfacePoints]:
     phantom = load_phantom(name)
-    rng = np.random.default_rng(2020)
-    frames = [DepthImage(render_depth_mm(ROBOT, phantom, rng), MODEL) for _ in range(N_RIG_FRAMES)]
-    return phantom, extract_surface(frames, phantom.z_center_mm)
+    return phantom, extract_surface(rig_frames(name, N_RIG_FRAMES, seed=2020), phantom.z_center_mm)
+
+
+def test_the_rig_camera_helper_gives_what_the_renderer_gives() -> None:
+    clean = render_depth_mm(ROBOT, load_phantom("ham_gelatin"), noise=False)
+    np.testing.assert_array_equal(_rig_camera("ham_gelatin").clean_u16, clean)
 
 
 def _shipped(shape: str) -> list[str]:
@@ -383,8 +398,7 @@ def test_depth_noise_does_not_shrink_the_fitted_circle_on_rig_frames() -> None:
     phantom = load_phantom("ham_gelatin")
     radius_err, centre_y_err = [], []
     for trial in range(6):
-        rng = np.random.default_rng(700 + trial)
-        frames = [DepthImage(render_depth_mm(ROBOT, phantom, rng), MODEL) for _ in range(N_RIG_FRAMES)]
+        frames = rig_frames("ham_gelatin", N_RIG_FRAMES, seed=700 + trial)
         arc = fit_arcs(extract_surface(frames, phantom.z_center_mm).points_mm(), arcs=1).arcs[0]
         radius_err.append(arc.radius_mm - phantom.semi_x_mm)
         centre_y_err.append(arc.center_y_mm - phantom.center_y_mm)
