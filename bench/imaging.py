@@ -1,6 +1,6 @@
 """Imaging bench: depth → surface points → arcs, per 640×480 frame, and the fit error per phantom.
 
-Frames are the simulated rig's own (``sim_devices.emulators.astra.render_depth_mm``: each shipped
+Frames are the simulated rig's own (``sim_devices.emulators.astra``, as it publishes them: each shipped
 phantom on its table, axial noise σ_z(z), grazing-angle dropouts), seen by the shipped camera.
 Rendering is not timed.
 
@@ -32,7 +32,7 @@ from imaging_host.arcfit import ArcFitResult, fit_arcs
 from imaging_host.camera.base import CameraModel, DepthImage
 from imaging_host.surface import band_points, extract_surface
 from shared_schema.robot import Robot, load_robot
-from sim_devices.emulators.astra import render_depth_mm
+from sim_devices.emulators.astra import DepthNoise, render_clean
 from sim_devices.world.phantom import Phantom, Shape, load_phantom, shipped_phantoms
 
 FRAMES_PER_FIT = 5
@@ -42,8 +42,10 @@ ARC_SAMPLES = 200
 
 
 def _frames(robot: Robot, model: CameraModel, phantom: Phantom, n: int, seed: int) -> list[DepthImage]:
+    # the rig's camera: the clean render once, fresh noise and dropouts per frame (as the emulator does)
+    camera = DepthNoise(robot, render_clean(robot, phantom))
     rng = np.random.default_rng(seed)
-    return [DepthImage(render_depth_mm(robot, phantom, rng), model, frame_seq=i) for i in range(n)]
+    return [DepthImage(camera.frame(rng), model, frame_seq=i) for i in range(n)]
 
 
 def _stats(times_ms: Sequence[float]) -> tuple[float, float, float]:

@@ -71,7 +71,7 @@ def jacobian_inverse(r_mm: float, theta_rad: float, psi_rad: float, probe_offset
 
     det J = −(r + H), so J is invertible whenever O' is off the origin. This differs from the
     paper's printed Eq. 5 in one entry: (3,3) is (r + H) − H cos ψ, not (r + H) − H sin(ψ + 2θ)
-    (see :func:`jacobian_inverse_paper` and docs/notes/paper-kinematics.md).
+    (see :func:`jacobian_inverse_paper` and docs/paper-notes.md (kinematics)).
     """
     h = probe_offset_mm
     d = r_mm + h

@@ -9,7 +9,7 @@ Two methods (DESIGN §5):
   r_i (cos θ_i, sin θ_i) (Eq. 16), the θ row of J⁻¹ is nulled and δθ forced (Eq. 17). Where the
   printed equations are not self-consistent this follows :class:`PaperOptions` (defaults: the true
   inverse instead of the misprinted Eq. 5; the sign of ψ restored in Eq. 14). Every interpretation
-  is listed in docs/notes/paper-kinematics.md.
+  is listed in docs/paper-notes.md (kinematics).
 
 θ is always the joint angle (where O' stands); the sweep steps it by δθ. The whole trajectory is
 checked against the robot's joint limits before it is returned (:class:`PlanningError` names the

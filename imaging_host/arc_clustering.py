@@ -30,7 +30,7 @@ PARAMS_PER_ARC = 3
 PARAMS_PER_BREAK = 3
 """Each split point is chosen from the data by a search over every row, which fits noise far
 better than one continuous parameter would: plain BIC (1 per break) split a noisy circle in
-10–33 % of trials. 3 per break was measured best (docs/notes/paper-arcfit.md, "auto")."""
+10–33 % of trials. 3 per break was measured best (docs/paper-notes.md (arc fitting), "auto")."""
 
 AUTO_MIN_POINTS_PER_ARC = 6
 """``auto`` considers only arcs of ≥ 6 points: any 3 points fit a circle exactly, so tiny arcs

@@ -11,7 +11,7 @@ Pure functions on numpy arrays of shape ``(n, 2)``: robot X-Y in mm, rows in sur
 
 The fitting error of a point is its distance to the nearest point of the circle,
 ``| |p − c| − R |``. ``total_error_mm`` is Eq. 1, ``average_error_mm`` Eq. 2 as printed
-(see ``docs/notes/paper-arcfit.md`` for what the paper's tables actually compute).
+(see ``docs/paper-notes.md (arc fitting)`` for what the paper's tables actually compute).
 
 Several arcs: :func:`fit_arcs` clusters the points by given labels, into N contiguous arcs
 (split points chosen to minimise Eq. 1), or ``auto`` (N by an information criterion); the

@@ -39,6 +39,7 @@ from shared_schema.errors import InputError
 _MIN_ROWS: Final = 16
 _MIN_COLS: Final = 3
 _MIN_BANDS_TRACKED: Final = 3
+FAT_PERCENTILE: Final = 5.0  # level of the window above a fascia candidate (fat trough, not the skin)
 
 
 class Reject(enum.StrEnum):
@@ -62,7 +63,8 @@ class ThicknessParams:
     smooth_sigma_mm: float = 0.2       # axial Gaussian smoothing of the band profiles
     echo_level: float = 25.0           # mean gray level of a line that carries echo (coupled)
     min_coupled_fraction: float = 0.6  # of the central lines
-    min_superficial_mm: float = 1.0    # the fascia lies below the skin entry echo
+    min_superficial_mm: float = 0.5    # the fascia lies below the skin entry echo
+    thin_fat_mm: float = 3.5           # a fascia shallower than this may merge with the skin echo
     min_thickness_mm: float = 4.0
     max_thickness_mm: float = 80.0
     min_ridge_height: float = 25.0     # ridge peak above the muscle between the ridges (gray levels)
@@ -101,7 +103,7 @@ class ThicknessEstimate:
 class _Ridge:
     row: int
     height: float   # peak value of the seed profile (gray levels)
-    above: float    # median level just above
+    above: float    # low-percentile level just above (the fat)
     below: float    # median level just below
 
 
@@ -124,27 +126,16 @@ def measure_thickness(image_u8: npt.NDArray[np.uint8], axial_spacing_mm: float, 
     p = params or DEFAULT_PARAMS
     img = _validate(image_u8, axial_spacing_mm, lateral_spacing_mm)
     dz, dx = float(axial_spacing_mm), float(lateral_spacing_mm)
-    n_rows, n_cols = img.shape
 
-    # 1. contact: the central lines must carry echo
-    half = max(1, round(n_cols * p.central_fraction / 2.0))
-    centre_col = (n_cols - 1) / 2.0
-    c0, c1 = max(0, math.floor(centre_col) - half + 1), min(n_cols, math.ceil(centre_col) + half)
-    region = img[:, c0:c1].astype(np.float32)
-    line_level = region.mean(axis=0)
-    if float(np.mean(line_level > p.echo_level)) < p.min_coupled_fraction:
+    # 1–2. bands across the central part; the central lines must carry echo
+    bands, band_x_mm, coupled = _bands(img, dz, dx, p)
+    if coupled < p.min_coupled_fraction:
         return ThicknessEstimate.rejected(Reject.NO_CONTACT)
+    centre_band = int(np.argmin(np.abs(band_x_mm)))
 
-    # 2. bands, centred on the middle line
-    band_cols = max(1, round(p.band_width_mm / dx))
-    n_bands = max(1, region.shape[1] // band_cols)
-    first = (region.shape[1] - n_bands * band_cols) // 2
-    bands = region[:, first:first + n_bands * band_cols].reshape(n_rows, n_bands, band_cols).mean(axis=2)
-    bands = gaussian_filter1d(bands, sigma=max(p.smooth_sigma_mm / dz, 0.5), axis=0, mode="nearest")
-    band_x_mm = (c0 + first + band_cols * (np.arange(n_bands) + 0.5) - 0.5 - centre_col) * dx
-
-    # 3. candidate ridges in the central profile
-    seed = np.abs(band_x_mm) <= max(p.seed_width_mm / 2.0, dx * band_cols)
+    # 3. candidate ridges in the central profile (narrow: a tilted boundary smears in a wide average)
+    seed = np.abs(band_x_mm) <= 0.5 * p.seed_width_mm
+    seed[centre_band] = True
     profile = bands[:, seed].mean(axis=1)
     ridges = _candidates(profile, dz, p)
 
@@ -155,7 +146,6 @@ def measure_thickness(image_u8: npt.NDArray[np.uint8], axial_spacing_mm: float, 
     sup, deep, muscle_level = pair
 
     # 5–6. follow both ridges across the bands and fit depth(x)
-    centre_band = int(np.argmin(np.abs(band_x_mm)))
     tracks = [_track(bands, band_x_mm, centre_band, r.row, muscle_level, dz, p) for r in (sup, deep)]
     if tracks[0] is None or tracks[1] is None:
         return ThicknessEstimate.rejected(Reject.TRACKING_FAILED, 0.0, sup.row * dz, deep.row * dz)
@@ -174,6 +164,32 @@ def measure_thickness(image_u8: npt.NDArray[np.uint8], axial_spacing_mm: float, 
     return ThicknessEstimate(True, thickness, t_sup.depth_mm, t_deep.depth_mm, confidence)
 
 
+def _bands(img: npt.NDArray[np.uint8], dz: float, dx: float, p: ThicknessParams,
+           ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64], float]:
+    """Axially smoothed band profiles (rows × bands), band centres (mm from the centre line), coupled fraction.
+
+    Bands are ``band_width_mm`` wide, the middle one centred exactly on the centre line (its width in lines
+    has the parity of the line count), as many as fit in the central ``central_fraction`` of the aperture.
+    """
+    n_rows, n_cols = img.shape
+    centre_col = (n_cols - 1) / 2.0
+    width = max(1, round(p.band_width_mm / dx))
+    if width % 2 != n_cols % 2:
+        width += 1
+    half_span = 0.5 * p.central_fraction * n_cols
+    n_side = max(0, math.floor((half_span - 0.5 * width) / width))
+    first_col = round(centre_col - (width - 1) / 2.0) - n_side * width
+    n_bands = 2 * n_side + 1
+    first_col = max(0, first_col)
+    n_bands = min(n_bands, (n_cols - first_col) // width)
+    region = img[:, first_col:first_col + n_bands * width].astype(np.float32)
+    coupled = float(np.mean(region.mean(axis=0) > p.echo_level))
+    bands = region.reshape(n_rows, n_bands, width).mean(axis=2)
+    bands = gaussian_filter1d(bands, sigma=max(p.smooth_sigma_mm / dz, 0.5), axis=0, mode="nearest")
+    band_x_mm = (first_col + width * np.arange(n_bands) + (width - 1) / 2.0 - centre_col) * dx
+    return bands, band_x_mm, coupled
+
+
 def _validate(image: npt.NDArray[np.uint8], dz: float, dx: float) -> npt.NDArray[np.uint8]:
     arr = np.asarray(image)
     if arr.dtype != np.uint8 or arr.ndim != 2:
@@ -186,9 +202,9 @@ def _validate(image: npt.NDArray[np.uint8], dz: float, dx: float) -> npt.NDArray
     return arr
 
 
-def _window_median(profile: npt.NDArray[np.float32], lo: int, hi: int) -> float:
+def _window_level(profile: npt.NDArray[np.float32], lo: int, hi: int, percentile: float) -> float:
     lo, hi = max(0, lo), min(len(profile), hi)
-    return float(np.median(profile[lo:hi])) if hi > lo else float("nan")
+    return float(np.percentile(profile[lo:hi], percentile)) if hi > lo else float("nan")
 
 
 def _candidates(profile: npt.NDArray[np.float32], dz: float, p: ThicknessParams) -> list[_Ridge]:
@@ -197,8 +213,9 @@ def _candidates(profile: npt.NDArray[np.float32], dz: float, p: ThicknessParams)
     gap = round(p.ridge_halfwidth_mm / dz)
     ctx = max(2, round(p.context_mm / dz))
     return [_Ridge(row=int(r), height=float(profile[r]),
-                   above=_window_median(profile, r - gap - ctx, r - gap),
-                   below=_window_median(profile, r + gap, r + gap + ctx)) for r in rows]
+                   # above: a low percentile finds the fat trough even when the window reaches the skin
+                   above=_window_level(profile, r - gap - ctx, r - gap, FAT_PERCENTILE),
+                   below=_window_level(profile, r + gap, r + gap + ctx, 50.0)) for r in rows]
 
 
 def _best_pair(profile: npt.NDArray[np.float32], ridges: list[_Ridge], dz: float,
@@ -222,12 +239,18 @@ def _best_pair(profile: npt.NDArray[np.float32], ridges: list[_Ridge], dz: float
             if min(rise_s, rise_d) < p.min_ridge_height:
                 continue
             fat_contrast = muscle - s.above if math.isfinite(s.above) else 0.0       # fat darker than muscle
+            if s.row * dz < p.thin_fat_mm:
+                # Fat squeezed to a fraction of a mm: the fascia merges with the skin echo and the window
+                # above lies in the (bright) skin, so the fat contrast says nothing either way.
+                fat_contrast = max(fat_contrast, 0.0)
             shadow_contrast = muscle - d.below if math.isfinite(d.below) else 0.0   # shadow / darker below
             if min(fat_contrast, shadow_contrast) < -p.max_level_excess:
                 continue  # brighter tissue above the fascia or below the deep boundary than inside: not muscle
             # A ridge inside rising more than half as high as the weaker boundary means this pair skips a
             # boundary (e.g. skin entry echo + bone with the fascia in between); fibre streaks stay lower.
             intruder = max(0.0, inside_max - muscle - 0.5 * min(rise_s, rise_d))
+            if inside_max - muscle > min(rise_s, rise_d):
+                continue  # a ridge inside outshines a boundary: certainly a skipped boundary
             score = rise_s + rise_d + fat_contrast + shadow_contrast - 3.0 * intruder
             if best is None or score > best[0]:
                 best = (score, s, d, muscle)

@@ -318,6 +318,10 @@ class Epos4Axis:
             start = self._tpdo_count
         self._wait(lambda: self._tpdo_count > start, timeout_s, "a TPDO", check_faults=False)
 
+    def wait_for_heartbeat(self, timeout_s: float = 1.0) -> None:
+        """Block until a heartbeat of the drive has been heard (DeviceTimeoutError otherwise)."""
+        self._wait(lambda: self._heartbeat_s is not None, timeout_s, "a heartbeat", check_faults=False)
+
     # ------------------------------------------------------------------ RPDO
     def _send(self, controlword: int, target_inc: int | None = None) -> None:
         """Pack and send RPDO1 (controlword + target). Never waits for the bus to answer."""
@@ -510,6 +514,7 @@ class Epos4Bus:
                 ax.node.nmt.state = "OPERATIONAL"
             for ax in self.axes.values():
                 ax.wait_for_tpdo(timeout_s=1.0)
+                ax.wait_for_heartbeat(timeout_s=1.0)
         except Exception:
             self.shutdown()
             raise

@@ -587,6 +587,7 @@ class Epos4Drive:
                 self._step(h)
 
     def _step(self, dt: float) -> None:
+        before = self.position_inc
         s = self.state
         if s == State.OPERATION_ENABLED:
             if self.mode == Mode.PROFILE_POSITION:
@@ -604,7 +605,7 @@ class Epos4Drive:
                     self._disable(State.SWITCH_ON_DISABLED)
         else:
             self.velocity_inc_s = 0.0
-        self._enforce_limits()
+        self._enforce_limits(before)
 
     def _quick_stop_option(self) -> int:
         value: int = struct.unpack("<h", self.node.get_data(Obj.QUICK_STOP_OPTION, 0))[0]
@@ -664,12 +665,18 @@ class Epos4Drive:
             self.velocity_inc_s = self._csp_velocity
         self._demand_inc = self._csp_goal
 
-    def _enforce_limits(self) -> None:
+    def _enforce_limits(self, before: float) -> None:
+        # Stop at a software limit; never move further out. An axis already outside (the master
+        # narrowed 0x607D) stays where it is rather than jumping to the limit.
         lo, hi = self._limits_inc()
-        if self.position_inc < lo or self.position_inc > hi:
-            self.position_inc = min(hi, max(lo, self.position_inc))
-            self.velocity_inc_s = 0.0
-            self._internal_limit = True
+        if self.position_inc > hi and self.position_inc > before:
+            self.position_inc = max(before, float(hi))
+        elif self.position_inc < lo and self.position_inc < before:
+            self.position_inc = min(before, float(lo))
+        else:
+            return
+        self.velocity_inc_s = 0.0
+        self._internal_limit = True
 
     def joint_position(self) -> float:
         """Motor-side joint position (mm or deg)."""

@@ -316,7 +316,7 @@ class SocketcandServer:
             self._join(client)
         elif verb == "echo":
             client.write("< echo >")
-        elif verb == "send" and state["raw"]:
+        elif verb == "send" and state["open"]:  # a single frame: valid in BCM and RAW mode
             try:
                 frame = parse_send(words[1:])
             except ValueError as exc:

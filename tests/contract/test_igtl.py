@@ -385,3 +385,31 @@ def test_header_version_2_with_metadata_is_read(raw_server: Callable[[bytes], in
     assert frame.axial_spacing_mm == pytest.approx(0.1, rel=1e-6)
     assert frame.lateral_spacing_mm == pytest.approx(0.3, rel=1e-6)
     assert frame.stamp_ns == pytest.approx(1_700_000_001_500_000_000, abs=1_000)
+
+
+@pytest.mark.timeout(60)
+def test_end_to_end_with_the_simulated_world(robot: Robot, make_client: Callable[..., IgtlProbeClient]) -> None:
+    """The rig's world (ham-gelatin phantom, probe pressed on near the normal) → IMAGE → client → thickness."""
+    from sim_devices.world.mechanism import StaticMotors
+    from sim_devices.world.model import World
+    from sim_devices.world.phantom import load_phantom
+
+    clock_s = [1.8e9]
+    world = World(robot, load_phantom("ham_gelatin"), StaticMotors(robot, z=105.4, theta=90.0, r=29.5, psi=0.0),
+                  clock=lambda: clock_s[0])
+    for _ in range(6):  # settle the indentation-rate estimate (the world is not running its own thread)
+        clock_s[0] += 1.0
+        world.step()
+    snap = world.snapshot()
+    assert snap.contact and snap.muscle_thickness_mm is not None
+    emu = IgtlEmulator(world, robot, seed=4)
+    emu.start()
+    try:
+        frames = _frames(make_client(emu.port), 3)
+    finally:
+        emu.stop()
+    for f in frames:
+        assert f.stamp_ns == round(snap.t_s * 1e9) or abs(f.stamp_ns - snap.t_s * 1e9) < 1_000
+        est = measure_thickness(f.image, f.axial_spacing_mm, f.lateral_spacing_mm)
+        assert est.accepted, est.reason
+        assert est.thickness_mm == pytest.approx(snap.muscle_thickness_mm, abs=0.3)

@@ -6,6 +6,7 @@ import itertools
 import json
 import os
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -62,6 +63,22 @@ def _wait_for(predicate: Any, timeout_s: float = 30.0) -> bool:
     return False
 
 
+def _rdt_records(host: str, port: int, count: int = 20, listen_s: float = 3.0) -> int:
+    """Ask the F/T emulator for ``count`` RDT records (real UDP); how many arrive within ``listen_s``."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+        udp.settimeout(0.2)
+        udp.sendto(struct.pack(">HHI", 0x1234, 0x0002, count), (host, port))  # start real-time, N records
+        got = 0
+        deadline = time.monotonic() + listen_s
+        while time.monotonic() < deadline and got < count:
+            try:
+                udp.recv(64)
+                got += 1
+            except TimeoutError:
+                continue
+        return got
+
+
 def _rig_fault(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "sarcoscan", "rig-fault", *args],
                           capture_output=True, text=True, timeout=timeout_s, check=False)
@@ -114,8 +131,11 @@ def test_rig_fault_injects_reports_and_refuses(rig: RigProcess, capsys: pytest.C
     ok = _rig_fault("tissue_stiffen:2:0.5", "--endpoints", ep)  # the real console command, as a process
     assert ok.returncode == 0, ok.stderr
     assert "tissue_stiffen:2:0.5" in ok.stdout
+    netft = (rig.endpoints.netft.host, rig.endpoints.netft.rdt_port)
+    assert _rdt_records(*netft) == 20
     # the rest in-process (same code path, without paying a Python start-up per call)
     assert main(["rig-fault", "ft_stall", "--endpoints", ep]) == 0
+    assert _rdt_records(*netft, listen_s=1.5) == 0   # routed to the F/T emulator: it went silent
 
     def logged() -> bool:
         last = _last_truth_line(rig.truth_log_path)  # type: ignore[arg-type]
@@ -129,6 +149,7 @@ def test_rig_fault_injects_reports_and_refuses(rig: RigProcess, capsys: pytest.C
     assert main(["rig-fault", "can_silent:elbow", "--endpoints", ep]) == 2
     assert "joint must be one of" in capsys.readouterr().err
     assert main(["rig-fault", "clear", "--endpoints", ep]) == 0
+    assert _rdt_records(*netft) == 20
     assert _wait_for(lambda: _last_truth_line(rig.truth_log_path)["faults"] == [])  # type: ignore[arg-type]
     capsys.readouterr()
     assert main(["rig-fault", "clear", "--endpoints", ep, "--rig-id", "no-such-rig", "--timeout", "2"]) == 2

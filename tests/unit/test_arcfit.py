@@ -180,7 +180,7 @@ PAPER_TABLES = [  # (what, points over all arcs, total error mm, average error m
 
 @pytest.mark.parametrize(("what", "n", "total", "average"), PAPER_TABLES, ids=[t[0] for t in PAPER_TABLES])
 def test_paper_tables_divide_total_by_n_not_by_sqrt_n(what: str, n: int, total: float, average: float) -> None:
-    """The tables' 'average' is total/N; Eq. 2 as printed gives total/√N (docs/notes/paper-arcfit.md)."""
+    """The tables' 'average' is total/N; Eq. 2 as printed gives total/√N (docs/paper-notes.md (arc fitting))."""
     rounding = 0.01  # two decimals, and Table 1 seems to truncate (6.34/32 = 0.198 → 0.19)
     assert abs(total / n - average) <= rounding
     assert abs(total / math.sqrt(n) - average) > 10 * rounding

@@ -60,7 +60,7 @@ def test_fit_arcs_json_feeds_plan(tmp_path: Path) -> None:
     a = arcs[0]
     dist = [abs(math.hypot(p["x_mm"] - a["center_x_mm"], p["y_mm"] - a["center_y_mm"]) - a["radius_mm"])
             for p in poses]
-    assert max(dist) < 1.5  # the paper's stepping: about 1 mm off at H = 30 (docs/notes)
+    assert max(dist) < 1.5  # the paper's stepping: about 1 mm off at H = 30 (docs/paper-notes.md)
 
 
 @pytest.mark.timeout(180)

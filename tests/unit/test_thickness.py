@@ -182,3 +182,19 @@ def test_bad_images_raise_input_error(bad: np.ndarray) -> None:
 def test_bad_spacings_raise_input_error(dz: float, dx: float) -> None:
     with pytest.raises(InputError):
         measure_thickness(np.zeros((512, 127), np.uint8), dz, dx)
+
+
+@pytest.mark.parametrize("fat_mm", [1.0, 1.8, 2.5])
+def test_thin_compressed_fat_under_a_bright_skin_line(fat_mm: float) -> None:
+    """Fat squeezed to 1–2.5 mm: the fat trough is narrow and the window above the fascia reaches the skin."""
+    rng = np.random.default_rng(13)
+    errors = []
+    for _ in range(8):
+        img = render_bmode(layered_profiles(fat_mm=fat_mm, muscle_mm=24.0, skin_mm=1.2, radius_mm=60.0),
+                           depth_mm=DEPTH_MM, n_samples=N_SAMPLES, rng=rng)
+        est = measure_thickness(img, DZ_MM, DX_MM)
+        if est.accepted:
+            assert est.thickness_mm is not None
+            errors.append(est.thickness_mm - 24.0)
+    assert len(errors) >= 7
+    assert max(abs(e) for e in errors) <= 0.3
