@@ -1,0 +1,192 @@
+"""The two-machine set-up in two network namespaces: the ``lab`` fixture.
+
+Imaging namespace: the imaging host. Control namespace: the simulated rig (``--bind`` to that
+namespace's address, so the probe's OpenIGTLink stream and the depth camera cross the link as
+they would from the rig's devices) and the control host. Zenoh between the hosts runs over TLS
+with mutual authentication using the deploy/ configs as shipped, with only the certificate
+paths and the two lab addresses substituted. Certificates come from deploy/make-certs.sh.
+Everything started here is ended here by PID, and the namespaces are deleted, even on failure.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from sim_devices.launch import RigProcess
+from tests.system.netns import Lab, NamespaceUnavailable, NsProcess, Side, run_in, sarcoscan_argv
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+PROBE = Path(__file__).resolve().parent / "zenoh_probe.py"
+RIG_ID = "rig0"
+ZENOH_PORT = 7447
+DEPLOY_TLS_DIR = "/etc/sarcoscan/tls/"
+DEPLOY_IMAGING_ADDR = "192.168.50.1"
+DEPLOY_CONTROL_ADDR = "192.168.50.2"
+READY_TIMEOUT_S = 120.0
+ROGUE_PORT = 7448
+
+
+@dataclass
+class LabSystem:
+    """The running two-namespace system and the files it was made from."""
+
+    lab: Lab
+    tmp: Path
+    configs: dict[str, Path]
+    rig: RigProcess
+    records: Path
+    hosts: dict[str, NsProcess] = field(default_factory=dict)
+
+    def endpoint(self, side: Side, port: int = ZENOH_PORT) -> str:
+        """The TLS endpoint of a host on the lab link."""
+        return f"tls/{side.address}:{port}"
+
+    def probe(self, side: Side, config: str, *args: str, timeout_s: float = 90.0) -> dict[str, Any]:
+        """Run the Zenoh probe in ``side``'s namespace with one of the configs; its JSON report."""
+        import sys
+
+        proc = run_in(side.netns, [sys.executable, str(PROBE), "--config", str(self.configs[config]), *args],
+                      timeout_s)
+        assert proc.returncode == 0, f"probe failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
+        report: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+        return report
+
+    def scan(self, *extra: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
+        """``sarcoscan scan`` as an operator in the control namespace, over TLS to both hosts."""
+        return run_in(self.lab.control.netns, self.scan_argv(*extra), timeout_s)
+
+    def scan_argv(self, *extra: str) -> list[str]:
+        """The operator's scan command line (JSON summary)."""
+        return sarcoscan_argv("scan", "--zenoh-config", str(self.configs["operator"]), "--rig-id", RIG_ID,
+                              "--json", *extra)
+
+    def host_failure(self) -> str:
+        """The log tails of the hosts and the rig (for assertion messages)."""
+        parts = [f"--- {name} ---\n{p.tail()}" for name, p in self.hosts.items()]
+        parts.append(f"--- rig ---\n{self.rig.stderr_text()[-2000:]}")
+        return "\n".join(parts)
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> None:
+        """Wait until an operator sees both hosts' tokens and the control host sees the imaging host."""
+        deadline = time.monotonic() + timeout_s
+        want = {f"sarco/{RIG_ID}/alive/control", f"sarco/{RIG_ID}/alive/imaging"}
+        seen: set[str] = set()
+        while time.monotonic() < deadline:
+            for name, p in self.hosts.items():
+                assert p.alive(), f"{name} host exited:\n{p.tail()}"
+            seen = set(self.probe(self.lab.control, "operator", "--duration", "0",
+                                  "--tokens", f"sarco/{RIG_ID}/alive/*")["tokens"])
+            if want <= seen:
+                return
+            time.sleep(1.0)
+        raise AssertionError(f"hosts not ready after {timeout_s} s (tokens {sorted(seen)}):\n{self.host_failure()}")
+
+    def stop(self) -> None:
+        for name in ("control", "imaging"):
+            p = self.hosts.pop(name, None)
+            if p is not None:
+                p.stop()
+        self.rig.stop()
+
+
+def _make_certs(tls: Path, rogue: Path, lab: Lab) -> None:
+    script = str(DEPLOY / "make-certs.sh")
+    steps = [["-d", str(tls), "ca"],
+             ["-d", str(tls), "host", "imaging-host", lab.imaging.address],
+             ["-d", str(tls), "host", "control-host", lab.control.address],
+             ["-d", str(tls), "operator", "1"],
+             ["-d", str(rogue), "ca"],
+             ["-d", str(rogue), "operator", "1"]]
+    for step in steps:
+        subprocess.run(["bash", script, *step], check=True, capture_output=True, timeout=60)
+
+
+def _deploy_config(name: str, tls: Path, lab: Lab) -> str:
+    text = (DEPLOY / "zenoh" / name).read_text(encoding="utf-8")
+    return (text.replace(DEPLOY_TLS_DIR, f"{tls}/")
+            .replace(DEPLOY_IMAGING_ADDR, lab.imaging.address)
+            .replace(DEPLOY_CONTROL_ADDR, lab.control.address))
+
+
+def write_configs(tmp: Path, lab: Lab) -> dict[str, Path]:
+    """Certificates, the deploy/ Zenoh configs for this lab, broken variants, host TOML files."""
+    tls, rogue, zdir = tmp / "tls", tmp / "rogue-tls", tmp / "zenoh"
+    zdir.mkdir(parents=True)
+    _make_certs(tls, rogue, lab)
+    out: dict[str, Path] = {}
+    for name in ("imaging-host", "control-host", "operator"):
+        out[name] = zdir / f"{name}.json5"
+        out[name].write_text(_deploy_config(f"{name}.json5", tls, lab), encoding="utf-8")
+    operator = out["operator"].read_text(encoding="utf-8")
+    # a peer that trusts the lab CA but presents no certificate
+    out["no-cert"] = zdir / "no-cert.json5"
+    out["no-cert"].write_text("\n".join(line for line in operator.splitlines()
+                                        if "connect_certificate" not in line and "connect_private_key" not in line),
+                              encoding="utf-8")
+    # a peer with a well-formed operator-1 certificate from another CA
+    out["rogue-ca"] = zdir / "rogue-ca.json5"
+    out["rogue-ca"].write_text(operator.replace(f"{tls}/operator-1", f"{rogue}/operator-1"), encoding="utf-8")
+    # the host files: the deploy config plus the other host to connect to (--endpoints adds the
+    # rig's endpoint, and a host's connect list replaces the file's, so it names both)
+    for host, other in (("imaging", lab.control), ("control", lab.imaging)):
+        out[f"{host}-toml"] = tmp / f"{host}.toml"
+        out[f"{host}-toml"].write_text(
+            f'rig_id = "{RIG_ID}"\n\n[zenoh]\nconfig_file = "{out[host + "-host"]}"\n'
+            f'connect = ["tls/{other.address}:{ZENOH_PORT}"]\n', encoding="utf-8")
+    return out
+
+
+def start_host(system: LabSystem, name: str) -> NsProcess:
+    """Start (or restart) the imaging or control host in its namespace."""
+    old = system.hosts.pop(name, None)
+    if old is not None:
+        old.stop()
+    endpoints = str(system.rig.endpoints_path)
+    if name == "imaging":
+        args = sarcoscan_argv("imaging-host", "--config", str(system.configs["imaging-toml"]),
+                              "--endpoints", endpoints, "--records", str(system.records), "--phantom", "ham_gelatin")
+        netns = system.lab.imaging.netns
+    else:
+        args = sarcoscan_argv("control-host", "--config", str(system.configs["control-toml"]), "--endpoints", endpoints)
+        netns = system.lab.control.netns
+    proc = NsProcess(name, netns, args, system.tmp / "logs")
+    system.hosts[name] = proc
+    return proc
+
+
+@pytest.fixture(scope="session")
+def lab_system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabSystem]:
+    """Two namespaces, the rig and the control host in one, the imaging host in the other."""
+    try:
+        lab = Lab()
+    except NamespaceUnavailable as exc:
+        pytest.skip(f"two-namespace system test: {exc}")
+    try:
+        lab.create()
+    except NamespaceUnavailable as exc:
+        pytest.skip(f"two-namespace system test: {exc}")
+    tmp = tmp_path_factory.mktemp("twohost")
+    system: LabSystem | None = None
+    try:
+        configs = write_configs(tmp, lab)
+        rig = RigProcess(tmp, bind=lab.control.address)
+        rig.args = ["ip", "netns", "exec", lab.control.netns, *rig.args]
+        system = LabSystem(lab=lab, tmp=tmp, configs=configs, rig=rig, records=tmp / "scans")
+        rig.start()
+        start_host(system, "imaging")
+        start_host(system, "control")
+        system.wait_ready()
+        yield system
+    finally:
+        if system is not None:
+            system.stop()
+        lab.delete()

@@ -1,0 +1,159 @@
+"""Two network namespaces joined by a veth pair, and processes of ours started inside them.
+
+The namespaces and the veth pair get unique names (this process's id plus random hex); the
+addresses are a /30 in 10.231.x.x that exists only inside these namespaces. ``Lab.delete()``
+removes both namespaces, which also removes the veth pair, and is safe to call twice.
+A process started with ``ip netns exec NS …`` keeps its PID (``ip`` execs the command), so it
+is ended by that PID's process group like any other child.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+IP_TIMEOUT_S = 20.0
+SUBNET_PREFIX = "10.231"
+
+
+class NamespaceUnavailable(RuntimeError):
+    """Network namespaces cannot be made here (not root, no ``ip``, no kernel support)."""
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+
+
+def _ip_ok(*args: str) -> None:
+    proc = _ip(*args)
+    if proc.returncode != 0:
+        raise RuntimeError(f"ip {' '.join(args)}: {proc.stderr.strip()}")
+
+
+def why_no_namespaces() -> str | None:
+    """Why namespaces cannot be made here, or None if they can."""
+    if sys.platform != "linux":
+        return "network namespaces need Linux"
+    if shutil.which("ip") is None:
+        return "iproute2 ('ip') is not installed"
+    if os.geteuid() != 0:
+        return "creating network namespaces needs root (CI runs as root)"
+    return None
+
+
+@dataclass(frozen=True)
+class Side:
+    """One namespace: its name, its veth end and its address on the link."""
+
+    netns: str
+    veth: str
+    address: str
+
+
+class Lab:
+    """``imaging`` and ``control`` namespaces joined by a veth pair (10.231.x.1 / .2, a /30)."""
+
+    def __init__(self) -> None:
+        reason = why_no_namespaces()
+        if reason is not None:
+            raise NamespaceUnavailable(reason)
+        tag = f"{os.getpid() % 100000}{secrets.token_hex(2)}"
+        third = 1 + secrets.randbelow(250)
+        self.imaging = Side(f"sarco-img-{tag}", f"svi{tag}", f"{SUBNET_PREFIX}.{third}.1")
+        self.control = Side(f"sarco-ctl-{tag}", f"svc{tag}", f"{SUBNET_PREFIX}.{third}.2")
+        self._made: list[str] = []
+
+    def create(self) -> None:
+        """Make both namespaces, the veth pair between them, addresses, and bring everything up."""
+        try:
+            for side in (self.imaging, self.control):
+                proc = _ip("netns", "add", side.netns)
+                if proc.returncode != 0:
+                    raise NamespaceUnavailable(f"ip netns add failed: {proc.stderr.strip()}")
+                self._made.append(side.netns)
+            _ip_ok("link", "add", self.imaging.veth, "netns", self.imaging.netns, "type", "veth",
+                   "peer", "name", self.control.veth, "netns", self.control.netns)
+            for side in (self.imaging, self.control):
+                _ip_ok("-n", side.netns, "addr", "add", f"{side.address}/30", "dev", side.veth)
+                _ip_ok("-n", side.netns, "link", "set", side.veth, "up")
+                _ip_ok("-n", side.netns, "link", "set", "lo", "up")
+        except BaseException:
+            self.delete()
+            raise
+
+    def set_link(self, side: Side, up: bool) -> None:
+        """Take one end of the veth link down or bring it back up."""
+        _ip_ok("-n", side.netns, "link", "set", side.veth, "up" if up else "down")
+
+    def ping(self, side: Side, address: str) -> bool:
+        """One ping from ``side`` to ``address`` (2 s)."""
+        proc = subprocess.run(["ip", "netns", "exec", side.netns, "ping", "-c", "1", "-W", "2", address],
+                              capture_output=True, text=True, timeout=IP_TIMEOUT_S)
+        return proc.returncode == 0
+
+    def delete(self) -> None:
+        """Delete the namespaces we made (the veth pair goes with them)."""
+        while self._made:
+            name = self._made.pop()
+            _ip("netns", "del", name)
+
+
+class NsProcess:
+    """A process of ours inside a namespace, in its own process group, output to a log file."""
+
+    def __init__(self, name: str, netns: str, argv: Sequence[str], log_dir: Path) -> None:
+        self.name = name
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path = log_dir / f"{name}.log"
+        self._log: IO[bytes] = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(["ip", "netns", "exec", netns, *argv], stdin=subprocess.DEVNULL,
+                                     stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.pid = self.proc.pid
+
+    def alive(self) -> bool:
+        """True while the process runs."""
+        return self.proc.poll() is None
+
+    def tail(self, n_lines: int = 20) -> str:
+        """The last lines of the log (for failure messages)."""
+        try:
+            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(lines[-n_lines:])
+
+    def stop(self, timeout_s: float = 15.0) -> int | None:
+        """SIGTERM the group, wait, SIGKILL what is left; returns the exit status."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.pid, signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=timeout_s)
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.pid, signal.SIGKILL)
+        try:
+            code = self.proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        self._log.close()
+        return code
+
+
+def sarcoscan_argv(*args: str) -> list[str]:
+    """``python -m sarcoscan ARGS`` with this interpreter (the installed code)."""
+    return [sys.executable, "-m", "sarcoscan", *args]
+
+
+def run_in(netns: str, argv: Sequence[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
+    """Run a command inside ``netns`` to completion, capturing its output."""
+    return subprocess.run(["ip", "netns", "exec", netns, *argv], capture_output=True, text=True,
+                          timeout=timeout_s, stdin=subprocess.DEVNULL)
