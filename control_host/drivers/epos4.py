@@ -66,9 +66,10 @@ TRANS_EVERY_SYNC = 1
 TRANS_EVENT = 255
 SDO_TIMEOUT_S = 1.0
 NOTIFIER_CYCLE_S = 0.1
-STATE_STEP_TIMEOUT_S = 1.0
-MODE_TIMEOUT_S = 1.0
-HANDSHAKE_TIMEOUT_S = 1.0
+STATE_STEP_TIMEOUT_S = 2.0
+MODE_TIMEOUT_S = 2.0
+HANDSHAKE_TIMEOUT_S = 2.0
+FIRST_CONTACT_TIMEOUT_S = 2.0
 MOVE_MARGIN_S = 2.0
 SHUTDOWN_WAIT_S = 2.0
 HEARTBEAT_LOSS_FACTOR = 6
@@ -448,27 +449,33 @@ class Epos4Axis:
 class Epos4Bus:
     """The CAN bus with the four EPOS4 drives, driven as a CANopen master."""
 
-    def __init__(self, robot: Robot, can_kwargs: Mapping[str, Any], joints: Iterable[str] = JOINT_NAMES) -> None:
+    def __init__(self, robot: Robot, can_kwargs: Mapping[str, Any], joints: Iterable[str] = JOINT_NAMES,
+                 heartbeat_timeout_s: float | None = None) -> None:
+        """``can_kwargs`` go to ``can.Bus`` (interface, channel, bitrate, host, port, …);
+        ``heartbeat_timeout_s`` is how long a drive may be silent before it counts as lost
+        (default: six of its heartbeat periods, at least the drives' own consumer timeout)."""
         self.robot = robot
         self.can_kwargs = dict(can_kwargs)
         self.can_kwargs.setdefault("bitrate", robot.can.bitrate)  # ignored by socketcand / virtual
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         self.axes: dict[str, Epos4Axis] = {name: Epos4Axis(self, robot.joint(name)) for name in joints}
-        self.heartbeat_timeout_s = max(HEARTBEAT_LOSS_FACTOR * robot.can.heartbeat_producer_ms,
-                                       robot.can.heartbeat_consumer_ms) / 1000.0
+        self.heartbeat_timeout_s = heartbeat_timeout_s if heartbeat_timeout_s is not None else max(
+            HEARTBEAT_LOSS_FACTOR * robot.can.heartbeat_producer_ms, robot.can.heartbeat_consumer_ms) / 1000.0
         self._heartbeat_task: Any = None
         self._connected = False
         self._closed = False
 
     @classmethod
-    def from_endpoint(cls, robot: Robot, endpoint: CanEndpoint, **kwargs: Any) -> Epos4Bus:
-        """A bus for the rig's endpoints-file entry (``interface``, ``host``, ``port``, ``channel``)."""
+    def from_endpoint(cls, robot: Robot, endpoint: CanEndpoint, heartbeat_timeout_s: float | None = None,
+                      **kwargs: Any) -> Epos4Bus:
+        """A bus for the rig's endpoints-file entry (``interface``, ``host``, ``port``, ``channel``);
+        ``kwargs`` are extra ``can.Bus`` arguments."""
         can_kwargs: dict[str, Any] = {"interface": endpoint.interface, "channel": endpoint.channel}
         if endpoint.interface == "socketcand":
             can_kwargs.update(host=endpoint.host, port=endpoint.port, tcp_tune=True)
         can_kwargs.update(kwargs)
-        return cls(robot, can_kwargs)
+        return cls(robot, can_kwargs, heartbeat_timeout_s=heartbeat_timeout_s)
 
     def axis(self, joint: str) -> Epos4Axis:
         """The axis of ``joint``."""
@@ -513,8 +520,8 @@ class Epos4Bus:
             for ax in self.axes.values():
                 ax.node.nmt.state = "OPERATIONAL"
             for ax in self.axes.values():
-                ax.wait_for_tpdo(timeout_s=1.0)
-                ax.wait_for_heartbeat(timeout_s=1.0)
+                ax.wait_for_tpdo(FIRST_CONTACT_TIMEOUT_S)
+                ax.wait_for_heartbeat(FIRST_CONTACT_TIMEOUT_S)
         except Exception:
             self.shutdown()
             raise

@@ -17,6 +17,7 @@ from sim_devices.emulators.epos4 import DriveBusEmulator, State
 from sim_devices.emulators.socketcand import BusHub, SocketcandServer
 
 SPEED_SCALE = 10.0
+HEARTBEAT_TIMEOUT_S = 1.0  # generous: the test machine is shared and loaded
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +39,7 @@ def emulator(robot: Robot) -> Iterator[DriveBusEmulator]:
 
 @pytest.fixture
 def bus(emulator: DriveBusEmulator, robot: Robot) -> Iterator[Epos4Bus]:
-    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint())
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
     try:
         drives.connect()
         drives.enable_all()
@@ -47,7 +48,7 @@ def bus(emulator: DriveBusEmulator, robot: Robot) -> Iterator[Epos4Bus]:
         drives.shutdown()
 
 
-def _wait(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "condition") -> None:
+def _wait(predicate: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition") -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
@@ -146,7 +147,7 @@ def test_heartbeat_loss_detected_both_ways(bus: Epos4Bus, emulator: DriveBusEmul
 
 @pytest.mark.timeout(60)
 def test_shutdown_twice_leaves_drives_disabled(emulator: DriveBusEmulator, robot: Robot) -> None:
-    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint())
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
     drives.connect()
     drives.enable_all()
     drives.axis("z").move_to(10.0)

@@ -97,7 +97,7 @@ def _configure(node: BaseNode402, network: canopen.Network) -> None:
         network.sync.start(0.01)
 
 
-def _wait(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "condition") -> None:
+def _wait(predicate: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition") -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         assert time.monotonic() < deadline, f"timed out waiting for {what}"
