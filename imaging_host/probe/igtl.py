@@ -40,6 +40,7 @@ HEADER_SIZE: Final = 58                 # OpenIGTLink v1/v2 header
 MAX_BODY_BYTES: Final = 64 * 1024 * 1024  # larger = not OpenIGTLink (or garbage): drop the connection
 POLL_S: Final = 0.01                    # socket read timeout: polls ~3× faster than a 30 fps stream
 BODY_TIMEOUT_S: Final = 5.0             # a message body that stalls this long breaks the connection
+DEFAULT_QUEUE_FRAMES: Final = 64
 MISSED_GAP_PERIODS: Final = 1.5         # a header-timestamp gap above this many periods = missed frames
 _HEADER: Final = struct.Struct(">H12s20sIIQQ")
 _NS_PER_S: Final = 1_000_000_000
@@ -94,14 +95,15 @@ class IgtlProbeClient:
 
     ``device_name`` filters IMAGE messages (None: accept any). ``expected_fps`` (Hz) sets the frame
     period for counting missed frames. Frames go to ``on_frame`` (called on the receiver thread: it
-    must return quickly) and into a bounded queue read with :meth:`get` (the oldest frame is dropped
-    when it is full, so the receiver never blocks). :meth:`start` raises ``DeviceConnectionError``
-    if nothing listens within ``connect_timeout_s``; later losses are retried every ``retry_s``.
+    must return quickly) and/or into a bounded queue read with :meth:`get` (the oldest frame is dropped
+    when it is full, so the receiver never blocks). ``queue_size`` None means 64 without a callback and
+    no queue with one; 0 means no queue. :meth:`start` raises ``DeviceConnectionError`` if nothing
+    listens within ``connect_timeout_s``; later losses are retried every ``retry_s``.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
                  device_name: str | None = None, expected_fps: float = 30.0,
-                 on_frame: Callable[[ProbeFrame], None] | None = None, queue_size: int = 64,
+                 on_frame: Callable[[ProbeFrame], None] | None = None, queue_size: int | None = None,
                  connect_timeout_s: float = 3.0, retry_s: float = 0.2) -> None:
         if not expected_fps > 0.0:
             raise ValueError(f"expected_fps must be > 0 Hz, got {expected_fps}")
@@ -109,7 +111,9 @@ class IgtlProbeClient:
         self._device_name = device_name
         self._period_ns = round(_NS_PER_S / expected_fps)
         self._on_frame = on_frame
-        self._queue: queue.Queue[ProbeFrame] = queue.Queue(maxsize=max(1, queue_size))
+        if queue_size is None:
+            queue_size = 0 if on_frame is not None else DEFAULT_QUEUE_FRAMES
+        self._queue: queue.Queue[ProbeFrame] | None = queue.Queue(maxsize=queue_size) if queue_size > 0 else None
         self._connect_timeout_s = connect_timeout_s
         self._retry_s = retry_s
         self._lock = threading.Lock()
@@ -164,6 +168,8 @@ class IgtlProbeClient:
 
     def get(self, timeout_s: float | None = None) -> ProbeFrame | None:
         """The oldest queued frame, waiting up to ``timeout_s`` (None: forever); None on timeout."""
+        if self._queue is None:
+            raise RuntimeError("this IgtlProbeClient has no frame queue (it delivers to its callback only)")
         try:
             return self._queue.get(timeout=timeout_s)
         except queue.Empty:
@@ -322,6 +328,8 @@ class IgtlProbeClient:
             except Exception:  # a consumer bug must not kill the receiver; it is logged and counted
                 log.exception("IGTL frame callback failed")
                 self._count("callback_errors")
+        if self._queue is None:
+            return
         while True:
             try:
                 self._queue.put_nowait(frame)

@@ -164,7 +164,7 @@ def test_pyigtl_client_receives_images(emulator: IgtlEmulator, world: LayeredWor
 def test_production_client_frames(emulator: IgtlEmulator, world: LayeredWorld,
                                   make_client: Callable[..., IgtlProbeClient]) -> None:
     seen: list[ProbeFrame] = []
-    client = make_client(emulator.port, device_name="Image_Reference", on_frame=seen.append)
+    client = make_client(emulator.port, device_name="Image_Reference", on_frame=seen.append, queue_size=64)
     frames = _frames(client, 10)
     stamps = world.stamps_ns()
     for f in frames:
@@ -333,6 +333,16 @@ def test_a_failing_callback_does_not_stop_the_stream(emulator: IgtlEmulator,
     assert stats.callback_errors >= 6
     assert stats.frames_dropped >= 1  # nobody read the queue of 2: oldest frames pushed out
     assert len(_frames(client, 2)) == 2
+
+
+@pytest.mark.timeout(60)
+def test_callback_only_client_has_no_queue(emulator: IgtlEmulator, make_client: Callable[..., IgtlProbeClient]) -> None:
+    seen: list[ProbeFrame] = []
+    client = make_client(emulator.port, on_frame=seen.append)
+    _wait(lambda: len(seen) >= 3)
+    assert client.stats().frames_dropped == 0
+    with pytest.raises(RuntimeError):
+        client.get(timeout_s=0.0)
 
 
 def test_emulator_lifecycle(world: LayeredWorld, robot: Robot) -> None:
