@@ -11,6 +11,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from shared_schema.errors import InputError
 from shared_schema.robot import Robot, load_robot
@@ -324,3 +326,40 @@ def test_truth_log_writes_nulls_and_flushes_while_running(robot: Robot, tmp_path
     assert lines[-2]["contact"] is True and lines[-2]["force_n"] == pytest.approx(0.676 * 2.0)
     assert lines[-2]["muscle_thickness_mm"] > 0 and lines[-1]["normal_error_deg"] is None  # NaN → null
     assert truth_record(nan_snap)["faults"] == []
+
+
+@settings(max_examples=150, deadline=None)
+@given(name=st.sampled_from(["ham_gelatin", "thigh_healthy", "thigh_sarcopenic"]),
+       theta=st.floats(45.0, 135.0), psi=st.floats(-30.0, 30.0), push=st.floats(0.0, 8.0))
+def test_beam_profiles_are_contiguous_and_their_centre_is_the_truth(name: str, theta: float, psi: float,
+                                                                   push: float) -> None:
+    robot = load_robot()
+    phantom = load_phantom(name)
+    # place P on the skin along the probe axis, then push it in by ``push`` mm along the axis
+    motors = StaticMotors(robot, z=phantom.z_center_mm, theta=theta, r=60.0, psi=psi)
+    clock = Clock()
+    world = World(robot, phantom, motors, clock=clock)
+    world.mechanism.cable.backlash_deg = 0.0
+    world.mechanism.cable.max_stretch_deg = 0.0
+    s = world.step()
+    a = math.radians(s.probe_axis_deg)
+    (t_in,), _ = phantom.line_roots_mm(s.probe_x_mm, s.probe_y_mm, -math.cos(a), -math.sin(a))
+    assume(math.isfinite(t_in))
+    motors.set(r=robot.joint("r").clamp(60.0 - t_in * math.cos(math.radians(psi)) - push))
+    _settle(world, clock)
+    s = world.snapshot()
+    profiles = world.beam_profiles(33, robot.probe_aperture_mm, 80.0)
+    for prof in profiles:
+        assert prof[0].start_mm == 0.0 and prof[-1].end_mm == pytest.approx(80.0)
+        for x, y in itertools.pairwise(prof):
+            assert x.end_mm == pytest.approx(y.start_mm) and x.end_mm > x.start_mm
+    if not s.contact:
+        assert all(p[0].tissue is Tissue.AIR and len(p) == 1 for p in profiles)
+        return
+    assert profiles[16][0].tissue is Tissue.SKIN
+    thickness = muscle_thickness_mm(profiles[16])
+    if s.muscle_thickness_mm is not None and thickness is not None:
+        assert thickness == pytest.approx(s.muscle_thickness_mm, abs=1e-9)
+        assert s.muscle_thickness_mm > 0.0
+        if (s.normal_error_deg or 0.0) < 10.0:  # near the normal: about the layer, squeezed (a steep beam
+            assert s.muscle_thickness_mm < 1.2 * phantom.muscle_mm  # crosses the layer obliquely: longer)
