@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import math
+import signal
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
@@ -11,6 +15,7 @@ import pytest
 
 from control_host.drivers.cia402 import DriveState, EmcyCode, OpMode, emcy_text
 from control_host.drivers.epos4 import Epos4Bus
+from shared_schema.endpoints import CanEndpoint
 from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError, SafetyLimitError
 from shared_schema.robot import JOINT_NAMES, Robot, load_robot
 from sim_devices.emulators.epos4 import DriveBusEmulator, State
@@ -180,3 +185,28 @@ def test_emcy_texts() -> None:
     assert "heartbeat" in emcy_text(0x8130)
     assert emcy_text(0x2399) == "current error"
     assert emcy_text(0x0001) == "unknown error"
+
+
+@pytest.mark.timeout(90)
+def test_driver_against_the_emulator_in_its_own_process(robot: Robot) -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "sim_devices.emulators.epos4", "--speed-scale", "10"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        endpoint = CanEndpoint(**json.loads(proc.stdout.readline()))
+        assert endpoint.interface == "socketcand" and endpoint.node_ids == {"z": 1, "theta": 2, "r": 3, "psi": 4}
+        drives = Epos4Bus.from_endpoint(robot, endpoint, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+        try:
+            drives.connect()
+            drives.enable_all()
+            assert drives.axis("theta").move_to(120.0) == pytest.approx(120.0, abs=0.01)
+            assert abs(drives.positions()["theta"] - 120.0) <= robot.joint("theta").resolution
+            assert drives.axis("theta").identity["name"].startswith("EPOS4")
+        finally:
+            drives.shutdown()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
