@@ -219,11 +219,12 @@ def test_stall_is_counted_as_missed_frames(emulator: IgtlEmulator, make_client: 
     stalled = emulator.counters().frames_stalled
     after: list[ProbeFrame] = []
     deadline = time.monotonic() + 20.0
-    while not any(f.frames_missed for f in after) and time.monotonic() < deadline:
+    # frames queued before the stall may carry small gaps of a loaded machine: wait for the big one
+    while not any(f.frames_missed >= 5 for f in after) and time.monotonic() < deadline:
         f = client.get(timeout_s=0.5)
         if f is not None:
             after.append(f)
-    gap = next(f for f in after if f.frames_missed)
+    gap = max(after, key=lambda f: f.frames_missed)
     # the gap in the header timestamps covers the stalled slots (± scheduling slack of the loaded machine)
     assert gap.frames_missed >= stalled - 2
     assert client.stats().frames_missed >= gap.frames_missed
