@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -77,26 +77,35 @@ class CameraSpec:
     vfov_deg: float
     min_range_mm: float
     max_range_mm: float
+    # calibrated intrinsics (docs/camera-calibration.md); unset = derived from the FOV
+    calibrated_fx_px: float | None = None
+    calibrated_fy_px: float | None = None
+    calibrated_cx_px: float | None = None
+    calibrated_cy_px: float | None = None
 
     @property
     def fx_px(self) -> float:
-        """Focal length along image x, px (from the horizontal FOV)."""
+        """Focal length along image x, px (calibrated, else from the horizontal FOV)."""
+        if self.calibrated_fx_px is not None:
+            return self.calibrated_fx_px
         return (self.width_px / 2.0) / math.tan(math.radians(self.hfov_deg / 2.0))
 
     @property
     def fy_px(self) -> float:
-        """Focal length along image y, px (from the vertical FOV)."""
+        """Focal length along image y, px (calibrated, else from the vertical FOV)."""
+        if self.calibrated_fy_px is not None:
+            return self.calibrated_fy_px
         return (self.height_px / 2.0) / math.tan(math.radians(self.vfov_deg / 2.0))
 
     @property
     def cx_px(self) -> float:
-        """Principal point x, px."""
-        return self.width_px / 2.0 - 0.5
+        """Principal point x, px (calibrated, else the image centre)."""
+        return self.calibrated_cx_px if self.calibrated_cx_px is not None else self.width_px / 2.0 - 0.5
 
     @property
     def cy_px(self) -> float:
-        """Principal point y, px."""
-        return self.height_px / 2.0 - 0.5
+        """Principal point y, px (calibrated, else the image centre)."""
+        return self.calibrated_cy_px if self.calibrated_cy_px is not None else self.height_px / 2.0 - 0.5
 
     def robot_from_camera(self) -> list[list[float]]:
         """4×4 homogeneous transform taking camera-frame points (mm) to robot coordinates (mm)."""
@@ -179,11 +188,15 @@ def _section(data: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]
 
 
 def _build(cls: type[Any], table: Mapping[str, Any], where: str, **extra: Any) -> Any:
-    names = [f for f in cls.__dataclass_fields__ if f not in extra and f != "source"]
-    missing = [n for n in names if n not in table]
+    fields = {n: f for n, f in cls.__dataclass_fields__.items() if n not in extra and n != "source"}
+    optional = {n for n, f in fields.items() if f.default is not MISSING}
+    missing = [n for n in fields if n not in table and n not in optional]
     if missing:
         raise ConfigError(f"{where}: missing {', '.join(missing)}")
-    kwargs = {n: table[n] for n in names}
+    unknown = [k for k in table if k not in fields]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}")
+    kwargs = {n: table[n] for n in fields if n in table}
     for n, v in kwargs.items():
         if isinstance(v, list):
             kwargs[n] = tuple(tuple(x) if isinstance(x, list) else x for x in v)

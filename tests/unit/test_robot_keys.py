@@ -62,3 +62,19 @@ def test_keys_are_built_in_one_place() -> None:
     for bad in ("", "a/b", "a*", "x" * 65, "sp ace"):
         with pytest.raises(ConfigError):
             Keys(bad)
+
+
+def test_calibrated_intrinsics_override_the_fov_and_unknown_keys_are_refused(tmp_path: Path) -> None:
+    from importlib import resources
+
+    text = resources.files("shared_schema").joinpath("robot.toml").read_text(encoding="utf-8")
+    calibrated = tmp_path / "rig.toml"
+    calibrated.write_text(text.replace("max_range_mm = 1000.0", "max_range_mm = 1000.0\ncalibrated_fx_px = 570.5\n"
+                                       "calibrated_cx_px = 321.25"))
+    cam = load_robot(calibrated).camera
+    assert (cam.fx_px, cam.cx_px) == (570.5, 321.25)
+    assert cam.fy_px == pytest.approx(520.6, abs=0.1)       # still from the FOV
+    typo = tmp_path / "typo.toml"
+    typo.write_text(text.replace("max_range_mm = 1000.0", "max_range_mm = 1000.0\ncalibrated_fx = 570.5"))
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_robot(typo)
