@@ -17,7 +17,10 @@ from typing import Any
 import pytest
 
 from sarcoscan.cli import main
+from sim_devices.emulators.epos4 import State
+from sim_devices.faults import make_fault
 from sim_devices.launch import RigProcess
+from sim_devices.rig import Rig, RigOptions
 from sim_devices.truth import TRUTH_FIELDS
 
 RIG_ID = "itest-rig"
@@ -179,3 +182,33 @@ def test_a_bad_phantom_is_one_line_and_exit_2(tmp_path: Path) -> None:
     assert out.returncode == 2
     assert len(out.stderr.strip().splitlines()) == 1 and "no phantom 'no_such_phantom'" in out.stderr
     assert not (tmp_path / "ep.json").exists()
+
+
+@pytest.mark.timeout(120)
+def test_every_fault_reaches_its_device_in_process(tmp_path: Path) -> None:
+    """The router of ``Rig.inject``: each fault lands on the emulator (or the world) it names."""
+    rig = Rig(RigOptions(rig_id="itest-inproc", endpoints_path=tmp_path / "ep.json"))
+    try:
+        rig.start()
+        assert rig.drives is not None and rig.world is not None
+        drives = rig.drives.drives
+        rig.inject(make_fault("drive_fault", ("r",)))
+        assert drives["r"].state is State.FAULT
+        rig.inject(make_fault("can_silent", ("psi",)))
+        assert drives["psi"].bus.silent and not drives["z"].bus.silent
+        for name in ("ft_stall", "ahrs_stall", "igtl_stall"):
+            rig.inject(make_fault(name))
+        rig.inject(make_fault("patient_move", ("2", "10")))
+        rig.inject(make_fault("tissue_stiffen", ("1.5",)))
+        assert _wait_for(lambda: len(rig.world.snapshot().faults) == 7)  # type: ignore[union-attr]
+        assert set(rig.world.snapshot().faults) == {
+            "drive_fault:r", "can_silent:psi", "ft_stall", "ahrs_stall", "igtl_stall", "patient_move:2:10",
+            "tissue_stiffen:1.5"}
+        assert rig.world.phantom().stiffness_n_per_mm == pytest.approx(1.5 * 0.676)
+        rig.inject(make_fault("clear"))
+        assert drives["r"].state is not State.FAULT and not drives["psi"].bus.silent
+        assert _wait_for(lambda: rig.world.snapshot().faults == ())  # type: ignore[union-attr]
+        assert rig.world.phantom() == rig.world.base_phantom
+    finally:
+        rig.stop()
+    assert rig.session is None
