@@ -58,6 +58,7 @@ logger = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F
 """The node id under which the master produces its heartbeat (0x700 + id)."""
+UINT8_MAX = 0xFF
 HEARTBEAT_COB_BASE = 0x700
 RPDO1_COB_BASE = 0x200
 TPDO1_COB_BASE = 0x180
@@ -86,6 +87,16 @@ _ENABLE_PATH: Mapping[DriveState, Command] = {
     DriveState.NOT_READY_TO_SWITCH_ON: Command.DISABLE_VOLTAGE,
 }
 """The next controlword on the way to OPERATION ENABLED from each state."""
+
+
+def interpolation_period(period_ms: float) -> tuple[int, int]:
+    """0x60C2 (value, index) for a period in ms: value × 10^index s with value a u8 (CiA 402),
+    in the finest unit that fits."""
+    for index in range(-6, 0):
+        value = round(period_ms * 10.0 ** (-3 - index))
+        if 0 < value <= UINT8_MAX:
+            return value, index
+    raise DeviceError(f"a SYNC period of {period_ms} ms cannot be written to 0x60C2")
 
 
 def _finite(value: float, what: str) -> float:
@@ -140,8 +151,9 @@ class Epos4Axis:
                          "software_version": self._sdo_read(Obj.SOFTWARE_VERSION)}
         return self.identity
 
-    def configure(self, master_heartbeat_ms: int, consumer_ms: int, producer_ms: int) -> None:
-        """In PRE-OPERATIONAL: map RPDO1/TPDO1, write limits, profile ramps and heartbeats (SDO)."""
+    def configure(self, sync_period_ms: float, consumer_ms: int, producer_ms: int) -> None:
+        """In PRE-OPERATIONAL: map RPDO1/TPDO1, write limits, profile ramps, the SYNC and CSP
+        interpolation periods (ms) and the heartbeat producer/consumer times (ms), all by SDO."""
         spec = self.spec
         node = self.node
         for n in range(1, 5):
@@ -174,7 +186,10 @@ class Epos4Axis:
         self._sdo_write(Obj.QUICK_STOP_DECEL, self._rpm(2.0 * spec.max_accel))
         self._sdo_write(Obj.HEARTBEAT_PRODUCER, producer_ms)
         self._sdo_write(Obj.HEARTBEAT_CONSUMER, (MASTER_NODE_ID << 16) | consumer_ms, 1)
-        del master_heartbeat_ms  # the master's period is the bus's business; the drive needs the timeout
+        self._sdo_write(Obj.SYNC_PERIOD, round(sync_period_ms * 1000.0))
+        value, index = interpolation_period(sync_period_ms)
+        self._sdo_write(Obj.INTERPOLATION_PERIOD, value, 1)
+        self._sdo_write(Obj.INTERPOLATION_PERIOD, index, 2)
         self._target_inc = self._sdo_read(Obj.POSITION_ACTUAL)
         self._position_inc = self._target_inc
 
@@ -514,7 +529,7 @@ class Epos4Bus:
                 HEARTBEAT_COB_BASE + MASTER_NODE_ID, bytes([NmtState.OPERATIONAL]),
                 can_spec.master_heartbeat_ms / 1000.0)
             for ax in self.axes.values():
-                ax.configure(can_spec.master_heartbeat_ms, can_spec.heartbeat_consumer_ms,
+                ax.configure(can_spec.sync_period_ms, can_spec.heartbeat_consumer_ms,
                              can_spec.heartbeat_producer_ms)
             self.network.sync.start(can_spec.sync_period_ms / 1000.0)
             for ax in self.axes.values():

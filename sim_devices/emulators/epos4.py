@@ -60,6 +60,7 @@ HEARTBEAT_BASE = 0x700
 FUNCTION_MASK = 0x780
 NODE_MASK = 0x7F
 RPDO_SYNC_MAX_TRANS = 240
+DEFAULT_SYNC_PERIOD_S = 0.01
 COMM_AREA_FIRST = 0x1000
 COMM_AREA_LAST = 0x1FFF
 ABORT_VALUE_RANGE = 0x06090030
@@ -568,9 +569,17 @@ class Epos4Drive:
         for tpdo in frames:
             tpdo.transmit()
 
+    def _interpolation_period_s(self) -> float:
+        # 0x60C2: value × 10^index s (CiA 402); 0x1006 (µs) if it is unset.
+        value = self.node.get_data(Obj.INTERPOLATION_PERIOD, 1)[0]
+        index = struct.unpack("b", self.node.get_data(Obj.INTERPOLATION_PERIOD, 2))[0]
+        if value:
+            return float(value * 10.0 ** index)
+        return self._param_u32(Obj.SYNC_PERIOD) / 1e6 or DEFAULT_SYNC_PERIOD_S
+
     def _latch_csp_goal(self) -> None:
         goal = self._clamp_target(float(self._param_i32(Obj.TARGET_POSITION, 0)))
-        period_s = self._param_u32(Obj.SYNC_PERIOD) / 1e6 or 0.01
+        period_s = self._interpolation_period_s()
         vmax = self._max_velocity_inc_s()
         # Reach the new command within one SYNC period, no faster than the velocity limit: the
         # actual position trails the command by about one period (the drive's interpolation lag).

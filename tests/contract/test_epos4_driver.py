@@ -69,6 +69,10 @@ def test_all_four_enabled_at_home(bus: Epos4Bus, emulator: DriveBusEmulator, rob
     assert bus.faults() == []
     # the driver asked every drive to watch the master's heartbeat
     assert all(d._consumer_node == 0x7F for d in emulator.drives.values())
+    # and gave them the CSP interpolation period (0x60C2) = the SYNC period
+    assert all(d.node.get_data(0x60C2, 1)[0] * 10.0 ** int.from_bytes(d.node.get_data(0x60C2, 2), "little",
+                                                                       signed=True) == pytest.approx(0.01)
+               for d in emulator.drives.values())
 
 
 @pytest.mark.timeout(90)
