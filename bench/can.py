@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
 import can
@@ -29,6 +30,7 @@ from shared_schema.endpoints import CanEndpoint
 from shared_schema.robot import JointSpec, Robot, load_robot
 
 STATUSWORD = 0x6041
+BENCH_CONSUMER_MS = 500
 SYNC_COB_ID = 0x080
 TPDO1_COB_BASE = 0x180
 
@@ -155,7 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--samples", type=int, default=500, help="SDO round trips")
     parser.add_argument("--seconds", type=float, default=5.0, help="CSP run length")
     args = parser.parse_args(argv)
-    robot = load_robot()
+    shipped = load_robot()
+    # The shipped 200 ms drive watchdog trips on this shared, loaded machine (scheduling stalls);
+    # the bench measures the bus, so it gives the watchdog room.
+    robot = replace(shipped, can=replace(shipped.can, heartbeat_consumer_ms=max(
+        shipped.can.heartbeat_consumer_ms, BENCH_CONSUMER_MS)))
     proc, endpoint = _start_emulator()
     try:
         rows = bench(robot, endpoint, args.samples, args.seconds)
@@ -167,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             proc.kill()
     report("can", ["measurement", "n", "p50", "p99", "max", "unit"], rows,
            extra={"transport": "socketcand over loopback TCP, emulator in a subprocess",
-                  "sync_period_ms": robot.can.sync_period_ms})
+                  "sync_period_ms": robot.can.sync_period_ms,
+                  "heartbeat_consumer_ms": robot.can.heartbeat_consumer_ms})
     return 0
 
 

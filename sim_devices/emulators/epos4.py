@@ -473,7 +473,10 @@ class Epos4Drive:
 
     def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self._lock:
-            self._consumer_last_s = time.monotonic()  # monitoring starts at the first heartbeat (CiA 301)
+            # When the frame reached the bus (hub stamp), not when this thread got to it: a busy
+            # process must not mistake its own queueing delay for a silent master.
+            queued_s = min(max(time.time() - timestamp, 0.0), 1.0)
+            self._consumer_last_s = time.monotonic() - queued_s  # monitoring starts at the first heartbeat
 
     def check_consumer(self, now_s: float) -> None:
         """Raise the heartbeat event if the watched producer has been silent too long."""
