@@ -23,7 +23,7 @@ import zenoh
 
 from shared_schema.codec import decode, encode
 from shared_schema.endpoints import RigEndpoints
-from shared_schema.errors import InputError, SchemaError
+from shared_schema.errors import ConfigError, InputError, SchemaError
 from shared_schema.keys import DEFAULT_RIG_ID, Keys, check_rig_id
 from shared_schema.messages import Ack, FaultInjection
 from shared_schema.robot import Robot, load_robot
@@ -99,7 +99,16 @@ class Rig:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> RigEndpoints:
-        """Start everything; returns (and writes, if asked) the endpoints once all listen."""
+        """Start everything; returns (and writes, if asked) the endpoints once all listen.
+
+        A socket or pty that cannot be opened is a ConfigError naming it; the caller stops the rig.
+        """
+        try:
+            return self._start()
+        except OSError as exc:
+            raise ConfigError(f"cannot start the rig on {self.options.bind}: {exc}") from None
+
+    def _start(self) -> RigEndpoints:
         o = self.options
         self.session = open_session(make_config(listen=[zenoh_listen_endpoint(o.bind)]))
         self.drives = DriveBusEmulator(o.robot, host=o.bind, port=0, speed_scale=o.speed_scale)
