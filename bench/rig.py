@@ -98,6 +98,7 @@ class _Clients:
             self.igtl_bytes += len(data)
 
     def close(self) -> None:
+        """Stop streaming and close every socket and the session."""
         self._stop.set()
         try:
             self.udp.sendto(struct.pack(">HHI", RDT_HEADER, RDT_STOP, 0), self.rdt_addr)

@@ -15,6 +15,7 @@ from sim_devices.world.phantom import load_phantom, shipped_phantoms
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of DESIGN §6 (plus ``--robot``)."""
     p.add_argument("--phantom", metavar="FILE.toml|NAME",
                    help=f"phantom file or shipped name ({', '.join(shipped_phantoms())}; default ham_gelatin)")
     p.add_argument("--rig-id", default=DEFAULT_RIG_ID, help="rig id in every Zenoh key (default rig0)")
@@ -29,6 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run the rig until SIGINT/SIGTERM; exit status 0 after a clean stop."""
     if not args.speed_scale > 0.0:
         raise InputError(f"--speed-scale must be > 0, got {args.speed_scale}")
     options = RigOptions(
@@ -39,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
     )
 
     def body(stop: threading.Event) -> None:
+        """The rig's life: up, wait for the signal, down."""
         run_rig(options, stop)
 
     return run_until_signal(body)

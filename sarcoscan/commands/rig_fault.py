@@ -24,6 +24,7 @@ RETRY_S = 0.2
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """NAME[:ARGS], --rig-id, --endpoints, --timeout."""
     p.add_argument("fault", metavar="NAME[:ARGS]",
                    help="ft_stall, ahrs_stall, igtl_stall, can_silent:<joint>, drive_fault:<joint>, "
                         "tissue_stiffen:<factor>[:<ramp_s>], patient_move:<mm>:<mm_per_s>, clear")
@@ -34,6 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Validate the fault, ask the rig, print its answer; exit 0 or raise InputError (exit 2)."""
     spec = parse_fault(args.fault)  # a bad fault never leaves this machine
     connect: list[str] = []
     rig_id = args.rig_id

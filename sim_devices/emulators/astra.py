@@ -88,6 +88,7 @@ def render_clean(robot: Robot, phantom: Phantom) -> CleanDepth:
     nrm = np.zeros((*shape, 3))
 
     def take(t: npt.NDArray[np.float64], hit: npt.NDArray[np.bool_], normal: npt.NDArray[np.float64]) -> None:
+        """Keep the hits ``t`` (mm along the ray) nearer than what was found so far."""
         closer = hit & (t > 0.0) & (t < best)
         best[closer] = t[closer]
         nrm[closer] = normal[closer] if normal.ndim == 3 else normal
