@@ -128,6 +128,11 @@ class Epos4Axis:
         self._target_inc = self._position_inc
         self._profile_velocity_rpm: int | None = None
         self.identity: dict[str, Any] = {}
+        self._cw_var: Any = None  # RPDO1 / TPDO1 fields, set by configure()
+        self._target_var: Any = None
+        self._sw_var: Any = None
+        self._pos_var: Any = None
+        self._mode_var: Any = None
 
     def __repr__(self) -> str:
         return f"<Epos4Axis {self.joint} node {self.spec.node_id}>"
@@ -192,6 +197,11 @@ class Epos4Axis:
         self._sdo_write(Obj.INTERPOLATION_PERIOD, index, 2)
         self._target_inc = self._sdo_read(Obj.POSITION_ACTUAL)
         self._position_inc = self._target_inc
+
+    @property
+    def configured(self) -> bool:
+        """True once the PDOs are mapped (commands can be sent)."""
+        return self._cw_var is not None
 
     def stop_watching_master(self) -> None:
         """Turn the drive's heartbeat consumer off (0x1016 = 0), before the master's heartbeat stops."""
@@ -341,6 +351,8 @@ class Epos4Axis:
     # ------------------------------------------------------------------ RPDO
     def _send(self, controlword: int, target_inc: int | None = None) -> None:
         """Pack and send RPDO1 (controlword + target). Never waits for the bus to answer."""
+        if self._cw_var is None:
+            raise DeviceError(f"the {self.joint} drive is not configured yet; call Epos4Bus.connect() first")
         with self._send_lock:
             self._controlword = controlword
             if target_inc is not None:
@@ -579,7 +591,7 @@ class Epos4Bus:
         if not self._connected:
             return
         for ax in self.axes.values():
-            if not hasattr(ax, "_cw_var"):
+            if not ax.configured:
                 continue
             try:
                 ax.disable()
