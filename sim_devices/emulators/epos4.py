@@ -61,6 +61,8 @@ FUNCTION_MASK = 0x780
 NODE_MASK = 0x7F
 RPDO_SYNC_MAX_TRANS = 240
 DEFAULT_SYNC_PERIOD_S = 0.01
+TRANS_EVENT_MIN = 254
+INHIBIT_UNIT_S = 100e-6
 COMM_AREA_FIRST = 0x1000
 COMM_AREA_LAST = 0x1FFF
 ABORT_VALUE_RANGE = 0x06090030
@@ -220,6 +222,7 @@ class Epos4Drive:
         self._pdo_dirty = True
         self._sync_count = 0
         self._pending_rpdo: dict[int, bytes] = {}
+        self._event_sent: dict[int, tuple[bytes, float]] = {}  # cob-id → (data, monotonic s)
         # heartbeat consumer (0x1016): off until configured
         self._consumer_node = 0
         self._consumer_timeout_s = 0.0
@@ -520,6 +523,7 @@ class Epos4Drive:
             self.node.tpdo.read(from_od=False)
             self._pdo_dirty = False
             self._pending_rpdo.clear()
+            self._event_sent.clear()
 
     def _on_rpdo(self, pdo_map: PdoMap) -> None:
         if not self._nmt_operational():
@@ -565,9 +569,7 @@ class Epos4Drive:
                     continue
                 if self._sync_count % trans:
                     continue
-                for var in tpdo.map:
-                    if var.length:
-                        var.set_data(self.node.get_data(var.index, var.subindex))
+                self._fill_tpdo(tpdo)
                 frames.append(tpdo)
         for tpdo in frames:
             tpdo.transmit()
@@ -579,6 +581,34 @@ class Epos4Drive:
         if value:
             return float(value * 10.0 ** index)
         return self._param_u32(Obj.SYNC_PERIOD) / 1e6 or DEFAULT_SYNC_PERIOD_S
+
+    def _fill_tpdo(self, tpdo: PdoMap) -> bytes:
+        for var in tpdo.map:
+            if var.length:
+                var.set_data(self.node.get_data(var.index, var.subindex))
+        return bytes(tpdo.data)
+
+    def send_event_tpdos(self, now_s: float) -> None:
+        """Event-driven TPDOs (transmission type 254/255): sent when their data change, no more
+        often than the inhibit time (100 µs units), and at least every event-timer period (ms)."""
+        if not self._nmt_operational() or self._pdo_dirty:
+            return
+        frames: list[tuple[int, bytes]] = []
+        with self._lock:
+            for tpdo in self.node.tpdo.map.values():
+                trans = tpdo.trans_type
+                if not tpdo.enabled or trans is None or trans < TRANS_EVENT_MIN or tpdo.cob_id is None:
+                    continue
+                data = self._fill_tpdo(tpdo)
+                last_data, last_s = self._event_sent.get(tpdo.cob_id, (b"", -math.inf))
+                inhibit_s = (tpdo.inhibit_time or 0) * INHIBIT_UNIT_S
+                timer_s = (tpdo.event_timer or 0) / 1000.0
+                due = data != last_data or (timer_s > 0.0 and now_s - last_s >= timer_s)
+                if due and now_s - last_s >= inhibit_s:
+                    self._event_sent[tpdo.cob_id] = (data, now_s)
+                    frames.append((tpdo.cob_id, data))
+        for cob_id, data in frames:
+            self.network.send_message(cob_id, data)
 
     def _latch_csp_goal(self) -> None:
         goal = self._clamp_target(float(self._param_i32(Obj.TARGET_POSITION, 0)))
@@ -763,6 +793,7 @@ class DriveBusEmulator:
             for drive in self.drives.values():
                 drive.step(dt)
                 drive.check_consumer(now)
+                drive.send_event_tpdos(now)
 
     def motor_positions(self) -> Mapping[str, float]:
         """Motor-side position of each joint, joint units (mm or deg)."""

@@ -40,6 +40,8 @@ PDO_MAX_ENTRIES = 8
 PDO_DISABLED = 1 << 31
 TRANS_SYNC = 1
 TRANS_ASYNC = 255
+RPDO_COMM_LAST_SUB = 2
+TPDO_COMM_LAST_SUB = 5
 ERROR_HISTORY_LENGTH = 8
 INTERPOLATION_EXPONENT_MS = -3
 
@@ -120,11 +122,16 @@ def _pdo_objects(od: canopen.ObjectDictionary, node_id: int) -> None:
         ):
             entries = layout[n]
             comm = ODRecord(f"{kind} PDO {n + 1} parameter", comm_base + n)
-            comm.add_member(_var("Highest sub-index supported", comm_base + n, 0, UNSIGNED8, "const", 2))
+            is_tpdo = comm_base == Obj.TPDO_COMM
+            comm.add_member(_var("Highest sub-index supported", comm_base + n, 0, UNSIGNED8, "const",
+                                 TPDO_COMM_LAST_SUB if is_tpdo else RPDO_COMM_LAST_SUB))
             cob_id = cob_base + 0x100 * n + node_id
             comm.add_member(_var("COB-ID", comm_base + n, 1, UNSIGNED32, "rw",
                                  cob_id if entries else cob_id | PDO_DISABLED))
             comm.add_member(_var("Transmission type", comm_base + n, 2, UNSIGNED8, "rw", trans))
+            if is_tpdo:  # for event-driven TPDOs (transmission type 254/255)
+                comm.add_member(_var("Inhibit time", comm_base + n, 3, UNSIGNED16, "rw", 0))
+                comm.add_member(_var("Event timer", comm_base + n, 5, UNSIGNED16, "rw", 0))
             od.add_object(comm)
             mapping = ODRecord(f"{kind} PDO {n + 1} mapping", map_base + n)
             mapping.add_member(_var("Number of mapped objects", map_base + n, 0, UNSIGNED8, "rw",

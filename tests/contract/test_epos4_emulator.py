@@ -374,3 +374,26 @@ def test_nmt_reset_node_boots_with_factory_settings(emulator: DriveBusEmulator, 
     assert node.sdo[0x1016][1].raw == 0, "reset node turns the heartbeat consumer off again"
     assert node.sdo[0x1A00][0].raw == 2, "PDO mapping back to the factory layout"
     assert node.sdo[0x6041].raw & 0x4F == 0x40, "SWITCH ON DISABLED after a reset"
+
+
+@pytest.mark.timeout(60)
+def test_event_driven_tpdo_on_change_and_event_timer(emulator: DriveBusEmulator, network: canopen.Network,
+                                                     robot: Robot) -> None:
+    node = _node402(network, robot, "psi")
+    node.nmt.state = "PRE-OPERATIONAL"
+    node.tpdo.read()
+    node.tpdo[1].clear()
+    node.tpdo[1].add_variable(0x6041)
+    node.tpdo[1].trans_type = 255
+    node.tpdo[1].event_timer = 100
+    node.tpdo[1].inhibit_time = 50  # 5 ms
+    node.tpdo.save()
+    node.rpdo.read()
+    node.setup_402_state_machine(read_pdos=False)
+    arrivals: list[float] = []
+    node.tpdo[1].add_callback(lambda m: arrivals.append(time.monotonic()))
+    node.nmt.state = "OPERATIONAL"  # no SYNC on the bus at all
+    time.sleep(1.0)
+    assert 5 <= len(arrivals) <= 15, f"{len(arrivals)} TPDOs in 1 s with a 100 ms event timer"
+    node.sdo[0x6040].raw = 0x06  # shutdown → READY TO SWITCH ON: a change is sent at once
+    _wait(lambda: node.tpdo_values.get(0x6041, 0) & 0x6F == 0x21, timeout_s=5.0, what="event TPDO")
