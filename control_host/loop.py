@@ -103,6 +103,11 @@ class PlanTrack:
         """+1 if θ increases along the sweep, −1 if it decreases."""
         return 1.0 if self.theta_end_deg >= self.theta_start_deg else -1.0
 
+    def poses_reached(self, theta_deg: float) -> int:
+        """How many planned poses lie between the start and ``theta_deg`` along the sweep (inclusive)."""
+        along = (self.theta_deg - self.theta_start_deg) * self.direction
+        return int(np.count_nonzero(along <= (theta_deg - self.theta_start_deg) * self.direction + 1e-9))
+
     def at(self, theta_deg: float) -> tuple[float, float]:
         """(r mm, ψ deg) of the plan at ``theta_deg`` (clamped to the plan's θ range)."""
         if len(self.theta_deg) == 1:
@@ -310,13 +315,18 @@ class Retractor:
 
 @dataclass
 class SweepStats:
-    """Samples over the sweep: F_r (N), ψ tracking error ψ_ahrs − ψ_plan(θ measured) (deg), θ (deg)."""
+    """Samples over the sweep: F_r (N), ψ tracking error ψ_ahrs − ψ_plan(θ measured) (deg), θ (deg).
+
+    ``n_steps``: planned poses the commanded θ has reached (all of them for a full sweep);
+    ``n_cycles``: control cycles spent sweeping.
+    """
 
     force_n: list[float] = field(default_factory=list)
     psi_error_deg: list[float] = field(default_factory=list)
     theta_first_deg: float | None = None
     theta_last_deg: float | None = None
     n_steps: int = 0
+    n_cycles: int = 0
 
 
 # --------------------------------------------------------------------------- the scan controller
@@ -526,7 +536,8 @@ class ScanController:
 
     def _record(self, meas: Measurements, fb: Feedback) -> None:
         st = self.stats
-        st.n_steps += 1
+        st.n_cycles += 1
+        st.n_steps = self._track.poses_reached(self._theta)
         if fb.force_comp_n is not None:
             st.force_n.append(fb.force_comp_n)
         if meas.joints is not None:

@@ -125,7 +125,8 @@ class SliceResult:
     arcs: tuple[Arc, ...]
     status: ScanStatusCode
     reason: str
-    n_steps: int
+    n_steps: int                         # planned poses reached (the plan's length for a full sweep)
+    n_cycles: int                        # control cycles spent sweeping
     theta_first_deg: float | None        # measured θ at the first and last sweep cycle
     theta_last_deg: float | None
     force: ForceStats | None
@@ -163,7 +164,7 @@ class ScanOutcome:
             "loop": {"rate_hz": self.loop.rate_hz, "period_p99_ms": self.loop.period_p99_ms,
                      "overruns": self.loop.overruns},
             "slices": [{"z_mm": s.z_mm, "status": s.status.value, "reason": s.reason, "n_steps": s.n_steps,
-                        "theta_range_deg": ([s.theta_first_deg, s.theta_last_deg]
+                        "n_cycles": s.n_cycles, "theta_range_deg": ([s.theta_first_deg, s.theta_last_deg]
                                             if s.theta_first_deg is not None else None),
                         "force": ({"mean_n": s.force.mean_n, "std_n": s.force.std_n, "max_n": s.force.max_n}
                                   if s.force else None),
@@ -424,6 +425,7 @@ class ScanSequencer:
         last_phase: list[ScanPhase] = []
 
         def on_cycle(report: CycleReport) -> None:
+            self._cycle = report.cycle + 1
             phase = SCAN_PHASE_OF[report.command.phase]
             if not last_phase or phase is not last_phase[-1]:
                 last_phase.append(phase)
@@ -435,7 +437,6 @@ class ScanSequencer:
 
         end = run_cycles(self._rig, self._clock, self._cfg, self.supervisor, self.signals, gravity, ctl, timer,
                          on_cycle=on_cycle, first_cycle=self._cycle)
-        self._cycle += max(1, ctl.stats.n_steps)
         st = ctl.stats
         abs_psi = [abs(e) for e in st.psi_error_deg]
         status, reason, abort = ScanStatusCode.COMPLETE, "", None
@@ -457,6 +458,7 @@ class ScanSequencer:
                 abort = _Abort(Verdict(SafetyAction.NONE, end.failure.code, reason, self._clock.now_s()), "home")
         result = SliceResult(
             index=i, z_mm=sp.z_mm, arcs=sp.arcs, status=status, reason=reason, n_steps=st.n_steps,
+            n_cycles=st.n_cycles,
             theta_first_deg=st.theta_first_deg, theta_last_deg=st.theta_last_deg, force=ForceStats.of(st.force_n),
             psi_error_mean_deg=statistics.fmean(abs_psi) if abs_psi else None,
             psi_error_max_deg=max(abs_psi) if abs_psi else None,

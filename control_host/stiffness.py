@@ -70,6 +70,7 @@ class StiffnessController:
         self._retractor: Retractor | None = None
         self._failure: Failure | None = None
         self.r_zero_mm: float | None = None
+        self._push_target = 0.0
         self._f_i: list[float] = []
         self._f_f: list[float] = []
         self._r_f: list[float] = []

@@ -88,7 +88,8 @@ def test_sweep_of_the_paper_phantom_holds_2_5_n() -> None:
     run = run_scan()
     assert run.end.completed, run.end
     forces = run.controller.stats.force_n
-    assert len(forces) >= 160                               # 82° at 0.5°/cycle, plus the speed ramp
+    assert len(forces) >= 165                               # 82° at 0.5°/cycle, plus the speed ramp
+    assert run.controller.stats.n_steps == 165              # every planned pose reached
     assert abs(statistics.fmean(forces) - 2.5) <= 0.05
     assert statistics.pstdev(forces) <= 0.1
     true_sweep = [f for ph, f in run.true_force_n if ph is ControlPhase.SWEEP]

@@ -78,8 +78,8 @@ def test_two_slice_scan_completes_and_reports_per_slice_stats() -> None:
         assert abs(s.force.mean_n - 2.5) <= 0.05 and s.force.std_n <= 0.1
         assert s.force.max_n < ControlConfig().force_limit_n
         assert s.theta_first_deg == pytest.approx(45.0, abs=0.3) and s.theta_last_deg == pytest.approx(127.0, abs=0.3)
-        assert s.n_steps >= 164 and s.psi_error_max_deg is not None and s.psi_error_max_deg < 0.2
-    assert outcome.force is not None and outcome.force.n == sum(s.n_steps for s in outcome.slices)
+        assert s.n_steps == 165 and s.n_cycles >= 165 and s.psi_error_max_deg is not None and s.psi_error_max_deg < 0.2
+    assert outcome.force is not None and outcome.force.n == sum(s.n_cycles for s in outcome.slices)
     assert outcome.loop.rate_hz == 50.0 and outcome.loop.overruns == 0
     assert outcome.loop.period_p99_ms == pytest.approx(20.0)
     assert outcome.end_state == "home"
@@ -98,6 +98,8 @@ def test_two_slice_scan_completes_and_reports_per_slice_stats() -> None:
         if abs(target.theta_deg - start.theta_deg) > 0.1 or abs(target.psi_deg - start.psi_deg) > 0.1:
             assert target.r_mm == R_MAX and start.r_mm == pytest.approx(R_MAX, abs=0.1)
     assert len(h.plant.biased_at) == 2                      # tared in air before each approach
+    numbers = [c.report.cycle for c in h.cycles]
+    assert numbers == list(range(len(numbers)))             # cycle numbers run on across slices
     states = {c.phase for c in h.cycles}
     assert states == {ScanPhase.APPROACH, ScanPhase.SWEEP, ScanPhase.LIFT_OFF}
     assert all(c.force_ref_n == 2.5 for c in h.cycles)
@@ -128,6 +130,7 @@ def test_abort_mid_sweep_retracts_lifts_off_and_goes_home() -> None:
     assert retract[-1].report.feedback.force_comp_n < ControlConfig().force_contact_n
     assert outcome.end_state == "home" and h.plant.pos["r"] == pytest.approx(R_MAX, abs=0.1)
     assert {round(p.z_mm, 1) for _, p in h.plant.sent} == {105.4}   # the second slice never started
+    assert 0 < outcome.slices[0].n_steps < 165
     assert h.phases()[-1] is ScanPhase.ABORTED
 
 
@@ -238,7 +241,8 @@ def test_scan_at_a_requested_force_and_speed() -> None:
                              force_ref_n=3.5, theta_speed_deg_s=10.0))
     assert outcome.status is ScanStatusCode.COMPLETE and outcome.force is not None
     assert abs(outcome.force.mean_n - 3.5) <= 0.05 and outcome.force_ref_n == 3.5
-    assert outcome.slices[0].n_steps >= 50.0 / 10.0 * 50   # 5 s of sweep at 50 Hz
+    assert outcome.slices[0].n_cycles >= 50.0 / 10.0 * 50   # 5 s of sweep at 50 Hz
+    assert outcome.slices[0].n_steps == 51
 
 
 # ----------------------------------------------------------------------------- stiffness (§3.1, Eq. 20)
