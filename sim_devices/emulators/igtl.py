@@ -206,14 +206,14 @@ class IgtlEmulator:
         self._stop.set()
         for t in self._threads:
             t.join(timeout=5.0)
+        if self._listener is not None:
+            self._listener.close()  # first, so clients reconnecting meanwhile are refused, not half-accepted
         with self._lock:
             clients = list(self._clients)
         for c in clients:
             c.close()
         for c in clients:
             c.thread.join(timeout=5.0)
-        if self._listener is not None:
-            self._listener.close()
 
     def __enter__(self) -> IgtlEmulator:
         self.start()

@@ -250,7 +250,8 @@ def test_client_reconnects_after_the_server_restarts(world: LayeredWorld, robot:
         while client.get(timeout_s=0.0) is not None:
             pass  # drain frames from the first server
         frames = _frames(client, 3)
-        assert client.stats().connects == 2
+        # ≥: a reconnect can land in the old listener's backlog in the instant it closes (then reset)
+        assert client.stats().connects >= 2
         assert frames[-1].stamp_ns > 0
     finally:
         first.stop()
