@@ -12,6 +12,7 @@ from control_host.config import ControlConfig, HomingMode
 from control_host.gravity import GravityModel
 from control_host.loop import PlanLike
 from control_host.planner import Plan, plan_sweep
+from control_host.rig_io import JointSpeeds
 from control_host.safety import ExternalSignals, FaultCode, outside_limits
 from control_host.sequencer import (
     ScanOutcome,
@@ -23,8 +24,8 @@ from control_host.sequencer import (
 )
 from control_host.stiffness import run_stiffness
 from shared_schema.codec import decode, encode
-from shared_schema.errors import FitError, InputError, PlanningError
-from shared_schema.messages import Arc, ControlState, SafetyState, ScanPhase
+from shared_schema.errors import DeviceTimeoutError, FitError, InputError, PlanningError
+from shared_schema.messages import Arc, ControlState, JointPose, SafetyState, ScanPhase
 from shared_schema.robot import load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_planner
 
@@ -38,9 +39,10 @@ class Harness:
     def __init__(self, config: ControlConfig | None = None, params: PlantParams | None = None,
                  planner: Callable[..., PlanLike] | None = None,
                  arc_source: Callable[[float], tuple[Arc, ...]] | None = None,
-                 on_cycle: Callable[[Harness, SequencerCycle], None] | None = None) -> None:
+                 on_cycle: Callable[[Harness, SequencerCycle], None] | None = None,
+                 plant_cls: type[Plant] = Plant) -> None:
         self.clock = ManualClock()
-        self.plant = Plant(self.clock, ROBOT, params or PlantParams())
+        self.plant = plant_cls(self.clock, ROBOT, params or PlantParams())
         self.signals = ExternalSignals()
         self.status: list[tuple[ScanPhase, float, int, str]] = []
         self.cycles: list[SequencerCycle] = []
@@ -301,3 +303,32 @@ def test_the_real_planner_drives_the_sequencer(method: str) -> None:
     outcome = h.run(ScanSpec(z_mm=(105.4,)))
     assert outcome.status is ScanStatusCode.COMPLETE, outcome.reason
     assert outcome.force is not None and abs(outcome.force.mean_n - 2.5) <= 0.05 and outcome.force.std_n <= 0.1
+
+
+class FlakyPlant(Plant):
+    """A plant whose third profile move times out."""
+
+    def move_to(self, pose: JointPose, speeds: JointSpeeds, timeout_s: float) -> JointPose:
+        if len(self.moves) == 2:
+            raise DeviceTimeoutError("theta move did not finish in 30 s")
+        return super().move_to(pose, speeds, timeout_s)
+
+
+@pytest.mark.timeout(60)
+def test_a_device_error_during_a_move_quick_stops_and_aborts() -> None:
+    h = Harness(plant_cls=FlakyPlant)
+    outcome = h.run(ScanSpec(z_mm=(105.4,)))
+    assert outcome.fault_code is FaultCode.DEVICE_ERROR and "did not finish" in outcome.reason
+    assert outcome.end_state == "quick-stopped" and h.plant.quick_stopped
+    assert h.plant.sent == []
+
+
+@pytest.mark.timeout(60)
+def test_a_failing_telemetry_callback_does_not_stop_the_scan() -> None:
+    def broken(h: Harness, c: SequencerCycle) -> None:
+        raise RuntimeError("viewer bug")
+
+    h = Harness(on_cycle=broken)
+    outcome = h.run(ScanSpec(z_mm=(105.4,), theta_from_deg=80.0, theta_to_deg=100.0))
+    assert outcome.status is ScanStatusCode.COMPLETE
+    assert len(h.cycles) > 100
