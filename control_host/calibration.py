@@ -163,3 +163,14 @@ def load_gravity_model(config: ControlConfig, robot: Robot) -> GravityModel:
                 raise ConfigError(f"calibration file {config.calibration_file}: gravity values out of range")
             return GravityModel(probe_mass_kg=mass, bias_n=bias)
     return GravityModel(probe_mass_kg=robot.probe_mass_kg, bias_n=0.0)
+
+
+def calibrate_and_store(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
+                        path: str | Path | None = None) -> GravityCalibration:
+    """Run the gravity calibration and write it to ``path`` (default: the config's calibration_file)."""
+    target = path if path is not None else config.calibration_file
+    if target is None:
+        raise ConfigError("no calibration file: set calibration_file in the control config or pass a path")
+    calibration = run_gravity_calibration(rig, clock, config, robot)
+    write_gravity_calibration(target, calibration)
+    return calibration

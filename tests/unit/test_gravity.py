@@ -12,6 +12,7 @@ import pytest
 from control_host.calibration import (
     GRAVITY_SECTION,
     GravityCalibration,
+    calibrate_and_store,
     fit_gravity,
     load_gravity_model,
     read_calibration_file,
@@ -73,6 +74,18 @@ def test_fit_gravity_rejects_too_few_or_too_alike_orientations() -> None:
         fit_gravity([(90.0, 1.0)])
     with pytest.raises(InputError, match="too alike"):
         fit_gravity([(88.0, 1.0), (90.0, 1.0), (92.0, 1.0)])
+
+
+@pytest.mark.timeout(60)
+def test_calibrate_and_store_writes_the_file_the_host_reads_at_start_up(tmp_path: Path) -> None:
+    clock = ManualClock()
+    plant = Plant(clock, ROBOT, PlantParams(probe_mass_kg=0.14, ft_offset_n=-0.2))
+    cfg = ControlConfig(calibration_file=str(tmp_path / "cal.json"))
+    cal = calibrate_and_store(plant, clock, cfg, ROBOT)
+    model = load_gravity_model(cfg, ROBOT)
+    assert model == cal.model() and model.probe_mass_kg == pytest.approx(0.14, abs=0.003)
+    with pytest.raises(ConfigError, match="no calibration file"):
+        calibrate_and_store(plant, clock, ControlConfig(), ROBOT)
 
 
 @pytest.mark.timeout(60)
