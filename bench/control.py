@@ -21,6 +21,7 @@ Two parts, both against real processes on loopback:
   What the drive does with it (applied at the next SYNC, 10 ms) is ``bench.can``'s subject.
 
     python -m bench.control [--rates 50,100,200,500] [--theta 45:127] [--cycles 500] [--only rates|latency]
+                            [--attempts 2] [--stale-limits FT_S,AHRS_S] [--keep]
 """
 
 from __future__ import annotations
@@ -144,17 +145,17 @@ def _wait_control_host(child: Child, rig: RigProcess) -> bool:
     return False
 
 
-def run_rate(rig: RigProcess, work: Path, rate_hz: float, theta: str,
-             stale_s: tuple[float, float] | None = None) -> tuple[list[Any], list[str]]:
+def run_rate(rig: RigProcess, work: Path, rate_hz: float, theta: str, stale_s: tuple[float, float] | None = None,
+             attempts: int = MAX_ATTEMPTS) -> tuple[list[Any], list[str]]:
     """One control host at ``rate_hz`` (Hz), one scan; the row of the rates table and any failed attempts.
 
     On a loaded machine a host may fail to start (an SDO timeout) or a scan may abort (a lost
-    heartbeat): each rate gets up to MAX_ATTEMPTS tries, and the failures are reported.
+    heartbeat): each rate gets up to ``attempts`` tries, and the failures are reported.
     """
     toml = _write_control_toml(work / f"control-{rate_hz:g}hz.toml", rate_hz, stale_s)
     failures: list[str] = []
     summary: dict[str, Any] = {}
-    for attempt in range(1, MAX_ATTEMPTS + 1):
+    for attempt in range(1, max(1, attempts) + 1):
         child = Child(f"control-{rate_hz:g}hz-{attempt}", ["control-host", "--config", str(toml),
                                                            "--endpoints", str(rig.endpoints_path)], work / "logs")
         try:
@@ -187,8 +188,8 @@ RATE_COLUMNS = ["rate_hz", "status", "cycles", "states_recorded", "period_p50_ms
                 "normal_err_p95_deg", "truth_rows", "sweep_s", "load_1min"]
 
 
-def bench_rates(rates: list[float], theta: str, work: Path,
-                stale_s: tuple[float, float] | None = None) -> tuple[list[list[Any]], dict[str, list[str]]]:
+def bench_rates(rates: list[float], theta: str, work: Path, stale_s: tuple[float, float] | None = None,
+                attempts: int = MAX_ATTEMPTS) -> tuple[list[list[Any]], dict[str, list[str]]]:
     """The rig and the imaging host once, a control host per rate; rows of RATE_COLUMNS, failed attempts."""
     rows: list[list[Any]] = []
     failures: dict[str, list[str]] = {}
@@ -198,7 +199,7 @@ def bench_rates(rates: list[float], theta: str, work: Path,
         try:
             for rate in rates:
                 print(f"bench.control: scanning at {rate:g} Hz", file=sys.stderr, flush=True)
-                row, failed = run_rate(rig, work, rate, theta, stale_s)
+                row, failed = run_rate(rig, work, rate, theta, stale_s, attempts)
                 rows.append(row)
                 if failed:
                     failures[f"{rate:g}"] = failed
@@ -323,6 +324,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stale-limits", metavar="FT_S,AHRS_S",
                         help="relax the supervisor's F/T and AHRS staleness limits (s; default 0.06,0.1) "
                              "when a loaded machine trips them")
+    parser.add_argument("--attempts", type=int, default=MAX_ATTEMPTS,
+                        help="scans per rate until one completes (a loaded machine can abort one)")
     parser.add_argument("--keep", action="store_true", help="keep the work folder (records, logs)")
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",") if r.strip()]
@@ -333,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(tempfile.mkdtemp(prefix="bench-control-"))
     try:
         if args.only in (None, "rates"):
-            rows, failures = bench_rates(rates, args.theta, work, stale_s)
+            rows, failures = bench_rates(rates, args.theta, work, stale_s, args.attempts)
             report("control_rates", RATE_COLUMNS, rows, extra={
                 "phantom": PHANTOM, "z_mm": SCAN_Z_MM, "theta": args.theta, "dtheta_deg": 0.5,
                 "force_ref_n": 2.5, "theta_speed_deg_s": 25.0, "load_avg": list(os.getloadavg()),

@@ -58,6 +58,10 @@ FRAME_GAP_S = 0.02            # between UsFrame pings (the probe streams ~30 fra
 FRAME_SHAPE = (480, 640)      # 307 200 B of B-mode
 WARMUP = 20
 BENCH_RIG = "benchzenoh"
+LOOP_PHASES = ("approach", "sweep", "lift_off", "retracting")   # ControlState phases of the loop, in order
+PHASE_LABEL = {"approach": "approach + settle", "sweep": "sweep", "lift_off": "lift-off",
+               "retracting": "safety retract"}
+DEMO_ATTEMPTS = 2             # a loaded machine can trip the supervisor (stale sensor data)
 
 
 # --------------------------------------------------------------------------- the demo split
@@ -154,27 +158,53 @@ def demo_split(summary: dict[str, Any], listener: StatusListener | None) -> list
     for c in control:
         stamps.setdefault(c["phase"], []).append(c["stamp_ns"])
     rows: list[list[Any]] = [["start-up (rig, hosts, viewer up)", timing["startup"], "demo_timing_s"]]
-    statuses = [s for s in (listener.statuses if listener else []) if s[1] == scan_id]
+    statuses = [s[0] for s in (listener.statuses if listener else []) if s[1] == scan_id]
     results = [r[0] for r in (listener.results if listener else []) if r[1] == scan_id]
-    if statuses and results and "approach" in stamps and "sweep" in stamps:
-        first_status = min(s[0] for s in statuses)
-        result = min(results)
-        lift = stamps.get("lift_off", stamps["sweep"])
-        rows += [
-            ["fit + plan (ScanRequest -> ScanReply)", timing["scan"] - (result - first_status) / 1e9,
-             "demo scan - (ScanResult - first ScanStatus)"],
-            ["to the stand-off (recover, home, Z, position, bias)", (min(stamps["approach"]) - first_status) / 1e9,
-             "first ScanStatus -> first approach ControlState"],
-            ["approach + settle", (min(stamps["sweep"]) - min(stamps["approach"])) / 1e9, "control.jsonl"],
-            ["sweep", (max(stamps["sweep"]) - min(stamps["sweep"])) / 1e9, "control.jsonl"],
-            ["lift-off", (max(lift) - max(stamps["sweep"])) / 1e9, "control.jsonl"],
-            ["home + record + report", (result - max(lift)) / 1e9, "last lift-off ControlState -> ScanResult"],
-        ]
+    loop_stamps = [t for phase in LOOP_PHASES for t in stamps.get(phase, [])]
+    if not (statuses and results and loop_stamps):
+        rows.append(["scan (no split: ScanStatus, ScanResult or ControlStates missing)", timing["scan"],
+                     "demo_timing_s"])
     else:
-        rows.append(["scan (no phase split: status or states missing)", timing["scan"], "demo_timing_s"])
+        first_status, result = min(statuses), min(results)
+        rows.append(["fit + plan (ScanRequest -> ScanReply)", timing["scan"] - (result - first_status) / 1e9,
+                     "demo scan - (ScanResult - first ScanStatus)"])
+        rows.append(["to the stand-off (recover, home, Z, position, bias)",
+                     (min(loop_stamps) - first_status) / 1e9, "first ScanStatus -> first loop ControlState"])
+        # each loop phase: from its first ControlState to the first of the next phase present
+        present = [p for p in LOOP_PHASES if p in stamps]
+        for i, phase in enumerate(present):
+            end = min(stamps[present[i + 1]]) if i + 1 < len(present) else max(stamps[phase])
+            rows.append([PHASE_LABEL[phase], (end - min(stamps[phase])) / 1e9, "control.jsonl stamps"])
+        rows.append(["home + record + report", (result - max(loop_stamps)) / 1e9,
+                     "last loop ControlState -> ScanResult"])
     rows += [["shutdown (stop every process)", timing["shutdown"], "demo_timing_s"],
              ["total", timing["total"], "demo_timing_s"]]
     return rows
+
+
+def bench_demo(work: Path, attempts: int) -> None:
+    """Run the demo until a scan completes (at most ``attempts`` times); report the last run's split."""
+    failures: list[str] = []
+    summary: dict[str, Any] = {}
+    rows: list[list[Any]] = []
+    load_before = os.getloadavg()
+    for attempt in range(1, max(1, attempts) + 1):
+        listener: StatusListener | None = None
+        try:
+            load_before = os.getloadavg()
+            summary, listener = run_demo(work / f"attempt-{attempt}")
+            rows = demo_split(summary, listener)
+        finally:
+            if listener is not None:
+                listener.close()
+        if summary.get("status") == "complete":
+            break
+        failures.append(f"attempt {attempt}: {summary.get('status')}: {summary.get('reason')}")
+    report("system_demo", ["part", "seconds", "source"], rows, extra={
+        "status": summary.get("status"), "scan_id": summary.get("scan_id"), "failed_attempts": failures,
+        "demo_timing_s": summary.get("demo_timing_s"), "load_avg_before": list(load_before),
+        "load_avg_after": list(os.getloadavg()), "cpus": os.cpu_count()})
+    print(f"demo status: {summary.get('status')}" + (f"; earlier attempts: {failures}" if failures else ""))
 
 
 # --------------------------------------------------------------------------- Zenoh ping-pong
@@ -333,6 +363,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pings", type=int, default=300, help="ControlState round trips")
     parser.add_argument("--frames", type=int, default=100, help="UsFrame round trips")
     parser.add_argument("--keep", action="store_true", help="keep the demo's work folder")
+    parser.add_argument("--attempts", type=int, default=DEMO_ATTEMPTS,
+                        help="demo runs until one completes (a loaded machine can abort a scan)")
     parser.add_argument("--pong", metavar="ENDPOINT", help=argparse.SUPPRESS)
     parser.add_argument("--rig", default=BENCH_RIG, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -347,18 +379,9 @@ def main(argv: list[str] | None = None) -> int:
         print()
     if args.only in (None, "demo"):
         work = Path(tempfile.mkdtemp(prefix="bench-system-"))
-        listener: StatusListener | None = None
         try:
-            load_before = os.getloadavg()
-            summary, listener = run_demo(work)
-            rows = demo_split(summary, listener)
-            report("system_demo", ["part", "seconds", "source"], rows, extra={
-                "status": summary.get("status"), "scan_id": summary.get("scan_id"),
-                "demo_timing_s": summary.get("demo_timing_s"), "load_avg_before": list(load_before),
-                "load_avg_after": list(os.getloadavg()), "cpus": os.cpu_count()})
+            bench_demo(work, args.attempts)
         finally:
-            if listener is not None:
-                listener.close()
             if args.keep:
                 print(f"work folder kept: {work}", file=sys.stderr)
             else:
