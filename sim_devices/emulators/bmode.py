@@ -222,6 +222,7 @@ def _textures(n_samples: int, n_lines: int, dz_mm: float, dx_mm: float, params: 
     ripple = np.clip(1.0 + params.boundary_ripple * ripple_raw, 0.3, 2.0)
     sigma_ax_px = params.psf_axial_sigma_mm / dz_mm
     psf_axial = _gaussian_kernel(sigma_ax_px)
+
     def frozen(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
         out = a.astype(np.float32)
         out.setflags(write=False)

@@ -330,9 +330,9 @@ def test_a_failing_callback_does_not_stop_the_stream(emulator: IgtlEmulator,
         raise RuntimeError("consumer bug")
 
     client = make_client(emulator.port, on_frame=bad, queue_size=2)
-    _wait(lambda: client.stats().frames_received >= 6)
+    _wait(lambda: client.stats().callback_errors >= 6)
     stats = client.stats()
-    assert stats.callback_errors >= 6
+    assert stats.frames_received >= 6
     assert stats.frames_dropped >= 1  # nobody read the queue of 2: oldest frames pushed out
     assert len(_frames(client, 2)) == 2
 
