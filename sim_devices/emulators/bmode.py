@@ -17,7 +17,7 @@ true interface depth.
 
 Speed: all random textures (speckle, muscle fibre streaks, fat septa, noise) are precomputed once
 per geometry at twice the frame size and cropped at a random offset per frame; a frame is a
-handful of vectorised numpy passes (≈ 2–4 ms at 512 × 127).
+handful of vectorised numpy passes (≈ 3 ms CPU at 512 × 127, ≈ 6 ms at 1024 × 127).
 """
 
 from __future__ import annotations
