@@ -20,6 +20,7 @@ the sender itself (a Linux CAN_RAW socket does not loop a socket's own frames ba
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import queue
@@ -44,6 +45,9 @@ RECV_CHUNK = 4096
 MAX_PENDING_CHARS = 4096
 """A client that sends this much without a closing ``>`` is talking garbage: drop the buffer."""
 THREAD_JOIN_S = 2.0
+MAX_BACKLOG_FRAMES = 20_000
+"""Frames queued for one client beyond what its socket holds (~0.6 MB) before it is dropped."""
+CLIENT_SNDBUF_BYTES = 256 * 1024
 
 
 @dataclass(frozen=True)
@@ -173,14 +177,48 @@ class HubBus(can.BusABC):
 
 
 class _Client:
-    """One TCP client of the server: its socket, its write lock, and its bus subscription."""
+    """One TCP client of the server: its socket, its write lock, its bus subscription, and the
+    backlog of bus frames its own writer thread sends (so a client that stops reading cannot
+    stall the bus: past ``max_backlog`` frames it is dropped, as a node in bus-off would be)."""
 
-    def __init__(self, sock: socket.socket, peer: tuple[Any, ...]) -> None:
+    def __init__(self, sock: socket.socket, peer: tuple[Any, ...], max_backlog: int) -> None:
         self.sock = sock
         self.peer = peer
         self.write_lock = threading.Lock()
         self.token: int | None = None
         self.closed = False
+        self.max_backlog = max_backlog
+        self.backlog: collections.deque[str] = collections.deque()
+        self.wake = threading.Condition()
+        self.writer: threading.Thread | None = None
+
+    def enqueue(self, text: str) -> bool:
+        """Queue ``text`` for the writer thread; False if the client is gone or hopelessly behind."""
+        with self.wake:
+            if self.closed or len(self.backlog) >= self.max_backlog:
+                return False
+            self.backlog.append(text)
+            self.wake.notify()
+        return True
+
+    def drain(self) -> None:
+        """Writer thread: send queued frames, several per write, until the client closes."""
+        while True:
+            with self.wake:
+                while not self.backlog and not self.closed:
+                    self.wake.wait(0.5)
+                if self.closed:
+                    return
+                chunk = "".join(self.backlog)
+                self.backlog.clear()
+            if not self.write(chunk):
+                return
+
+    def close(self) -> None:
+        """Mark closed and wake the writer."""
+        with self.wake:
+            self.closed = True
+            self.wake.notify_all()
 
     def write(self, text: str) -> bool:
         """Send ``text``; False (and closed) if the client has gone."""
@@ -198,7 +236,9 @@ class _Client:
 class SocketcandServer:
     """A socketcand-compatible TCP server in front of a :class:`BusHub` (RAW mode)."""
 
-    def __init__(self, hub: BusHub, host: str = "127.0.0.1", port: int = 0, channel: str = "can0") -> None:
+    def __init__(self, hub: BusHub, host: str = "127.0.0.1", port: int = 0, channel: str = "can0",
+                 max_backlog_frames: int = MAX_BACKLOG_FRAMES) -> None:
+        self.max_backlog_frames = max_backlog_frames
         self.hub = hub
         self.host = host
         self.port = port
@@ -255,7 +295,9 @@ class SocketcandServer:
                 return
             sock.settimeout(None)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            client = _Client(sock, peer)
+            # A fixed send buffer bounds what a stalled client can pin in the kernel.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF_BYTES)
+            client = _Client(sock, peer, self.max_backlog_frames)
             with self._lock:
                 self._clients.append(client)
                 self._threads = [t for t in self._threads if t.is_alive()]
@@ -328,13 +370,19 @@ class SocketcandServer:
 
     def _join(self, client: _Client) -> None:
         def deliver(frame: CanFrame) -> None:
-            if not client.write(format_frame(frame)) and client.token is not None:
-                self.hub.unsubscribe(client.token)
+            if not client.enqueue(format_frame(frame)) and not client.closed:
+                logger.warning("socketcand client %s stopped reading (%d frames behind): dropped",
+                               client.peer, client.max_backlog)
+                self._drop(client)
 
+        client.writer = threading.Thread(target=client.drain, name=f"socketcand-tx-{client.peer[1]}", daemon=True)
+        with self._lock:
+            self._threads.append(client.writer)
+        client.writer.start()
         client.token = self.hub.subscribe(deliver)
 
     def _drop(self, client: _Client) -> None:
-        client.closed = True
+        client.close()
         if client.token is not None:
             self.hub.unsubscribe(client.token)
         with contextlib.suppress(OSError):

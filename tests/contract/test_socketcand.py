@@ -192,3 +192,37 @@ def test_frame_text_helpers() -> None:
     assert (frame.can_id, frame.data, frame.is_extended) == (0x1AAAAAAA, b"\x01\xf1", True)
     with pytest.raises(ValueError):
         parse_send(["123", "3", "1"])
+
+
+@pytest.mark.timeout(60)
+def test_a_client_that_stops_reading_cannot_stall_the_bus() -> None:
+    srv = SocketcandServer(BusHub(), "127.0.0.1", 0, "can0", max_backlog_frames=2000)
+    srv.start()
+    stalled = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    bus = None
+    try:
+        stalled.connect(("127.0.0.1", srv.port))
+        _handshake(stalled)  # ...and then never reads again
+        bus = can.Bus(interface="socketcand", host="127.0.0.1", port=srv.port, channel="can0")
+        _wait_clients(srv, 2)
+        received = 0
+        for i in range(30_000):
+            srv.hub.send(CanFrame(0x100 + i % 0x100, b"\x01\x02\x03\x04\x05\x06\x07\x08"))
+            if i % 100 == 99:  # a busy bus, not an impossible burst: the healthy reader keeps up
+                time.sleep(0.001)
+                while bus.recv(timeout=0.0) is not None:
+                    received += 1
+        # the stalled client was cut off; the healthy one kept hearing the bus
+        _wait_clients(srv, 1)
+        deadline = time.monotonic() + 20.0
+        while received < 30_000 and time.monotonic() < deadline:
+            if bus.recv(timeout=0.5) is not None:
+                received += 1
+        assert received == 30_000
+        assert srv.client_count == 1
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        stalled.close()
+        srv.stop()
