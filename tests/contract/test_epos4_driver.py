@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import pytest
@@ -214,3 +215,15 @@ def test_driver_against_the_emulator_in_its_own_process(robot: Robot) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait(timeout=10)
+
+
+@pytest.mark.timeout(90)
+def test_four_axes_move_at_once_from_threads(bus: Epos4Bus, robot: Robot) -> None:
+    # the control host moves every joint in its own thread (profile position, all at once)
+    targets = {"z": 12.0, "theta": 100.0, "r": 45.0, "psi": 9.9}
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        futures = {j: pool.submit(bus.axis(j).move_to, v, robot.joint(j).max_velocity / 2) for j, v in targets.items()}
+        sent = {j: f.result(timeout=60) for j, f in futures.items()}
+    for joint, target in targets.items():
+        assert sent[joint] == pytest.approx(target, abs=1.0 / robot.joint(joint).counts_per_unit)
+        assert abs(bus.positions()[joint] - target) <= robot.joint(joint).resolution
