@@ -59,7 +59,7 @@ class ControlConfig:
     settle_s: float = 0.4                       # hold at F_ref before the sweep starts
     settle_tolerance_n: float = 0.15
     settle_timeout_s: float = 5.0
-    retract_speed_mm_s: float = 10.0            # lift-off and safety retract
+    retract_speed_mm_s: float = 18.0            # lift-off and safety retract: faster than a patient moving 10 mm/s
 
     # safety supervisor (thresholds in time)
     ft_stale_s: float = 0.060
