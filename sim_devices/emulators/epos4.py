@@ -56,6 +56,7 @@ MAX_STEP_S = 0.02
 NOTIFIER_CYCLE_S = 0.1
 SYNC_COB_ID = 0x080
 NMT_COB_ID = 0x000
+STANDARD_ID_MASK = 0x7FF
 HEARTBEAT_BASE = 0x700
 FUNCTION_MASK = 0x780
 NODE_MASK = 0x7F
@@ -222,6 +223,7 @@ class Epos4Drive:
         self._pdo_dirty = True
         self._sync_count = 0
         self._pending_rpdo: dict[int, bytes] = {}
+        self._sync_cob_id = SYNC_COB_ID  # 0x1005: the master may move SYNC to another id
         self._event_sent: dict[int, tuple[bytes, float]] = {}  # cob-id → (data, monotonic s)
         # heartbeat consumer (0x1016): off until configured
         self._consumer_node = 0
@@ -236,7 +238,7 @@ class Epos4Drive:
         self.node.add_write_callback(self._on_write)
         self.network.add_node(self.node)
         self.network.connect()
-        self.network.subscribe(SYNC_COB_ID, self._on_sync)
+        self.network.subscribe(self._sync_cob_id, self._on_sync)
         self.network.subscribe(NMT_COB_ID, self._on_nmt)
         for rpdo in self.node.rpdo.map.values():
             rpdo.add_callback(self._on_rpdo)
@@ -259,7 +261,7 @@ class Epos4Drive:
 
     def _accepts(self, can_id: int) -> bool:
         # Only what a node would look at: broadcast NMT/SYNC, its own ids, and heartbeats.
-        return (can_id in (NMT_COB_ID, SYNC_COB_ID) or can_id & NODE_MASK == self.node_id
+        return (can_id in (NMT_COB_ID, self._sync_cob_id) or can_id & NODE_MASK == self.node_id
                 or can_id & FUNCTION_MASK == HEARTBEAT_BASE)
 
     # ----------------------------------------------------------------- units
@@ -343,6 +345,8 @@ class Epos4Drive:
                 self._history.clear()
             elif Obj.RPDO_COMM <= index <= Obj.TPDO_MAP + 0x1FF:
                 self._pdo_dirty = True
+            elif index == Obj.SYNC_COB_ID:
+                self._set_sync_cob_id(int(value) & STANDARD_ID_MASK)
             elif index == Obj.QUICK_STOP_OPTION and value not in tuple(QuickStopOption):
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
 
@@ -508,6 +512,7 @@ class Epos4Drive:
                     if reset_node or COMM_AREA_FIRST <= index <= COMM_AREA_LAST:
                         del self.node.data_store[index]
                 self._configure_consumer(0)
+                self._set_sync_cob_id(SYNC_COB_ID)
                 self._pdo_dirty = True
                 if reset_node:
                     self._disable(State.SWITCH_ON_DISABLED)
@@ -573,6 +578,12 @@ class Epos4Drive:
                 frames.append(tpdo)
         for tpdo in frames:
             tpdo.transmit()
+
+    def _set_sync_cob_id(self, cob_id: int) -> None:
+        if cob_id != self._sync_cob_id:
+            self.network.unsubscribe(self._sync_cob_id, self._on_sync)
+            self._sync_cob_id = cob_id
+            self.network.subscribe(cob_id, self._on_sync)
 
     def _interpolation_period_s(self) -> float:
         # 0x60C2: value × 10^index s (CiA 402); 0x1006 (µs) if it is unset.

@@ -397,3 +397,22 @@ def test_event_driven_tpdo_on_change_and_event_timer(emulator: DriveBusEmulator,
     assert 5 <= len(arrivals) <= 15, f"{len(arrivals)} TPDOs in 1 s with a 100 ms event timer"
     node.sdo[0x6040].raw = 0x06  # shutdown → READY TO SWITCH ON: a change is sent at once
     _wait(lambda: node.tpdo_values.get(0x6041, 0) & 0x6F == 0x21, timeout_s=5.0, what="event TPDO")
+
+
+@pytest.mark.timeout(60)
+def test_sync_cob_id_follows_0x1005(emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
+    node = _node402(network, robot, "theta")
+    _configure(node, network)
+    network.sync.stop()
+    node.sdo[0x1005].raw = 0x0A0
+    count: list[int] = []
+    node.tpdo[1].add_callback(lambda m: count.append(1))
+    for _ in range(5):
+        network.send_message(0x080, b"")  # the old SYNC id: no longer a SYNC for this drive
+        time.sleep(0.02)
+    time.sleep(0.1)
+    assert count == []
+    for _ in range(5):
+        network.send_message(0x0A0, b"")
+        time.sleep(0.02)
+    _wait(lambda: len(count) == 5, what="one TPDO per SYNC on the new id")
