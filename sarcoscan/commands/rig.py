@@ -6,6 +6,7 @@ import argparse
 import threading
 from pathlib import Path
 
+from sarcoscan.realtime import enable_realtime
 from sarcoscan.service import run_until_signal
 from shared_schema.errors import InputError
 from shared_schema.keys import DEFAULT_RIG_ID
@@ -27,12 +28,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="scale the drives' velocity/acceleration limits (default 1)")
     p.add_argument("--robot", metavar="FILE.toml",
                    help="the world's own robot description (default: the shipped one)")
+    p.add_argument("--realtime-priority", type=int, default=20, metavar="P",
+                   help="SCHED_FIFO priority for the rig's threads, which stand in for hardware that keeps its "
+                        "own time (0: normal scheduling; default 20)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the rig until SIGINT/SIGTERM; exit status 0 after a clean stop."""
     if not args.speed_scale > 0.0:
         raise InputError(f"--speed-scale must be > 0, got {args.speed_scale}")
+    if not 0 <= args.realtime_priority <= 99:
+        raise InputError(f"--realtime-priority must be 0 to 99, got {args.realtime_priority}")
     options = RigOptions(
         phantom=load_phantom(args.phantom), robot=load_robot(args.robot), rig_id=args.rig_id, bind=args.bind,
         endpoints_path=Path(args.endpoints) if args.endpoints else None,
@@ -43,5 +49,8 @@ def run(args: argparse.Namespace) -> int:
     def body(stop: threading.Event) -> None:
         """The rig's life: up, wait for the signal, down."""
         run_rig(options, stop)
+
+    # before any thread exists, so every emulator thread inherits it
+    enable_realtime(args.realtime_priority)
 
     return run_until_signal(body)
