@@ -11,7 +11,9 @@ Everything started here is ended here by PID, and the namespaces are deleted, ev
 from __future__ import annotations
 
 import json
+import re
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -33,6 +35,8 @@ DEPLOY_IMAGING_ADDR = "192.168.50.1"
 DEPLOY_CONTROL_ADDR = "192.168.50.2"
 READY_TIMEOUT_S = 120.0
 ROGUE_PORT = 7448
+LOADED_STALE_S = 0.5
+LOADED_CONSUMER_MS = 1000
 
 
 @dataclass
@@ -50,15 +54,15 @@ class LabSystem:
         """The TLS endpoint of a host on the lab link."""
         return f"tls/{side.address}:{port}"
 
-    def probe(self, side: Side, config: str, *args: str, timeout_s: float = 90.0) -> dict[str, Any]:
-        """Run the Zenoh probe in ``side``'s namespace with one of the configs; its JSON report."""
-        import sys
+    def probe_argv(self, config: str, *args: str) -> list[str]:
+        """The Zenoh probe's command line with one of the configs."""
+        return [sys.executable, str(PROBE), "--config", str(self.configs[config]), *args]
 
-        proc = run_in(side.netns, [sys.executable, str(PROBE), "--config", str(self.configs[config]), *args],
-                      timeout_s)
+    def probe(self, side: Side, config: str, *args: str, timeout_s: float = 90.0) -> dict[str, Any]:
+        """Run the Zenoh probe in ``side``'s namespace to completion; its JSON report."""
+        proc = run_in(side.netns, self.probe_argv(config, *args), timeout_s)
         assert proc.returncode == 0, f"probe failed ({proc.returncode}):\n{proc.stderr[-3000:]}"
-        report: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
-        return report
+        return parse_probe_report(proc.stdout)
 
     def scan(self, *extra: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
         """``sarcoscan scan`` as an operator in the control namespace, over TLS to both hosts."""
@@ -96,6 +100,14 @@ class LabSystem:
             if p is not None:
                 p.stop()
         self.rig.stop()
+
+
+def parse_probe_report(stdout: str) -> dict[str, Any]:
+    """The probe's JSON report (its last stdout line)."""
+    lines = stdout.strip().splitlines()
+    assert lines, "the probe printed nothing"
+    report: dict[str, Any] = json.loads(lines[-1])
+    return report
 
 
 def _make_certs(tls: Path, rogue: Path, lab: Lab) -> None:
@@ -137,11 +149,26 @@ def write_configs(tmp: Path, lab: Lab) -> dict[str, Path]:
     out["rogue-ca"].write_text(operator.replace(f"{tls}/operator-1", f"{rogue}/operator-1"), encoding="utf-8")
     # the host files: the deploy config plus the other host to connect to (--endpoints adds the
     # rig's endpoint, and a host's connect list replaces the file's, so it names both)
+    # This test is about the link, not sensor or drive timing: on a loaded 2-core machine the
+    # 100 ms staleness limits and the drives' 200 ms master-heartbeat timeout trip by themselves
+    # (the integration tests cover those); the control host gets looser ones.
+    robot = (REPO / "shared_schema" / "robot.toml").read_text(encoding="utf-8")
+    robot, n = re.subn(r"(?m)^heartbeat_consumer_ms = \d+", f"heartbeat_consumer_ms = {LOADED_CONSUMER_MS}", robot)
+    assert n == 1, "robot.toml has no heartbeat_consumer_ms line"
+    (tmp / "robot.toml").write_text(robot, encoding="utf-8")
+    loose = (f"\n[control]\nft_stale_s = {LOADED_STALE_S}\nahrs_stale_s = {LOADED_STALE_S}\n"
+             f"heartbeat_timeout_s = {LOADED_STALE_S}\n")
+    # the host files: the deploy config plus the other host to connect to (--endpoints adds the
+    # rig's endpoint, and a host's connect list replaces the file's, so it names both)
     for host, other in (("imaging", lab.control), ("control", lab.imaging)):
+        lines = [f'rig_id = "{RIG_ID}"']
+        if host == "control":
+            lines.append(f'robot_file = "{tmp / "robot.toml"}"')
+        lines += ["", "[zenoh]", f'config_file = "{out[host + "-host"]}"',
+                  f'connect = ["tls/{other.address}:{ZENOH_PORT}"]']
         out[f"{host}-toml"] = tmp / f"{host}.toml"
-        out[f"{host}-toml"].write_text(
-            f'rig_id = "{RIG_ID}"\n\n[zenoh]\nconfig_file = "{out[host + "-host"]}"\n'
-            f'connect = ["tls/{other.address}:{ZENOH_PORT}"]\n', encoding="utf-8")
+        out[f"{host}-toml"].write_text("\n".join(lines) + "\n" + (loose if host == "control" else ""),
+                                       encoding="utf-8")
     return out
 
 

@@ -94,12 +94,6 @@ class Lab:
         """Take one end of the veth link down or bring it back up."""
         _ip_ok("-n", side.netns, "link", "set", side.veth, "up" if up else "down")
 
-    def ping(self, side: Side, address: str) -> bool:
-        """One ping from ``side`` to ``address`` (2 s)."""
-        proc = subprocess.run(["ip", "netns", "exec", side.netns, "ping", "-c", "1", "-W", "2", address],
-                              capture_output=True, text=True, timeout=IP_TIMEOUT_S)
-        return proc.returncode == 0
-
     def delete(self) -> None:
         """Delete the namespaces we made (the veth pair goes with them)."""
         while self._made:

@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from tests.system.conftest import RIG_ID, LabSystem
+from shared_schema import messages as m
+from shared_schema.codec import decode
+from tests.conftest import read_jsonl
+from tests.system.conftest import RIG_ID, ROGUE_PORT, LabSystem, parse_probe_report
+from tests.system.netns import NsProcess
 
 pytestmark = [pytest.mark.system, pytest.mark.timeout(900)]
 
@@ -30,3 +36,174 @@ def test_full_scan_across_the_link(lab_system: LabSystem) -> None:
     # the hosts talked over TLS only, never through shared memory
     for name, host in lab_system.hosts.items():
         assert not _maps_dev_shm(host.pid), f"the {name} host maps /dev/shm"
+
+
+CONTROL_STATE = f"sarco/{RIG_ID}/control/state"
+ALIVE = f"sarco/{RIG_ID}/alive/*"
+SCAN_KEY = f"sarco/{RIG_ID}/control/scan"
+
+
+def test_operator_certificate_sees_and_commands(lab_system: LabSystem) -> None:
+    """The positive control for the refusals below: a valid operator certificate, across the link."""
+    r = lab_system.probe(lab_system.lab.imaging, "operator", "--duration", "3", "--sub", f"sarco/{RIG_ID}/**",
+                         "--get", SCAN_KEY, "--tokens", ALIVE)
+    assert r["opened"], r["error"]
+    # TLS links carry the peer's certificate CN; gossip may add a plain-TCP link to the simulated rig
+    assert {a for a in r["links"] if a != "None"} == {"control-host", "imaging-host"}, r["links"]
+    assert r["samples"].get(CONTROL_STATE, 0) > 0, r["samples"]
+    assert sorted(set(r["tokens"])) == [f"sarco/{RIG_ID}/alive/control", f"sarco/{RIG_ID}/alive/imaging"]
+    # the control host answered the (malformed) scan request with an error: the query reached it
+    assert r["gets"][SCAN_KEY]["err"], r["gets"]
+
+
+@pytest.mark.parametrize("config", ["no-cert", "rogue-ca"])
+def test_peer_without_valid_certificate_gets_nothing(lab_system: LabSystem, config: str) -> None:
+    r = lab_system.probe(lab_system.lab.imaging, config, "--duration", "4", "--sub", f"sarco/{RIG_ID}/**",
+                         "--get", SCAN_KEY, "--tokens", ALIVE)
+    if r["opened"]:  # the session opens (it retries in the background) but no link is ever made
+        assert r["links"] == [], r
+    else:
+        assert r["error"], r
+    assert r["samples"] == {}, "a peer without a valid certificate received data"
+    assert r.get("gets", {}).get(SCAN_KEY, {"ok": [], "err": []}) == {"ok": [], "err": []}
+    assert r["tokens"] == []
+
+
+ROGUE_CONTROL_KEY = f"sarco/{RIG_ID}/control/calibrate"   # nobody else serves it
+ROGUE_IMAGING_KEY = f"sarco/{RIG_ID}/imaging/rogue"
+MARK = "probe-payload"
+
+
+def test_imaging_certificate_cannot_serve_control_keys(lab_system: LabSystem) -> None:
+    """A peer holding the imaging host's certificate serves and publishes control keys: nobody takes them."""
+    lab = lab_system.lab
+    rogue_ep = lab_system.endpoint(lab.imaging, ROGUE_PORT)
+    stop_file = lab_system.tmp / "rogue-stop"
+    rogue = NsProcess("rogue-imaging", lab.imaging.netns, lab_system.probe_argv(
+        "imaging-host", "--no-acl", "--listen", rogue_ep, "--connect", lab_system.endpoint(lab.control),
+        "--connect", lab_system.endpoint(lab.imaging), "--duration", "240", "--until-file", str(stop_file),
+        "--serve", SCAN_KEY, "--serve", ROGUE_CONTROL_KEY, "--serve", ROGUE_IMAGING_KEY,
+        "--put", CONTROL_STATE, "--put", ROGUE_IMAGING_KEY, "--token", f"sarco/{RIG_ID}/alive/control",
+        "--get", SCAN_KEY), lab_system.tmp / "logs")
+    try:
+        _wait(lambda: "probe ready" in rogue.log_path.read_text(encoding="utf-8", errors="replace"), 60,
+              "the rogue peer to be up", lab_system)
+        time.sleep(1.0)
+        op = lab_system.probe(lab.control, "operator", "--connect", lab_system.endpoint(lab.control),
+                              "--connect", lab_system.endpoint(lab.imaging), "--connect", rogue_ep,
+                              "--duration", "3", "--sub", f"sarco/{RIG_ID}/**",
+                              "--get", SCAN_KEY, "--get", ROGUE_CONTROL_KEY, "--get", ROGUE_IMAGING_KEY,
+                              "--tokens", ALIVE)
+        stop_file.touch()
+        rogue.proc.wait(timeout=60)
+        rogue_report = parse_probe_report(rogue.log_path.read_text(encoding="utf-8"))
+    finally:
+        rogue.stop()
+    # the operator is linked to the rogue, and takes what an imaging certificate may send ...
+    assert op["links"].count("imaging-host") == 2, op["links"]
+    assert op["marked"].get(ROGUE_IMAGING_KEY, 0) > 0, op["marked"]
+    assert op["gets"][ROGUE_IMAGING_KEY]["ok"] == [MARK]
+    # ... but not its control/** publications, queryables, or a control host liveliness token
+    assert op["marked"].get(CONTROL_STATE, 0) == 0
+    assert op["samples"].get(CONTROL_STATE, 0) > 0, "the real control host's states must still arrive"
+    assert op["gets"][ROGUE_CONTROL_KEY] == {"ok": [], "err": []}
+    assert MARK not in op["gets"][SCAN_KEY]["ok"], "the operator took a scan reply from the imaging certificate"
+    assert op["gets"][SCAN_KEY]["err"], "the real control host must still answer"
+    assert op["tokens"].count(f"sarco/{RIG_ID}/alive/control") == 1, op["tokens"]
+    # and the control host does not take scan requests from an imaging certificate
+    assert "control-host" in rogue_report["links"], rogue_report
+    # (the control host answers a malformed request with an error; the rogue's only reply is its own)
+    assert rogue_report["gets"][SCAN_KEY] == {"ok": [MARK], "err": []}, rogue_report
+
+
+LINK_LOSS_BOUND_S = 4.0
+"""Link down → the control host reacts (retract, reason: imaging host lost): the lease is 1 s
+(a drop is seen after ~0.75-1 s); with Zenoh's default 10 s lease this bound fails."""
+
+
+def _decoded(path: Path, key_suffix: str, cls: type[Any]) -> list[tuple[float, Any]]:
+    """(arrival time, message) of every recorded sample whose key ends with ``key_suffix``."""
+    rows = read_jsonl(path) if path.exists() else []
+    return [(float(r["t_s"]), decode(bytes.fromhex(r["payload"]), cls)) for r in rows
+            if r["key"].endswith(key_suffix)]
+
+
+def _wait(predicate: Any, timeout_s: float, what: str, system: LabSystem) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{system.host_failure()}")
+
+
+def test_link_down_mid_scan_aborts_then_reconnects(lab_system: LabSystem) -> None:
+    lab = lab_system.lab
+    pids = {name: h.pid for name, h in lab_system.hosts.items()}
+    watch_log = lab_system.tmp / "control-watch.jsonl"
+    watcher = NsProcess("control-watch", lab.control.netns, lab_system.probe_argv(
+        "operator", "--connect", lab_system.endpoint(lab.control), "--duration", "600",
+        "--sub", f"sarco/{RIG_ID}/control/scan/status", "--sub", CONTROL_STATE, "--record", str(watch_log)),
+        lab_system.tmp / "logs")
+    scan = NsProcess("scan-cut", lab.control.netns, lab_system.scan_argv(), lab_system.tmp / "logs")
+    link_down = False
+    try:
+        sweeping: dict[str, str] = {}
+
+        def in_sweep() -> bool:
+            for _, st in _decoded(watch_log, "/scan/status", m.ScanStatus):
+                if st.phase is m.ScanPhase.SWEEP:
+                    sweeping["scan_id"] = st.scan_id
+                    return True
+            return False
+
+        _wait(in_sweep, 120, "the scan to reach the sweep", lab_system)
+        time.sleep(1.0)  # well into the sweep, in contact
+        t_down = time.time()
+        lab.set_link(lab.imaging, up=False)
+        link_down = True
+
+        def final_status() -> m.ScanStatus | None:
+            for _, st in _decoded(watch_log, "/scan/status", m.ScanStatus):
+                if st.scan_id == sweeping["scan_id"] and st.phase in (m.ScanPhase.ABORTED, m.ScanPhase.COMPLETE):
+                    status: m.ScanStatus = st
+                    return status
+            return None
+
+        # the scan is marked aborted once the probe is off the skin and the axes are home
+        _wait(lambda: final_status() is not None, 90, "the control host to end the scan", lab_system)
+        final = final_status()
+        assert final is not None and final.phase is m.ScanPhase.ABORTED, final
+        assert "imaging" in final.message.lower(), final.message
+        # how soon the control host acted: its first ControlState naming the lost imaging host
+        reacted = [t for t, cs in _decoded(watch_log, "/control/state", m.ControlState)
+                   if cs.scan_id == sweeping["scan_id"] and "imaging" in cs.safety_reason.lower()]
+        assert reacted, "no ControlState named the lost imaging host"
+        reaction_s = min(reacted) - t_down
+        print(f"link down -> control host retracting: {reaction_s:.2f} s")
+        assert reaction_s <= LINK_LOSS_BOUND_S, f"the control host reacted {reaction_s:.2f} s after the link went down"
+
+        # the probe was lifted off the skin: the world's own force, from the rig's truth log
+        truth = lab_system.rig.truth_log_path
+        assert truth is not None
+
+        def released() -> bool:
+            now = time.time()
+            last = [r for r in read_jsonl(truth) if now - 0.5 <= r["t_s"] <= now]
+            return bool(last) and all(r["force_n"] < 0.2 for r in last)
+
+        _wait(released, 20, "the probe to be released (true force < 0.2 N)", lab_system)
+        peak = max(r["force_n"] for r in read_jsonl(truth) if r["t_s"] >= t_down - 0.1)
+        assert peak <= 6.5, f"true force reached {peak:.2f} N after the link went down"
+    finally:
+        if link_down:
+            lab.set_link(lab.imaging, up=True)
+        scan.stop()
+        watcher.stop()
+    # link back: the same processes find each other again, and the next scan completes
+    assert {name: h.pid for name, h in lab_system.hosts.items()} == pids
+    assert all(h.alive() for h in lab_system.hosts.values()), lab_system.host_failure()
+    lab_system.wait_ready(timeout_s=60)
+    proc = lab_system.scan()
+    assert proc.returncode == 0, f"{proc.stderr[-3000:]}\n{lab_system.host_failure()}"
+    assert _summary(proc.stdout)["status"] == "complete"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -24,22 +25,24 @@ MARK = b"probe-payload"
 SETTLE_S = 1.0
 
 
-def _config(path: str, connect: list[str], listen: list[str] | None) -> zenoh.Config:
+def _config(path: str, connect: list[str], listen: list[str] | None, no_acl: bool) -> zenoh.Config:
     with open(path, encoding="utf-8") as fh:
         conf = zenoh.Config.from_json5(fh.read())
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if no_acl:  # an attacker holding a valid certificate keeps no access-control list of its own
+        conf.insert_json5("access_control/enabled", "false")
     return conf
 
 
 def _get(session: zenoh.Session, key: str, timeout_s: float) -> dict[str, list[str]]:
     out: dict[str, list[str]] = {"ok": [], "err": []}
-    for reply in session.get(key, payload=MARK, timeout=timeout_s):
+    for reply in session.get(key, payload=MARK, target=zenoh.QueryTarget.ALL, timeout=timeout_s):
         if reply.ok is not None:
             out["ok"].append(reply.ok.payload.to_bytes().decode("utf-8", "replace")[:80])
-        else:
+        elif reply.err is not None:
             out["err"].append(reply.err.payload.to_bytes().decode("utf-8", "replace")[:80])
     return out
 
@@ -49,7 +52,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     report: dict[str, Any] = {"opened": False, "error": "", "samples": {}, "marked": {}, "gets": {},
                               "tokens": [], "links": []}
     try:
-        session = zenoh.open(_config(args.config, args.connect, args.listen))
+        session = zenoh.open(_config(args.config, args.connect, args.listen, args.no_acl))
     except zenoh.ZError as exc:
         report["error"] = str(exc).splitlines()[0][:300]
         return report
@@ -58,12 +61,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     marked: Counter[str] = Counter()
     lock = threading.Lock()
 
+    record = open(args.record, "a", encoding="utf-8") if args.record else None  # noqa: SIM115 - closed below
+
     def on_sample(sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
         with lock:
             samples[key] += 1
-            if sample.payload.to_bytes() == MARK:
+            if payload == MARK:
                 marked[key] += 1
+            if record is not None:  # arrival time and payload, for the test to decode
+                record.write(json.dumps({"t_s": time.time(), "key": key, "payload": payload.hex()}) + "\n")
+                record.flush()
 
     def on_query(query: zenoh.Query) -> None:
         with query:
@@ -75,8 +84,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         decls += [session.declare_queryable(k, on_query) for k in args.serve]
         decls += [session.liveliness().declare_token(k) for k in args.token]
         time.sleep(SETTLE_S)
+        print("probe ready", file=sys.stderr, flush=True)
         deadline = time.monotonic() + args.duration
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not (args.until_file and os.path.exists(args.until_file)):
             for key in args.put:
                 session.put(key, MARK)
             time.sleep(0.1)
@@ -91,6 +101,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         for d in decls:
             d.undeclare()
+        if record is not None:
+            record.close()
         try:
             session.close()  # type: ignore[no-untyped-call]
         except zenoh.ZError as exc:
@@ -103,13 +115,16 @@ def main() -> int:
     p.add_argument("--config", required=True)
     p.add_argument("--connect", action="append", default=[])
     p.add_argument("--listen", action="append", default=None)
+    p.add_argument("--no-acl", action="store_true", help="switch the config's access control off")
     p.add_argument("--duration", type=float, default=3.0, help="how long to publish/listen, s")
+    p.add_argument("--until-file", help="stop publishing/listening early once this file exists")
     p.add_argument("--sub", action="append", default=[])
     p.add_argument("--serve", action="append", default=[])
     p.add_argument("--put", action="append", default=[])
     p.add_argument("--token", action="append", default=[], help="declare a liveliness token")
     p.add_argument("--get", action="append", default=[], help="query (after --duration)")
     p.add_argument("--get-timeout", type=float, default=3.0)
+    p.add_argument("--record", help="append every sample (arrival time, key, payload hex) to this JSONL file")
     p.add_argument("--tokens", action="append", default=[], help="liveliness tokens to list at the end")
     json.dump(run(p.parse_args()), sys.stdout)
     sys.stdout.write("\n")
