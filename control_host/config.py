@@ -64,7 +64,7 @@ class ControlConfig:
     # safety supervisor (thresholds in time)
     ft_stale_s: float = 0.060
     ahrs_stale_s: float = 0.100
-    heartbeat_timeout_s: float = 0.150          # 3 drive heartbeat periods of 50 ms
+    heartbeat_timeout_s: float = 0.400          # 4 drive heartbeat periods of 100 ms (robot.toml [can])
     imaging_lost_abort: bool = True
     retract_timeout_s: float = 6.0              # longest safety retract before a quick stop
 

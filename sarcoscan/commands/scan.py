@@ -24,6 +24,7 @@ from shared_schema.node import call, subscribe
 
 REQUEST_TIMEOUT_S = 30.0      # the control host fits and plans every slice before it answers
 RESULT_TIMEOUT_S = 900.0      # a multi-slice scan at the paper's speed takes minutes
+RESULT_AFTER_END_S = 15.0     # after the control host's final status, how long the record may take
 
 
 def _floats(text: str, what: str) -> tuple[float, ...]:
@@ -100,6 +101,7 @@ def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
     result. Returns None if no result arrived.
     """
     results: dict[str, m.ScanResult] = {}
+    finals: dict[str, m.ScanStatus] = {}
     got = threading.Event()
     progress = _Progress()
     current = {"scan_id": ""}
@@ -110,6 +112,8 @@ def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
             got.set()
 
     def on_status(st: m.ScanStatus) -> None:
+        if st.phase in (m.ScanPhase.COMPLETE, m.ScanPhase.ABORTED):
+            finals.setdefault(st.scan_id, st)
         if st.scan_id == current["scan_id"]:
             progress.show(st)
 
@@ -127,6 +131,9 @@ def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
         try:
             deadline = time.monotonic() + result_timeout_s
             while not got.wait(0.5) and time.monotonic() < deadline:
+                final = finals.get(scan_id)
+                if final is not None:  # the scan is over: the record should follow soon
+                    deadline = min(deadline, time.monotonic() + RESULT_AFTER_END_S)
                 reason = watch() if watch is not None else None
                 if reason:
                     break
@@ -142,10 +149,22 @@ def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
                 print(f"abort request failed: {exc}", file=sys.stderr)
             got.wait(60.0)
         progress.done()
+        if scan_id not in results and scan_id in finals:
+            return _result_without_record(finals[scan_id])
         return results.get(scan_id)
     finally:
         for sub in subs:
             sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+def _result_without_record(final: m.ScanStatus) -> m.ScanResult:
+    """What is known when the imaging host never closed the record: the control side of the summary."""
+    status = "complete" if final.phase is m.ScanPhase.COMPLETE else "aborted"
+    reason = (final.message + "; " if final.message else "") + "no scan record: the imaging host did not answer"
+    summary = {"scan_id": final.scan_id, "status": "aborted", "reason": reason, "control_status": status,
+               **{k: v for k, v in final.stats.items() if k in ("force", "psi_tracking_error_deg", "loop", "hosts")}}
+    return m.ScanResult(rig_id=final.rig_id, sender="cli", scan_id=final.scan_id, status="aborted", reason=reason,
+                        record_dir="", summary=summary)
 
 
 def run(args: argparse.Namespace) -> int:
