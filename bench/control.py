@@ -337,7 +337,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.only in (None, "rates"):
             rows, failures = bench_rates(rates, args.theta, work, stale_s, args.attempts)
-            report("control_rates", RATE_COLUMNS, rows, extra={
+            # a run with relaxed limits is a different experiment: it must not overwrite the production one
+            report("control_rates_relaxed" if stale_s else "control_rates", RATE_COLUMNS, rows, extra={
                 "phantom": PHANTOM, "z_mm": SCAN_Z_MM, "theta": args.theta, "dtheta_deg": 0.5,
                 "force_ref_n": 2.5, "theta_speed_deg_s": 25.0, "load_avg": list(os.getloadavg()),
                 "cpus": os.cpu_count(), "failed_attempts": failures,

@@ -152,8 +152,9 @@ def _kill_group(proc: subprocess.Popen[str]) -> None:
 def demo_split(summary: dict[str, Any], listener: StatusListener | None) -> list[list[Any]]:
     """Rows (part, seconds, source) of the demo's wall time."""
     timing = summary["demo_timing_s"]
-    scan_id = summary["scan_id"]
-    control = _read_jsonl(Path(summary["files"]["record"]) / "control.jsonl")
+    scan_id = summary.get("scan_id")
+    record = (summary.get("files") or {}).get("record")
+    control = _read_jsonl(Path(record) / "control.jsonl") if record else []
     stamps: dict[str, list[int]] = {}
     for c in control:
         stamps.setdefault(c["phase"], []).append(c["stamp_ns"])
