@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from shared_schema import messages as m
-from shared_schema.codec import decode
+from shared_schema.codec import decode, encode
 from tests.conftest import read_jsonl
 from tests.system.conftest import RIG_ID, ROGUE_PORT, LabSystem, parse_probe_report
 from tests.system.netns import NsProcess
@@ -56,10 +56,15 @@ def test_operator_certificate_sees_and_commands(lab_system: LabSystem) -> None:
     assert r["gets"][SCAN_KEY]["err"], r["gets"]
 
 
-@pytest.mark.parametrize("config", ["no-cert", "rogue-ca"])
+@pytest.mark.parametrize("config", ["no-cert", "rogue-ca", "plain-tcp"])
 def test_peer_without_valid_certificate_gets_nothing(lab_system: LabSystem, config: str) -> None:
-    r = lab_system.probe(lab_system.lab.imaging, config, "--duration", "4", "--sub", f"sarco/{RIG_ID}/**",
-                         "--get", SCAN_KEY, "--tokens", ALIVE)
+    """No certificate, one from another CA, or plain TCP to the TLS ports: no session, nothing."""
+    lab = lab_system.lab
+    extra: list[str] = []
+    if config == "plain-tcp":
+        extra = ["--connect", f"tcp/{lab.control.address}:7447", "--connect", f"tcp/{lab.imaging.address}:7447"]
+    r = lab_system.probe(lab.imaging, "operator" if config == "plain-tcp" else config, *extra,
+                         "--duration", "4", "--sub", f"sarco/{RIG_ID}/**", "--get", SCAN_KEY, "--tokens", ALIVE)
     if r["opened"]:  # the session opens (it retries in the background) but no link is ever made
         assert r["links"] == [], r
     else:
@@ -114,6 +119,33 @@ def test_imaging_certificate_cannot_serve_control_keys(lab_system: LabSystem) ->
     assert "control-host" in rogue_report["links"], rogue_report
     # (the control host answers a malformed request with an error; the rogue's only reply is its own)
     assert rogue_report["gets"][SCAN_KEY] == {"ok": [MARK], "err": []}, rogue_report
+
+
+def test_every_authenticated_peer_may_stop_the_rig(lab_system: LabSystem) -> None:
+    """An EStop from a peer holding the imaging certificate reaches the control host, which says so."""
+    lab = lab_system.lab
+    sender = "estop-from-imaging-cert"
+    estop = encode(m.EStop(rig_id=RIG_ID, sender=sender, reason="system test"))
+    fault_log = lab_system.tmp / "fault-watch.jsonl"
+    stop_file = lab_system.tmp / "fault-watch-stop"
+    watcher = NsProcess("fault-watch", lab.control.netns, lab_system.probe_argv(
+        "operator", "--connect", lab_system.endpoint(lab.control), "--duration", "120", "--until-file",
+        str(stop_file), "--sub", f"sarco/{RIG_ID}/fault", "--record", str(fault_log)), lab_system.tmp / "logs")
+    try:
+        _wait(lambda: "probe ready" in watcher.log_path.read_text(encoding="utf-8", errors="replace"), 60,
+              "the fault watcher to be up", lab_system)
+        r = lab_system.probe(lab.imaging, "imaging-host", "--no-acl", "--listen", f"tls/{lab.imaging.address}:0",
+                             "--connect", lab_system.endpoint(lab.control), "--duration", "2",
+                             "--put-hex", f"sarco/{RIG_ID}/estop={estop.hex()}")
+        assert "control-host" in r["links"], r
+
+        def reported() -> bool:
+            return any(f.code == "estop" and sender in f.text for _, f in _decoded(fault_log, "/fault", m.Fault))
+
+        _wait(reported, 30, "the control host to report the EStop", lab_system)
+    finally:
+        stop_file.touch()
+        watcher.stop()
 
 
 LINK_LOSS_BOUND_S = 4.0

@@ -85,6 +85,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         decls += [session.liveliness().declare_token(k) for k in args.token]
         time.sleep(SETTLE_S)
         print("probe ready", file=sys.stderr, flush=True)
+        for item in args.put_hex:
+            key, _, payload = item.partition("=")
+            session.put(key, bytes.fromhex(payload))
         deadline = time.monotonic() + args.duration
         while time.monotonic() < deadline and not (args.until_file and os.path.exists(args.until_file)):
             for key in args.put:
@@ -121,6 +124,7 @@ def main() -> int:
     p.add_argument("--sub", action="append", default=[])
     p.add_argument("--serve", action="append", default=[])
     p.add_argument("--put", action="append", default=[])
+    p.add_argument("--put-hex", action="append", default=[], metavar="KEY=HEX", help="publish these bytes once")
     p.add_argument("--token", action="append", default=[], help="declare a liveliness token")
     p.add_argument("--get", action="append", default=[], help="query (after --duration)")
     p.add_argument("--get-timeout", type=float, default=3.0)
