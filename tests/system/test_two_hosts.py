@@ -32,8 +32,15 @@ def test_full_scan_across_the_link(lab_system: LabSystem) -> None:
     proc = lab_system.scan()
     assert proc.returncode == 0, f"{proc.stderr[-3000:]}\n{lab_system.host_failure()}"
     summary = _summary(proc.stdout)
-    assert summary["status"] == "complete"
-    # the hosts talked over TLS only, never through shared memory
+    assert summary["status"] == "complete", summary.get("reason")
+    # ultrasound frames crossed the link and were tagged with poses that crossed it the other way
+    thickness = summary["thickness"]
+    assert isinstance(thickness, dict) and thickness["n_frames_measured"] >= 50, thickness
+    record = lab_system.records / str(summary["scan_id"])
+    frames = read_jsonl(record / "frames.jsonl")
+    tagged = [f for f in frames if f["pose"] is not None and f["phase"] == "sweep"]
+    assert len(tagged) >= 50, f"{len(tagged)} sweep frames with a pose"
+    # the hosts talked over the network only, never through shared memory
     for name, host in lab_system.hosts.items():
         assert not _maps_dev_shm(host.pid), f"the {name} host maps /dev/shm"
 
