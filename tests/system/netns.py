@@ -86,6 +86,9 @@ class Lab:
                 _ip_ok("-n", side.netns, "addr", "add", f"{side.address}/30", "dev", side.veth)
                 _ip_ok("-n", side.netns, "link", "set", side.veth, "up")
                 _ip_ok("-n", side.netns, "link", "set", "lo", "up")
+        except RuntimeError as exc:  # e.g. no veth support in this kernel or container
+            self.delete()
+            raise NamespaceUnavailable(str(exc)) from None
         except BaseException:
             self.delete()
             raise
