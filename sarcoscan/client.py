@@ -13,7 +13,7 @@ from shared_schema.endpoints import RigEndpoints, load_endpoints
 from shared_schema.errors import DeviceTimeoutError
 from shared_schema.keys import DEFAULT_RIG_ID, Keys, check_rig_id
 from shared_schema.node import wait_for_tokens
-from shared_schema.transport import close_session, make_config, open_session
+from shared_schema.transport import LOOPBACK_LISTEN, close_session, make_config, open_session
 
 HOST_WAIT_S = 15.0
 """How long scan/stiffness wait for the hosts' liveliness tokens (DESIGN §6)."""
@@ -54,7 +54,9 @@ def resolve(args: argparse.Namespace) -> Connection:
 @contextmanager
 def session_for(conn: Connection) -> Iterator[zenoh.Session]:
     """A client peer session; listens on loopback only and is closed on exit."""
-    session = open_session(make_config(connect=conn.connect, config_file=conn.zenoh_config))
+    # with a config file (two machines) it says where to listen, if anywhere; else loopback, a free port
+    listen: tuple[str, ...] = () if conn.zenoh_config else (LOOPBACK_LISTEN,)
+    session = open_session(make_config(listen=listen, connect=conn.connect, config_file=conn.zenoh_config))
     try:
         yield session
     finally:

@@ -46,7 +46,13 @@ class RunningScan:
         def enough() -> bool:
             return path.exists() and sum(1 for c in read_jsonl(path) if c["phase"] == phase) >= min_cycles
 
-        wait_until(enough, timeout_s, f"{min_cycles} {phase} cycles")
+        try:
+            wait_until(enough, timeout_s, f"{min_cycles} {phase} cycles")
+        except AssertionError:
+            if self.proc.poll() is not None:
+                _, err = self.proc.communicate()
+                raise AssertionError(f"the scan ended before {min_cycles} {phase} cycles:\n{err[-2000:]}") from None
+            raise
         return time.time()
 
     def finish(self, timeout_s: float = 120) -> tuple[int, dict[str, Any]]:
