@@ -231,7 +231,8 @@ OK_SIGNALS = SignalsSnapshot(None, None, True)
     (_meas(ft_age_s=0.0601), _fb(None), FaultCode.FT_STALE, SafetyAction.RETRACT_OPEN_LOOP),
     (_meas(ft_age_s=math.inf), _fb(None), FaultCode.FT_STALE, SafetyAction.RETRACT_OPEN_LOOP),
     (_meas(ahrs_age_s=0.1001), _fb(), FaultCode.AHRS_STALE, SafetyAction.RETRACT),
-    (_meas(hb_age_s=CFG.heartbeat_timeout_s + 1e-4), _fb(), FaultCode.HEARTBEAT_LOST, SafetyAction.QUICK_STOP),  # r among them
+    # r among them
+    (_meas(hb_age_s=CFG.heartbeat_timeout_s + 1e-4), _fb(), FaultCode.HEARTBEAT_LOST, SafetyAction.QUICK_STOP),
     (_meas(fault=("z", 0x7320)), _fb(), FaultCode.DRIVE_FAULT, SafetyAction.RETRACT),
     (_meas(fault=("r", 0x2310)), _fb(), FaultCode.DRIVE_FAULT, SafetyAction.QUICK_STOP),
     (_meas(disabled="theta"), _fb(), FaultCode.DRIVE_DISABLED, SafetyAction.RETRACT),
