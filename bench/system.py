@@ -61,6 +61,7 @@ BENCH_RIG = "benchzenoh"
 LOOP_PHASES = ("approach", "sweep", "lift_off", "retracting")   # ControlState phases of the loop, in order
 PHASE_LABEL = {"approach": "approach + settle", "sweep": "sweep", "lift_off": "lift-off",
                "retracting": "safety retract"}
+MERGE_BELOW_S = 0.05          # ScanStatus phases shorter than this are merged into the next row
 DEMO_ATTEMPTS = 2             # a loaded machine can trip the supervisor (stale sensor data)
 
 
@@ -159,28 +160,49 @@ def demo_split(summary: dict[str, Any], listener: StatusListener | None) -> list
     for c in control:
         stamps.setdefault(c["phase"], []).append(c["stamp_ns"])
     rows: list[list[Any]] = [["start-up (rig, hosts, viewer up)", timing["startup"], "demo_timing_s"]]
-    statuses = [s[0] for s in (listener.statuses if listener else []) if s[1] == scan_id]
+    statuses = sorted((st[0], st[2]) for st in (listener.statuses if listener else []) if st[1] == scan_id)
     results = [r[0] for r in (listener.results if listener else []) if r[1] == scan_id]
     loop_stamps = [t for phase in LOOP_PHASES for t in stamps.get(phase, [])]
     if not (statuses and results and loop_stamps):
         rows.append(["scan (no split: ScanStatus, ScanResult or ControlStates missing)", timing["scan"],
                      "demo_timing_s"])
     else:
-        first_status, result = min(statuses), min(results)
+        first_status, result = statuses[0][0], min(results)
+        loop_start, loop_end = min(loop_stamps), max(loop_stamps)
         rows.append(["fit + plan (ScanRequest -> ScanReply)", timing["scan"] - (result - first_status) / 1e9,
                      "demo scan - (ScanResult - first ScanStatus)"])
-        rows.append(["to the stand-off (recover, home, Z, position, bias)",
-                     (min(loop_stamps) - first_status) / 1e9, "first ScanStatus -> first loop ControlState"])
-        # each loop phase: from its first ControlState to the first of the next phase present
+        # before the loop: each ScanStatus phase until the next one (recover+homing, Z, positioning+tare)
+        before = _transitions([st for st in statuses if st[0] < loop_start])
+        names: list[str] = []
+        for i, (t, phase) in enumerate(before):
+            end = before[i + 1][0] if i + 1 < len(before) else loop_start
+            names.append(phase)
+            if (end - t) / 1e9 >= MERGE_BELOW_S or i + 1 == len(before):
+                rows.append([f"before the loop: {'+'.join(names)}", (end - before[i - len(names) + 1][0]) / 1e9,
+                             "ScanStatus stamps"])
+                names = []
+        # the loop: each ControlState phase from its first state to the first of the next phase present
         present = [p for p in LOOP_PHASES if p in stamps]
         for i, phase in enumerate(present):
             end = min(stamps[present[i + 1]]) if i + 1 < len(present) else max(stamps[phase])
             rows.append([PHASE_LABEL[phase], (end - min(stamps[phase])) / 1e9, "control.jsonl stamps"])
-        rows.append(["home + record + report", (result - max(loop_stamps)) / 1e9,
-                     "last loop ControlState -> ScanResult"])
+        # after the loop: going home until the final status, then the imaging host closes the record
+        terminal = [t for t, phase in statuses if phase in ("complete", "aborted") and t >= loop_end]
+        done = min(terminal) if terminal else result
+        rows.append(["after the loop: home", (done - loop_end) / 1e9, "last ControlState -> final ScanStatus"])
+        rows.append(["record + report (imaging host)", (result - done) / 1e9, "final ScanStatus -> ScanResult"])
     rows += [["shutdown (stop every process)", timing["shutdown"], "demo_timing_s"],
              ["total", timing["total"], "demo_timing_s"]]
     return rows
+
+
+def _transitions(statuses: list[tuple[int, str]]) -> list[tuple[int, str]]:
+    """(stamp ns, phase) at each change of phase, in time order."""
+    out: list[tuple[int, str]] = []
+    for t, phase in statuses:
+        if not out or out[-1][1] != phase:
+            out.append((t, phase))
+    return out
 
 
 def bench_demo(work: Path, attempts: int) -> None:
