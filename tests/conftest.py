@@ -23,6 +23,9 @@ from sarcoscan.procs import Child
 from sim_devices.launch import RigProcess
 
 CLI_TIMEOUT_S = 240.0
+RIG_SPEED_SCALE = 3.0
+"""The shared rig's drives run their profile moves 3× faster (DESIGN: run the simulated drives fast where a
+test is not about speed). The sweep and approach run in CSP at the controller's own speeds, unchanged."""
 
 # Rerun's viewer/CLI must never phone home from a test run.
 os.environ.setdefault("RERUN_TELEMETRY", "0")
@@ -108,7 +111,7 @@ class System:
 def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[System]:
     """The shared rig + imaging host + control host."""
     tmp = tmp_path_factory.mktemp("system")
-    rig = RigProcess(tmp)
+    rig = RigProcess(tmp, speed_scale=RIG_SPEED_SCALE)
     rig.start()
     sys_ = System(tmp=tmp, rig=rig, records=tmp / "scans")
     try:

@@ -205,7 +205,7 @@ def lab_system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabSystem]:
     system: LabSystem | None = None
     try:
         configs = write_configs(tmp, lab)
-        rig = RigProcess(tmp, bind=lab.control.address)
+        rig = RigProcess(tmp, bind=lab.control.address, speed_scale=3.0)  # fast profile moves; sweep unchanged
         rig.args = ["ip", "netns", "exec", lab.control.netns, *rig.args]
         system = LabSystem(lab=lab, tmp=tmp, configs=configs, rig=rig, records=tmp / "scans")
         rig.start()
