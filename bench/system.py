@@ -177,7 +177,11 @@ def demo_split(summary: dict[str, Any], listener: StatusListener | None) -> list
         for i, (t, phase) in enumerate(before):
             end = before[i + 1][0] if i + 1 < len(before) else loop_start
             names.append(phase)
-            if (end - t) / 1e9 >= MERGE_BELOW_S or i + 1 == len(before):
+            if i + 1 == len(before) and (end - t) / 1e9 < MERGE_BELOW_S and len(names) == 1 and i > 0:
+                # a last, momentary status (e.g. "approach" just before the loop): part of the row before
+                rows[-1][0] += f"+{phase}"
+                rows[-1][1] += (end - t) / 1e9
+            elif (end - t) / 1e9 >= MERGE_BELOW_S or i + 1 == len(before):
                 rows.append([f"before the loop: {'+'.join(names)}", (end - before[i - len(names) + 1][0]) / 1e9,
                              "ScanStatus stamps"])
                 names = []
