@@ -22,18 +22,22 @@ from typing import IO, Any
 from shared_schema.errors import DeviceTimeoutError
 
 
-class Child:
-    """One child process of ours."""
+def sarcoscan_argv(*args: str) -> list[str]:
+    """``python -m sarcoscan ARGS`` with this interpreter (the installed code)."""
+    return [sys.executable, "-m", "sarcoscan", *args]
 
-    def __init__(self, name: str, args: Sequence[str], log_dir: Path, env: dict[str, str] | None = None) -> None:
+
+class ChildProcess:
+    """One child process of ours running ``argv``, in its own process group, output to a log file."""
+
+    def __init__(self, name: str, argv: Sequence[str], log_dir: Path, env: dict[str, str] | None = None) -> None:
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         log_dir.mkdir(parents=True, exist_ok=True)
         self._log: IO[bytes] = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
         full_env = {**os.environ, **(env or {})}
-        self.proc = subprocess.Popen([sys.executable, "-m", "sarcoscan", *args], stdin=subprocess.DEVNULL,
-                                     stdout=self._log, stderr=subprocess.STDOUT, env=full_env,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT, env=full_env, start_new_session=True)
         self.pid = self.proc.pid
 
     def alive(self) -> bool:
@@ -48,7 +52,7 @@ class Child:
             return ""
         return "\n".join(lines[-n_lines:])
 
-    def stop(self, timeout_s: float = 10.0) -> int | None:
+    def stop(self, timeout_s: float = 15.0) -> int | None:
         """SIGTERM the child's group, wait up to ``timeout_s``, then SIGKILL it; returns the exit status."""
         if self.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
@@ -66,7 +70,14 @@ class Child:
         return code
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, children: Sequence[Child] = ()) -> None:
+class Child(ChildProcess):
+    """A ``sarcoscan`` subcommand as a child process of ours."""
+
+    def __init__(self, name: str, args: Sequence[str], log_dir: Path, env: dict[str, str] | None = None) -> None:
+        super().__init__(name, sarcoscan_argv(*args), log_dir, env)
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, children: Sequence[ChildProcess] = ()) -> None:
     """Poll ``predicate`` until true; DeviceTimeoutError naming ``what`` (and a dead child's log) otherwise."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:

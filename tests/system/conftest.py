@@ -22,8 +22,9 @@ from typing import Any
 
 import pytest
 
+from sarcoscan.procs import sarcoscan_argv
 from sim_devices.launch import RigProcess
-from tests.system.netns import Lab, NamespaceUnavailable, NsProcess, Side, run_in, sarcoscan_argv
+from tests.system.netns import Lab, NamespaceUnavailable, NsProcess, Side, run_in
 
 REPO = Path(__file__).resolve().parents[2]
 DEPLOY = REPO / "deploy"

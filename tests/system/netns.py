@@ -9,17 +9,16 @@ is ended by that PID's process group like any other child.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import secrets
 import shutil
-import signal
 import subprocess
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+
+from sarcoscan.procs import ChildProcess
 
 IP_TIMEOUT_S = 20.0
 SUBNET_PREFIX = "10.231"
@@ -104,50 +103,12 @@ class Lab:
             _ip("netns", "del", name)
 
 
-class NsProcess:
-    """A process of ours inside a namespace, in its own process group, output to a log file."""
+class NsProcess(ChildProcess):
+    """A process of ours inside a namespace (``ip netns exec`` keeps its PID), in its own process group."""
 
     def __init__(self, name: str, netns: str, argv: Sequence[str], log_dir: Path) -> None:
-        self.name = name
-        log_dir.mkdir(parents=True, exist_ok=True)
-        self.log_path = log_dir / f"{name}.log"
-        self._log: IO[bytes] = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
-        self.proc = subprocess.Popen(["ip", "netns", "exec", netns, *argv], stdin=subprocess.DEVNULL,
-                                     stdout=self._log, stderr=subprocess.STDOUT, start_new_session=True)
-        self.pid = self.proc.pid
+        super().__init__(name, ["ip", "netns", "exec", netns, *argv], log_dir)
 
-    def alive(self) -> bool:
-        """True while the process runs."""
-        return self.proc.poll() is None
-
-    def tail(self, n_lines: int = 20) -> str:
-        """The last lines of the log (for failure messages)."""
-        try:
-            lines = self.log_path.read_text(encoding="utf-8", errors="replace").splitlines()
-        except OSError:
-            return ""
-        return "\n".join(lines[-n_lines:])
-
-    def stop(self, timeout_s: float = 15.0) -> int | None:
-        """SIGTERM the group, wait, SIGKILL what is left; returns the exit status."""
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.pid, signal.SIGTERM)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(timeout=timeout_s)
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(self.pid, signal.SIGKILL)
-        try:
-            code = self.proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            code = None
-        self._log.close()
-        return code
-
-
-def sarcoscan_argv(*args: str) -> list[str]:
-    """``python -m sarcoscan ARGS`` with this interpreter (the installed code)."""
-    return [sys.executable, "-m", "sarcoscan", *args]
 
 
 def run_in(netns: str, argv: Sequence[str], timeout_s: float) -> subprocess.CompletedProcess[str]:
