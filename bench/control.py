@@ -67,9 +67,9 @@ RPDO1_COB_BASE = 0x200
 LATENCY_RATE_HZ = 50.0
 LATENCY_WARMUP_CYCLES = 25
 SETPOINT_BOUND_MM = 0.2       # keep the r wiggle in air tiny
-FRAME_WAIT_S = 0.5
+FRAME_WAIT_S = 0.5            # wait for the bus recorder to hear the last frames
 MAX_ATTEMPTS = 2              # per rate: a loaded machine can fail a start or a scan
-HOST_POLL_S = 1.0            # wait for the sniffer to hear the last frames
+HOST_POLL_S = 1.0             # between checks that the new control host is still alive
 
 
 def _pct(values: list[float], q: float) -> float | None:
@@ -116,7 +116,7 @@ def _scan(endpoints: Path, theta: str) -> dict[str, Any]:
 
 
 def _quality(truth_log: Path, control: list[dict[str, Any]]) -> dict[str, Any]:
-    """True force mean/SD (N) and normal-error p95 (deg) over the sweep window, in contact."""
+    """True force mean/SD (N) and |normal error| p95 (deg) over the sweep window, rows in contact."""
     sweep = [c["stamp_ns"] for c in control if c["phase"] == "sweep"]
     if not sweep:
         return {"force_mean_n": None, "force_sd_n": None, "normal_p95_deg": None, "n_truth": 0, "sweep_s": None}
