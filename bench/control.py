@@ -41,6 +41,7 @@ from typing import Any
 
 import can
 import numpy as np
+import psutil  # type: ignore[import-untyped]
 
 from bench.common import report
 from control_host.calibration import load_gravity_model
@@ -129,6 +130,12 @@ def _quality(truth_log: Path, control: list[dict[str, Any]]) -> dict[str, Any]:
             "normal_p95_deg": _pct(normal, 95), "n_truth": len(rows), "sweep_s": t1 - t0}
 
 
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of process ``pid`` and its threads so far, s."""
+    t = psutil.Process(pid).cpu_times()
+    return float(t.user + t.system)
+
+
 def _wait_control_host(child: Child, rig: RigProcess) -> bool:
     """Wait for the new control host's liveliness token; False if it exited first (s: HOSTS_START_S)."""
     conn = _connection(rig.endpoints)
@@ -163,7 +170,9 @@ def run_rate(rig: RigProcess, work: Path, rate_hz: float, theta: str, stale_s: t
                 failures.append(f"attempt {attempt}: control host did not come up: {child.tail(2)}")
                 continue
             load_1min = os.getloadavg()[0]
+            cpu0_s, wall0_s = _cpu_s(child.pid), time.monotonic()
             summary = _scan(rig.endpoints_path, theta)
+            cpu_pct = 100.0 * (_cpu_s(child.pid) - cpu0_s) / (time.monotonic() - wall0_s)
         finally:
             child.stop()
         if summary.get("status") == "complete":
@@ -180,12 +189,12 @@ def run_rate(rig: RigProcess, work: Path, rate_hz: float, theta: str, stale_s: t
     return [f"{rate_hz:g}", summary.get("status"), loop.get("n_cycles"), len(periods), _pct(periods, 50),
             _pct(periods, 99), loop.get("period_p99_ms"), loop.get("period_max_ms"), loop.get("overruns"),
             q["force_mean_n"], q["force_sd_n"], q["normal_p95_deg"], q["n_truth"], q["sweep_s"],
-            round(load_1min, 1)], failures
+            round(cpu_pct, 1), round(load_1min, 1)], failures
 
 
 RATE_COLUMNS = ["rate_hz", "status", "cycles", "states_recorded", "period_p50_ms", "period_p99_ms",
                 "host_period_p99_ms", "host_period_max_ms", "overruns", "true_force_mean_n", "true_force_sd_n",
-                "normal_err_p95_deg", "truth_rows", "sweep_s", "load_1min"]
+                "normal_err_p95_deg", "truth_rows", "sweep_s", "control_cpu_pct", "load_1min"]
 
 
 def bench_rates(rates: list[float], theta: str, work: Path, stale_s: tuple[float, float] | None = None,
@@ -242,15 +251,16 @@ class BusRecorder:
         self.bus.shutdown()
 
 
-def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, float, float]]:
-    """``n`` loop-like cycles at LATENCY_RATE_HZ; per cycle (F/T receive, read start, send return) in Unix s."""
+def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, float, float, float]]:
+    """``n`` loop-like cycles at LATENCY_RATE_HZ; per cycle (F/T receive, read start, send return) in Unix s
+    and the AHRS sample's age at the read, s."""
     robot = hw.robot
     gravity = load_gravity_model(cfg, robot)
     clock = MonotonicClock(timer_slack_ns=cfg.timer_slack_ns)
     hw.enter_csp()
     hold = hw.read().joints
     assert hold is not None
-    out: list[tuple[float, float, float]] = []
+    out: list[tuple[float, float, float, float]] = []
     period_s = 1.0 / LATENCY_RATE_HZ
     deadline = clock.now_s()
     for _ in range(n):
@@ -264,7 +274,7 @@ def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, fl
         hw.command_csp(pose_with(hold, r_mm=hold.r_mm - corr))
         sent_epoch_s = time.time()
         # ft_age_s is measured from read()'s own monotonic stamp, a few µs after read_epoch_s
-        out.append((read_epoch_s - meas.ft_age_s, read_epoch_s, sent_epoch_s))
+        out.append((read_epoch_s - meas.ft_age_s, read_epoch_s, sent_epoch_s, meas.ahrs_age_s))
     return out
 
 
@@ -288,12 +298,13 @@ def bench_latency(n_cycles: int, work: Path) -> list[list[Any]]:
             hw.close()
     # one r RPDO per cycle and no other sender of it: the k-th frame after the first read answers cycle k
     frames = [t for t in r_stamps if t >= cycles[0][1]][:len(cycles)]
-    age_ms, host_ms, bus_ms, wire_ms = [], [], [], []
+    age_ms, host_ms, bus_ms, wire_ms, ahrs_ms = [], [], [], [], []
     unmatched = len(cycles) - len(frames)
-    for k, (ft_s, read_s, sent_s) in enumerate(cycles):
+    for k, (ft_s, read_s, sent_s, ahrs_age_s) in enumerate(cycles):
         if k < LATENCY_WARMUP_CYCLES:
             continue
         age_ms.append((read_s - ft_s) * 1e3)
+        ahrs_ms.append(ahrs_age_s * 1e3)
         host_ms.append((sent_s - read_s) * 1e3)
         if k < len(frames) and frames[k] >= read_s:
             bus_ms.append((frames[k] - ft_s) * 1e3)
@@ -304,7 +315,8 @@ def bench_latency(n_cycles: int, work: Path) -> list[list[Any]]:
     for name, values in (("F/T sample age at the read (UDP receive -> read)", age_ms),
                          ("read -> command_csp returned (host, 4 RPDOs)", host_ms),
                          ("read -> r RPDO1 stamped by the bus server", wire_ms),
-                         ("F/T receive -> r RPDO1 stamped by the bus server", bus_ms)):
+                         ("F/T receive -> r RPDO1 stamped by the bus server", bus_ms),
+                         ("AHRS sample age at the read (100 Hz stream; supervisor limit 100)", ahrs_ms)):
         rows.append([name, len(values), _pct(values, 50), _pct(values, 99), max(values) if values else None, "ms"])
     rows.append(["cycles without a matching r RPDO", len(age_ms), unmatched, "", "", "count"])
     return rows
@@ -343,7 +355,9 @@ def main(argv: list[str] | None = None) -> int:
                 "force_ref_n": 2.5, "theta_speed_deg_s": 25.0, "load_avg": list(os.getloadavg()),
                 "cpus": os.cpu_count(), "failed_attempts": failures,
                 "stale_limits_s": list(stale_s) if stale_s else "production (ft 0.06, ahrs 0.1)",
-                "notes": "period_p50/p99 from control.jsonl loop_period_ms (cycles of approach, settle, sweep, "
+                "notes": "control_cpu_pct: the control host process over the whole scan call (PPM moves "
+                         "included), % of one core; period_p50/p99 from control.jsonl loop_period_ms (cycles of "
+                         "approach, settle, sweep, "
                          "lift-off); host_period_* and overruns from the control host's LoopTimer (final "
                          "ScanStatus); true force/normal error from the truth log over the sweep window, "
                          "rows in contact"})
