@@ -85,6 +85,7 @@ class ControlNode:
         self._session: zenoh.Session | None = None
         self.rig: ClosableRig | None = None
         self.states_dropped = 0
+        self._stream_ages: dict[str, float] = {}
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -272,6 +273,7 @@ class ControlNode:
             def on_cycle(c: SequencerCycle) -> None:
                 self._queue_state(job.scan_id, c)
 
+            self._stream_ages.clear()
             self._status(job, m.ScanPhase.HOMING, 0.0, 0, "scan accepted")
             rig.recover()  # a fault of an earlier scan (or an EStop) must not carry over silently
             sequencer = ScanSequencer(rig, self.clock, self.config.control, self.robot, self.gravity,
@@ -308,6 +310,8 @@ class ControlNode:
                                 "theta_first_deg": s.theta_first_deg, "theta_last_deg": s.theta_last_deg}
                                for s in o.slices],
             "end_state": o.end_state,
+            # the oldest F/T and AHRS sample any cycle of this scan saw (how close to the stale limits it ran)
+            "stream_age_max_ms": {k: v * 1000.0 for k, v in self._stream_ages.items()},
             "fault_code": str(o.fault_code) if o.fault_code else None,
             "hosts": {"control": {"pid": os.getpid()}, "rig": {"pid": self.config.rig_pid or None}},
             "control_duration_s": o.duration_s,
@@ -315,6 +319,10 @@ class ControlNode:
 
     def _queue_state(self, scan_id: str, c: SequencerCycle) -> None:
         r = c.report
+        ages = self._stream_ages
+        for name, age in (("ft", r.feedback.ft_age_s), ("ahrs", r.feedback.ahrs_age_s)):
+            if math.isfinite(age):
+                ages[name] = max(ages.get(name, 0.0), age)
         meas = r.measurements.joints
         if meas is None:
             return

@@ -304,7 +304,7 @@ class ImagingNode:
             "psi_tracking_error_deg": stats.get("psi_tracking_error_deg", {}),
             "thickness": overall,
             "screening": verdict.to_json(),
-            "loop": stats.get("loop", {}),
+            "loop": {**stats.get("loop", {}), "stream_age_max_ms": stats.get("stream_age_max_ms", {})},
             "hosts": hosts,
             "duration_s": (now_ns() - scan.started_ns) / 1e9,
         }

@@ -1,8 +1,9 @@
 """Shared fixtures: one simulated rig and one pair of hosts, real processes on loopback.
 
-The tests that allow it share them (session scope) to keep the suite short; a test that kills
-a host restarts it through :meth:`System.restart`. Every process started here is ended here,
-by PID, even when a test fails.
+The tests of a module share them (module scope) to keep the suite short, and they are gone
+before the next module starts its own processes, so two simulated rigs never compete for the
+two cores; a test that kills a host restarts it through :meth:`System.start`. Every process
+started here is ended here, by PID, even when a test fails.
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ class System:
         self.rig.stop()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[System]:
     """The shared rig + imaging host + control host."""
     tmp = tmp_path_factory.mktemp("system")

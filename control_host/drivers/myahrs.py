@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import serial
 
+from control_host.drivers.stream import LatestSample
 from shared_schema.endpoints import AhrsEndpoint
 from shared_schema.errors import ConfigError, DeviceConnectionError, DeviceTimeoutError
 
@@ -116,7 +117,7 @@ class AhrsDriver:
                                         "and that you may open it (group dialout)") from None
         self._buf = bytearray()
         self._lock = threading.Lock()
-        self._latest: AhrsSample | None = None
+        self._slot: LatestSample[AhrsSample] = LatestSample()
         self._counts = dict.fromkeys(AhrsStats.__dataclass_fields__, 0)
         self._stop = threading.Event()
         self._closed = False
@@ -234,7 +235,7 @@ class AhrsDriver:
             self._bump("malformed")
             return
         with self._lock:
-            self._latest = AhrsSample(roll, pitch, yaw, seq, mono_ns, epoch_ns)
+            self._slot.put(AhrsSample(roll, pitch, yaw, seq, mono_ns, epoch_ns))
             self._counts["sentences"] += 1
 
     def _bump(self, name: str) -> None:
@@ -244,29 +245,16 @@ class AhrsDriver:
     # ------------------------------------------------------------------ public
 
     def latest(self) -> AhrsSample | None:
-        """The newest attitude, or None before the first; never blocks."""
-        return self._latest
+        """The newest sample, or None before the first one; never blocks."""
+        return self._slot.latest()
 
     def stale(self, max_age_s: float) -> bool:
-        """True if no attitude arrived within the last ``max_age_s`` seconds (or none ever)."""
-        sample = self._latest
-        if sample is None:
-            return True
-        return (time.monotonic_ns() - sample.recv_monotonic_ns) > max_age_s * 1e9
+        """True if no sample arrived within the last ``max_age_s`` seconds (or none ever)."""
+        return self._slot.stale(max_age_s)
 
     def wait_for_sample(self, timeout_s: float = 2.0) -> AhrsSample:
-        """Block until an attitude newer than the call arrives (s); DeviceTimeoutError otherwise.
-
-        For start-up and tools, not for the control loop.
-        """
-        start_ns = time.monotonic_ns()
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            sample = self._latest
-            if sample is not None and sample.recv_monotonic_ns >= start_ns:
-                return sample
-            time.sleep(0.002)
-        raise DeviceTimeoutError(f"no $RPY from myAHRS+ on {self.port} within {timeout_s} s")
+        """Block until a sample newer than the call arrives (s); DeviceTimeoutError otherwise (tools only)."""
+        return self._slot.wait_newer(timeout_s, f"$RPY from myAHRS+ on {self.port}")
 
     @property
     def stats(self) -> AhrsStats:

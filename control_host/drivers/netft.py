@@ -18,8 +18,9 @@ import urllib.request
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
+from control_host.drivers.stream import LatestSample
 from shared_schema.endpoints import NetFtEndpoint
-from shared_schema.errors import DeviceConnectionError, DeviceTimeoutError
+from shared_schema.errors import DeviceConnectionError
 
 RDT_HEADER = 0x1234
 RDT_REQUEST = struct.Struct(">HHI")
@@ -172,7 +173,7 @@ class NetFtDriver:
         self.host = host
         self.rdt_port = rdt_port
         self._lock = threading.Lock()
-        self._latest: FtSample | None = None
+        self._slot: LatestSample[FtSample] = LatestSample()
         self._tracker = SequenceTracker()
         self._records = 0
         self._malformed = 0
@@ -230,28 +231,15 @@ class NetFtDriver:
 
     def latest(self) -> FtSample | None:
         """The newest sample, or None before the first one; never blocks."""
-        return self._latest
+        return self._slot.latest()
 
     def stale(self, max_age_s: float) -> bool:
         """True if no sample arrived within the last ``max_age_s`` seconds (or none ever)."""
-        sample = self._latest
-        if sample is None:
-            return True
-        return (time.monotonic_ns() - sample.recv_monotonic_ns) > max_age_s * 1e9
+        return self._slot.stale(max_age_s)
 
     def wait_for_sample(self, timeout_s: float = 2.0) -> FtSample:
-        """Block until a sample newer than the call arrives (s); DeviceTimeoutError otherwise.
-
-        For start-up and tools, not for the control loop.
-        """
-        start_ns = time.monotonic_ns()
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            sample = self._latest
-            if sample is not None and sample.recv_monotonic_ns >= start_ns:
-                return sample
-            time.sleep(0.001)
-        raise DeviceTimeoutError(f"no Net F/T record from {self.host}:{self.rdt_port} within {timeout_s} s")
+        """Block until a sample newer than the call arrives (s); DeviceTimeoutError otherwise (tools only)."""
+        return self._slot.wait_newer(timeout_s, f"Net F/T record from {self.host}:{self.rdt_port}")
 
     @property
     def stats(self) -> NetFtStats:
@@ -293,4 +281,4 @@ class NetFtDriver:
                     newest = FtSample(fx / cpf, fy / cpf, fz / cpf, tx / cpt, ty / cpt, tz / cpt,
                                       rdt_seq, ft_seq, status, mono_ns, epoch_ns)
                 if newest is not None:
-                    self._latest = newest
+                    self._slot.put(newest)
