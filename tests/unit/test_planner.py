@@ -71,12 +71,13 @@ def test_grid_rejects_bad_steps(bad: float) -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(cx=st.floats(-12.0, 12.0), cy=st.floats(-12.0, 12.0), radius=st.floats(35.0, 45.0),
+@given(cx=st.floats(-7.0, 7.0), cy=st.floats(-7.0, 7.0), radius=st.floats(32.0, 45.0),
        h=st.floats(0.0, 60.0), a=st.floats(30.0, 90.0), span=st.floats(0.0, 60.0),
        dtheta=st.floats(0.1, 5.0))
 def test_exact_plan_lies_on_the_arc_along_its_normal(cx: float, cy: float, radius: float, h: float,
                                                      a: float, span: float, dtheta: float) -> None:
-    # |C| ≤ 17 mm and R 35–45 mm keep r inside 20–60 mm and ψ well inside ±30°: always plannable
+    # r = d − H lies in [R − |C|, R + |C|] for any θ; |C| ≤ 9.9 mm and R 32–45 mm keep that inside the
+    # 20–60 mm stroke and |ψ| ≤ asin(|C|/(R+H)) ≤ 18°: always plannable
     the_arc = arc(cx, cy, radius)
     plan = plan_sweep([the_arc], a, a + span, dtheta, robot=robot_h(h))
     dist, angle = deviation(plan, [the_arc])
