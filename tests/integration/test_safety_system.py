@@ -178,6 +178,7 @@ def test_abort_lifts_off_and_marks_the_record(clean_rig: System) -> None:
         assert code == 1 and summary["status"] == "aborted"
         on_disk = json.loads((scan.record / "scan.json").read_text())
         assert on_disk["status"] == "aborted"
+        assert "Aborted" in (scan.record / "report.html").read_text()
         _assert_safe_end(clean_rig, t)
     finally:
         scan.kill()

@@ -77,3 +77,50 @@ def test_thickness_against_the_truth(system: System, paper_scan: dict[str, Any])
     print(f"thickness error {bias:+.3f} ± {sd:.3f} mm over {len(errors)} frames")
     assert abs(bias) <= 0.3
     assert sd <= 0.5
+
+
+def test_report_of_a_complete_scan(paper_scan: dict[str, Any]) -> None:
+    html = (Path(paper_scan["files"]["record"]) / "report.html").read_text()
+    assert "Complete" in html and "T001" in html
+    assert html.count("<img src='data:image/png;base64,") >= 3
+    assert "paper Table 4" in html and "Hida" in html
+
+
+def test_replay_reproduces_the_thickness_table(system: System, paper_scan: dict[str, Any]) -> None:
+    record = paper_scan["files"]["record"]
+    proc = system.cli("replay", record, "--speed", "0", "--json")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    assert out["published_as"] == "rig0-replay" and out["published"]["frames"] > 50
+    live, again = paper_scan["thickness"], out["replayed_thickness"]
+    assert again["n_frames_measured"] == live["n_frames_measured"]
+    assert abs(again["mean_mm"] - live["mean_mm"]) <= 0.1
+    live_bins = {a["theta_deg"]: a["thickness_mm"] for a in live["per_angle"]}
+    again_bins = {a["theta_deg"]: a["thickness_mm"] for a in again["per_angle"]}
+    assert live_bins.keys() == again_bins.keys()
+    assert all(abs(live_bins[k] - again_bins[k]) <= 0.1 for k in live_bins)
+    refused = system.cli("replay", record, "--as-rig", "rig0", "--no-publish")
+    assert refused.returncode == 2 and "live rig" in refused.stderr
+
+
+def test_stiffness_routine_measures_the_phantom(system: System) -> None:
+    proc = system.cli("stiffness", "--z", "105.4", "--json")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    print(f"stiffness {out['stiffness_n_per_mm']:.3f} N/mm over {out['push_mm']:.2f} mm")
+    assert abs(out["stiffness_n_per_mm"] - 0.676) <= 0.0676      # the phantom's 0.676 N/mm, within 10 %
+    assert out["force_final_n"] <= 6.0 + 0.5
+
+
+@pytest.mark.parametrize("args, reason", [
+    (("--theta", "10:127"), "θ from"),
+    (("--dtheta", "6"), "δθ"),
+    (("--force", "7"), "F_ref"),
+    (("--z", "250"), "Z 250"),
+])
+def test_out_of_range_requests_are_rejected_before_anything_moves(system: System, args: tuple[str, ...],
+                                                                   reason: str) -> None:
+    proc = system.cli("scan", *args)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("sarcoscan scan: scan rejected")
+    assert reason in proc.stderr and "Traceback" not in proc.stderr
