@@ -43,7 +43,7 @@ def thickness_stats(frames: Iterable[FrameThickness], bin_deg: float = 10.0) -> 
     for f in measured:
         if f.theta_deg is None or f.thickness_mm is None:
             continue
-        centre = round(f.theta_deg / bin_deg) * bin_deg
+        centre = math.floor(f.theta_deg / bin_deg + 0.5) * bin_deg  # halves round up, not to even
         bins.setdefault(centre, []).append(f.thickness_mm)
     per_angle = []
     for centre in sorted(bins):
