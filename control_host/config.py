@@ -59,6 +59,7 @@ class ControlConfig:
     settle_s: float = 0.4                       # hold at F_ref before the sweep starts
     settle_tolerance_n: float = 0.15
     settle_timeout_s: float = 5.0
+    release_clearance_mm: float = 3.0           # retract on this far once the force reads released
     retract_speed_mm_s: float = 18.0            # lift-off and safety retract: faster than a patient moving 10 mm/s
 
     # safety supervisor (thresholds in time)
@@ -103,7 +104,8 @@ class ControlConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"control config: {name} must be > 0, got {getattr(self, name)}")
-        non_negative = ("force_kp_mm_per_n", "force_ki_mm_per_n_s", "psi_correction_limit_deg", "settle_s",
+        non_negative = ("release_clearance_mm", "force_kp_mm_per_n", "force_ki_mm_per_n_s", "psi_correction_limit_deg",
+                        "settle_s",
                         "bias_settle_s", "timer_slack_ns")
         for name in non_negative:
             if getattr(self, name) < 0:

@@ -274,9 +274,11 @@ def _clamp(value: float, lo: float, hi: float) -> float:
 class Retractor:
     """Safety retract of r at the retract speed, with the other joints held.
 
-    Closed-loop: until F_r < ``force_contact_n``. Open-loop (no force reading, or it is lost
-    on the way): until r reaches ``r_goal_mm`` (the stand-off) as measured. After
-    ``retract_timeout_s`` it asks for a quick stop.
+    Closed-loop: until F_r < ``force_contact_n``, then on by ``release_clearance_mm`` more — the
+    measured force of a moving probe reads low (tissue damping), so stopping right at the
+    threshold can leave it resting on the skin. Open-loop (no force reading, or it is lost on the
+    way): until r reaches ``r_goal_mm`` (the stand-off) as measured. After ``retract_timeout_s``
+    it asks for a quick stop.
     """
 
     def __init__(self, config: ControlConfig, robot: Robot, t_s: float, hold: JointPose,
@@ -287,6 +289,7 @@ class Retractor:
         self._hold = hold
         self._r_cmd = self._r_spec.clamp(hold.r_mm)
         self._r_goal = self._r_spec.clamp(r_goal_mm)
+        self._r_release: float | None = None   # where the force first read released (+ clearance)
         self.open_loop = open_loop
 
     def step(self, t_s: float, dt_s: float, meas: Measurements, feedback: Feedback) -> tuple[JointPose, bool, bool]:
@@ -294,15 +297,20 @@ class Retractor:
         cfg = self._config
         if feedback.force_comp_n is None:
             self.open_loop = True
-        if not self.open_loop and feedback.force_comp_n is not None and feedback.force_comp_n < cfg.force_contact_n:
-            return self._pose(), True, False
         r_measured = meas.joints.r_mm if meas.joints is not None else None
+        if not self.open_loop and self._r_release is None and feedback.force_comp_n is not None \
+                and feedback.force_comp_n < cfg.force_contact_n:
+            self._r_release = self._r_spec.clamp(self._r_cmd + cfg.release_clearance_mm)
+        if self._r_release is not None and self._r_cmd >= self._r_release and r_measured is not None \
+                and r_measured >= self._r_release - ARRIVE_TOL_MM:
+            return self._pose(), True, False
         if (self.open_loop and self._r_cmd >= self._r_goal and r_measured is not None
                 and r_measured >= self._r_goal - ARRIVE_TOL_MM):
             return self._pose(), True, False
         if t_s - self._t_start_s > cfg.retract_timeout_s:
             return self._pose(), False, True
-        self._r_cmd = min(self._r_spec.max, self._r_cmd + cfg.retract_speed_mm_s * dt_s)
+        limit = self._r_release if self._r_release is not None else self._r_spec.max
+        self._r_cmd = min(limit, self._r_cmd + cfg.retract_speed_mm_s * dt_s)
         if not self.open_loop and self._r_cmd >= self._r_spec.max and r_measured is not None \
                 and r_measured >= self._r_spec.max - ARRIVE_TOL_MM:
             return self._pose(), True, False  # fully retracted: nothing more to do

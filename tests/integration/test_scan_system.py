@@ -124,3 +124,19 @@ def test_out_of_range_requests_are_rejected_before_anything_moves(system: System
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines()[-1].startswith("sarcoscan scan: scan rejected")
     assert reason in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_no_contact_frames_are_rejected(system: System, paper_scan: dict[str, Any]) -> None:
+    record = Path(paper_scan["files"]["record"])
+    frames = read_jsonl(record / "frames.jsonl")
+    t0, t1 = frames[0]["stamp_ns"] / 1e9, frames[-1]["stamp_ns"] / 1e9
+    truth = system.truth(t0 - 1.0, t1 + 1.0)
+    t_truth = np.array([r["t_s"] for r in truth])
+    contact = np.array([1.0 if r["contact"] else 0.0 for r in truth])
+    # frames whose whole ±0.1 s neighbourhood is out of contact: the probe was in the air
+    in_air = [f for f in frames
+              if np.all(contact[np.abs(t_truth - f["stamp_ns"] / 1e9) <= 0.1] == 0.0)
+              and np.any(np.abs(t_truth - f["stamp_ns"] / 1e9) <= 0.1)]
+    assert len(in_air) >= 10, "the record should hold frames taken in the air (positioning, lift-off)"
+    accepted = [f for f in in_air if f["thickness"]["accepted"]]
+    assert not accepted, f"{len(accepted)} of {len(in_air)} frames taken in the air were measured"
