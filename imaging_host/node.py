@@ -81,6 +81,7 @@ class ImagingNode:
         self._frames: queue.Queue[ProbeFrame] = queue.Queue(maxsize=256)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._closers: list[threading.Thread] = []
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._probe: IgtlProbeClient | None = None
@@ -151,6 +152,8 @@ class ImagingNode:
         with self._lock:
             if self._scan is not None:
                 self._finish(m.ScanPhase.ABORTED, "imaging host stopped", {})
+        for closer in self._closers:
+            closer.join(timeout=60.0)      # records being closed are written out before we go
         if self._probe is not None:
             self._probe.close()
         for t in self._threads:
@@ -254,11 +257,22 @@ class ImagingNode:
                     self._finish(m.ScanPhase.ABORTED, "control host lost (liveliness token gone)", {})
 
     def _finish(self, phase: m.ScanPhase, reason: str, stats: dict[str, Any]) -> None:
-        """Close the record with the summary and publish ScanResult (lock held)."""
+        """Detach the running scan (lock held) and close its record on a worker thread.
+
+        Closing writes the summary and renders the report (a second or two): never on a Zenoh
+        callback's thread, never with the lock held.
+        """
         scan = self._scan
         if scan is None:
             return
         self._scan = None
+        closer = threading.Thread(target=self._close_record, args=(scan, phase, reason, stats),
+                                  name=f"close-{scan.scan_id}", daemon=True)
+        closer.start()
+        self._closers.append(closer)
+
+    def _close_record(self, scan: _Scan, phase: m.ScanPhase, reason: str, stats: dict[str, Any]) -> None:
+        """Close the record with the summary, write the report, publish ScanResult."""
         status = STATUS_COMPLETE if phase is m.ScanPhase.COMPLETE else STATUS_ABORTED
         summary = self._summary(scan, status, reason, stats)
         path = scan.writer.close(status, reason, summary)
