@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
 from sarcoscan.procs import Child
+from shared_schema.transport import close_session, listen_endpoints, make_config, open_session
 from sim_devices.launch import RigProcess
 
 CLI_TIMEOUT_S = 240.0
@@ -122,6 +124,18 @@ def system(tmp_path_factory: pytest.TempPathFactory) -> Iterator[System]:
         yield sys_
     finally:
         sys_.stop()
+
+
+@pytest.fixture(scope="module")
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two Zenoh peer sessions on loopback, the second connected to the first."""
+    a = open_session(make_config())
+    b = open_session(make_config(connect=listen_endpoints(a)))
+    try:
+        yield a, b
+    finally:
+        close_session(b)
+        close_session(a)
 
 
 def wait_until(predicate: Any, timeout_s: float, what: str) -> None:

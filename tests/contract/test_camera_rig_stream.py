@@ -11,7 +11,7 @@ import contextlib
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -27,7 +27,7 @@ from shared_schema.errors import DeviceConnectionError, DeviceTimeoutError
 from shared_schema.keys import Keys
 from shared_schema.messages import CameraInfo, DepthFrame
 from shared_schema.robot import load_robot
-from shared_schema.transport import close_session, listen_endpoints, make_config, open_session, put_message
+from shared_schema.transport import put_message
 from sim_devices.emulators.astra import AstraEmulator
 from sim_devices.world.phantom import load_phantom
 
@@ -35,17 +35,6 @@ RIG = "camtest"
 KEYS = Keys(RIG)
 W, H = 64, 48  # small frames keep the test light; the stream does not care about the size
 SPEC = load_robot().camera
-
-
-@pytest.fixture(scope="module")
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    a = open_session(make_config())
-    b = open_session(make_config(connect=listen_endpoints(a)))
-    try:
-        yield a, b
-    finally:
-        close_session(b)
-        close_session(a)
 
 
 def _transform(shift_x_mm: float = 0.0) -> npt.NDArray[np.float64]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -20,18 +19,6 @@ from shared_schema.node import (
     subscribe,
     wait_for_tokens,
 )
-from shared_schema.transport import close_session, listen_endpoints, make_config, open_session
-
-
-@pytest.fixture(scope="module")
-def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    a = open_session(make_config())
-    b = open_session(make_config(connect=listen_endpoints(a)))
-    try:
-        yield a, b
-    finally:
-        close_session(b)
-        close_session(a)
 
 
 @pytest.mark.timeout(60)
