@@ -140,3 +140,17 @@ def test_no_contact_frames_are_rejected(system: System, paper_scan: dict[str, An
     assert len(in_air) >= 10, "the record should hold frames taken in the air (positioning, lift-off)"
     accepted = [f for f in in_air if f["thickness"]["accepted"]]
     assert not accepted, f"{len(accepted)} of {len(in_air)} frames taken in the air were measured"
+
+
+def test_several_slices_in_one_scan(system: System) -> None:
+    proc = system.cli("scan", "--z", "95,115", "--sex", "female", "--subject", "T002", "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    s = json.loads(proc.stdout)
+    assert s["status"] == "complete"
+    assert [sl["z_mm"] for sl in s["slices"]] == [95.0, 115.0]
+    for sl in s["slices"]:
+        assert sl["arcs"] and sl["n_steps"] == 165
+        assert sl["thickness"]["n_frames_measured"] >= 50
+    measured = sum(sl["thickness"]["n_frames_measured"] for sl in s["slices"])
+    assert s["thickness"]["n_frames_measured"] == measured
+    assert s["screening"]["result"] == "below_cutoff"       # 24.8 mm of ham against the 34 mm cut-off (women)
