@@ -22,7 +22,6 @@ from shared_schema.robot import JOINT_NAMES, Robot, load_robot
 from sim_devices.emulators.epos4 import DriveBusEmulator, State
 from sim_devices.emulators.socketcand import BusHub, SocketcandServer
 
-SPEED_SCALE = 10.0
 HEARTBEAT_TIMEOUT_S = 1.0  # generous: the test machine is shared and loaded
 
 
@@ -31,16 +30,6 @@ def robot() -> Robot:
     shipped = load_robot()
     # The drives' watchdog on the master's heartbeat, made generous for a loaded test machine.
     return replace(shipped, can=replace(shipped.can, heartbeat_consumer_ms=500))
-
-
-@pytest.fixture
-def emulator(robot: Robot) -> Iterator[DriveBusEmulator]:
-    emu = DriveBusEmulator(robot, speed_scale=SPEED_SCALE)
-    emu.start()
-    try:
-        yield emu
-    finally:
-        emu.stop()
 
 
 @pytest.fixture

@@ -18,8 +18,8 @@ from canopen.profiles.p402 import BaseNode402
 from shared_schema.robot import Robot, load_robot
 from sim_devices.emulators.epos4 import DriveBusEmulator, State
 from sim_devices.emulators.epos4_od import DEVICE_TYPE_CIA402, build_od, export_eds
+from tests.contract.conftest import EPOS4_SPEED_SCALE as SPEED_SCALE
 
-SPEED_SCALE = 10.0
 MASTER_ID = 0x7F
 SW_TARGET_REACHED = 0x0400
 SW_INTERNAL_LIMIT = 0x0800
@@ -31,16 +31,6 @@ CW_NEW_SET_POINT = 0x10
 @pytest.fixture(scope="module")
 def robot() -> Robot:
     return load_robot()
-
-
-@pytest.fixture
-def emulator(robot: Robot) -> Iterator[DriveBusEmulator]:
-    emu = DriveBusEmulator(robot, speed_scale=SPEED_SCALE)
-    emu.start()
-    try:
-        yield emu
-    finally:
-        emu.stop()
 
 
 @pytest.fixture
