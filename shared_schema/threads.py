@@ -1,0 +1,83 @@
+"""One thread lifecycle for every driver, emulator and node: start named workers, stop them once.
+
+Every long-lived object in the project that owns threads (device drivers, emulators, the hosts'
+nodes) needs the same four things: a shared stop flag its loops poll, daemon threads with names a
+debugger shows, a ``stop`` that is safe to call twice (or before anything started), and a bounded
+join so a wedged peer cannot hang shutdown. :class:`Workers` is that, once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+DEFAULT_JOIN_TIMEOUT_S = 5.0
+"""How long ``stop`` waits for each worker to end (s) before it logs and moves on."""
+
+
+class Workers:
+    """A group of daemon threads sharing one stop event.
+
+    Loops inside the workers poll :attr:`stop_event` (``while not workers.stopping``, or
+    ``workers.stop_event.wait(period_s)`` as a stoppable sleep). :meth:`stop` sets the event,
+    runs the registered ``on_stop`` hooks (close a socket a worker blocks on, shut down an HTTP
+    server) and joins every worker; it is idempotent.
+    """
+
+    def __init__(self, owner: str, join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S) -> None:
+        self.owner = owner
+        self.join_timeout_s = join_timeout_s
+        self.stop_event = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._on_stop: list[Callable[[], Any]] = []
+        self._lock = threading.Lock()
+        self._stopped = False
+
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`stop` was called."""
+        return self.stop_event.is_set()
+
+    @property
+    def started(self) -> bool:
+        """True once any worker was started."""
+        return bool(self._threads)
+
+    def start(self, target: Callable[..., Any], name: str, *args: Any, **kwargs: Any) -> threading.Thread:
+        """Start ``target(*args, **kwargs)`` on a daemon thread called ``<owner>-<name>``."""
+        with self._lock:
+            if self._stopped:
+                raise RuntimeError(f"{self.owner}: workers already stopped, cannot start {name}")
+            t = threading.Thread(target=target, args=args, kwargs=kwargs, name=f"{self.owner}-{name}", daemon=True)
+            self._threads.append(t)
+        t.start()
+        return t
+
+    def on_stop(self, hook: Callable[[], Any]) -> None:
+        """Run ``hook()`` during :meth:`stop`, after the event is set and before the joins."""
+        self._on_stop.append(hook)
+
+    def stop(self) -> bool:
+        """Set the stop event, run the hooks, join the workers; False if this was not the first call."""
+        with self._lock:
+            if self._stopped:
+                return False
+            self._stopped = True
+        self.stop_event.set()
+        for hook in self._on_stop:
+            try:
+                hook()
+            except Exception as exc:  # a hook closing an already-closed socket must not block the rest
+                log.debug("%s: stop hook %r: %s", self.owner, hook, exc)
+        current = threading.current_thread()
+        for t in self._threads:
+            if t is current:
+                continue
+            t.join(timeout=self.join_timeout_s)
+            if t.is_alive():
+                log.warning("%s: thread %s did not end within %.1f s", self.owner, t.name, self.join_timeout_s)
+        return True
