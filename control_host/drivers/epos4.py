@@ -8,7 +8,8 @@ One :class:`Epos4Bus` owns the ``canopen.Network`` (any python-can interface: ``
 * TPDO1 = statusword + position actual + mode display, sent on every SYNC,
 
 (the mode is written by SDO: a second RPDO carrying the controlword would send a stale copy of
-it — TECH-NOTES §3), writes the limits, the drives' heartbeat producer (0x1017) and consumer of
+it — docs/library-notes.md §3), writes the rig's values from the robot description (limits, ramps,
+periods: :data:`shared_schema.devices.epos4.RIG_OBJECTS`), the drives' heartbeat producer (0x1017) and consumer of
 the master's heartbeat (0x1016), starts the master heartbeat and the SYNC producer, and puts the
 drives in OPERATIONAL. Positions on the wire are increments; the API speaks joint units (mm, deg).
 
@@ -30,8 +31,13 @@ import canopen
 from canopen import SdoAbortedError, SdoCommunicationError
 from canopen.emcy import EmcyError
 
-from control_host.drivers.cia402 import (
+from control_host.drivers.cia402 import emcy_text
+from shared_schema.devices.cia402 import (
     DEVICE_TYPE_CIA402_PROFILE,
+    HEARTBEAT_COB_BASE,
+    N_PDO,
+    TRANS_EVENT,
+    TRANS_EVERY_SYNC,
     Command,
     Controlword,
     DriveState,
@@ -40,10 +46,10 @@ from control_host.drivers.cia402 import (
     Obj,
     OpMode,
     Statusword,
-    emcy_text,
-    master_od,
-    rpm_per_unit_s,
+    rpdo_cob_id,
+    tpdo_cob_id,
 )
+from shared_schema.devices.epos4 import rig_defaults, rig_od, velocity_rpm
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.errors import (
     DeviceConnectionError,
@@ -58,13 +64,6 @@ logger = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F
 """The node id under which the master produces its heartbeat (0x700 + id)."""
-UINT8_MAX = 0xFF
-HEARTBEAT_COB_BASE = 0x700
-RPDO1_COB_BASE = 0x200
-TPDO1_COB_BASE = 0x180
-PDO_COB_STEP = 0x100
-TRANS_EVERY_SYNC = 1
-TRANS_EVENT = 255
 SDO_TIMEOUT_S = 1.0
 NOTIFIER_CYCLE_S = 0.1
 STATE_STEP_TIMEOUT_S = 2.0
@@ -89,16 +88,6 @@ _ENABLE_PATH: Mapping[DriveState, Command] = {
 """The next controlword on the way to OPERATION ENABLED from each state."""
 
 
-def interpolation_period(period_ms: float) -> tuple[int, int]:
-    """0x60C2 (value, index) for a period in ms: value × 10^index s with value a u8 (CiA 402),
-    in the finest unit that fits."""
-    for index in range(-6, 0):
-        value = round(period_ms * 10.0 ** (-3 - index))
-        if 0 < value <= UINT8_MAX:
-            return value, index
-    raise DeviceError(f"a SYNC period of {period_ms} ms cannot be written to 0x60C2")
-
-
 def _finite(value: float, what: str) -> float:
     if not math.isfinite(value):
         raise SafetyLimitError(f"{what} must be a finite number, got {value}")
@@ -112,9 +101,9 @@ class Epos4Axis:
         self.bus = bus
         self.spec = spec
         self.joint = spec.name
-        self.node = canopen.RemoteNode(spec.node_id, master_od(spec.node_id))
+        self.od = rig_od(spec, bus.robot.can)
+        self.node = canopen.RemoteNode(spec.node_id, self.od)
         self.node.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
-        self._rpm_per_unit_s = rpm_per_unit_s(spec.counts_per_unit, spec.encoder_quadcounts)
         self._cond = threading.Condition()
         self._send_lock = threading.Lock()
         self._statusword: int | None = None
@@ -156,19 +145,20 @@ class Epos4Axis:
                          "software_version": self._sdo_read(Obj.SOFTWARE_VERSION)}
         return self.identity
 
-    def configure(self, sync_period_ms: float, consumer_ms: int, producer_ms: int) -> None:
-        """In PRE-OPERATIONAL: map RPDO1/TPDO1, write limits, profile ramps, the SYNC and CSP
-        interpolation periods (ms) and the heartbeat producer/consumer times (ms), all by SDO."""
-        spec = self.spec
+    def configure(self, consumer_ms: int) -> None:
+        """In PRE-OPERATIONAL: map RPDO1/TPDO1, download the rig's values (limits, profile ramps,
+        SYNC and CSP interpolation periods, heartbeat producer time — the defaults of
+        :data:`~shared_schema.devices.epos4.RIG_OBJECTS` in this axis's dictionary, in that order) and make the
+        drive watch the master's heartbeat with ``consumer_ms`` (ms), all by SDO."""
         node = self.node
-        for n in range(1, 5):
+        for n in range(1, N_PDO + 1):
             rpdo = node.rpdo[n]
             rpdo.clear()
-            rpdo.cob_id = RPDO1_COB_BASE + PDO_COB_STEP * (n - 1) + spec.node_id
+            rpdo.cob_id = rpdo_cob_id(n, self.spec.node_id)
             rpdo.enabled = n == 1
             tpdo = node.tpdo[n]
             tpdo.clear()
-            tpdo.cob_id = TPDO1_COB_BASE + PDO_COB_STEP * (n - 1) + spec.node_id
+            tpdo.cob_id = tpdo_cob_id(n, self.spec.node_id)
             tpdo.enabled = n == 1
         rpdo1 = node.rpdo[1]
         self._cw_var = rpdo1.add_variable(Obj.CONTROLWORD)
@@ -183,18 +173,11 @@ class Epos4Axis:
         self._sdo_call(node.tpdo.save)
         tpdo1.add_callback(self._on_tpdo)
         # The drive's own limit stops a bad command even if this process dies mid-move.
-        self._sdo_write(Obj.SOFTWARE_LIMITS, spec.to_counts(spec.min), 1)
-        self._sdo_write(Obj.SOFTWARE_LIMITS, spec.to_counts(spec.max), 2)
-        self._sdo_write(Obj.MAX_PROFILE_VELOCITY, self._rpm(spec.max_velocity))
-        self._sdo_write(Obj.PROFILE_ACCEL, self._rpm(spec.max_accel))
-        self._sdo_write(Obj.PROFILE_DECEL, self._rpm(spec.max_accel))
-        self._sdo_write(Obj.QUICK_STOP_DECEL, self._rpm(2.0 * spec.max_accel))
-        self._sdo_write(Obj.HEARTBEAT_PRODUCER, producer_ms)
+        rig = rig_defaults(self.od)
+        for (index, subindex), value in rig.items():
+            self._sdo_write(index, value, subindex if subindex else None)
+        self._profile_velocity_rpm = rig[Obj.PROFILE_VELOCITY, 0]
         self._sdo_write(Obj.HEARTBEAT_CONSUMER, (MASTER_NODE_ID << 16) | consumer_ms, 1)
-        self._sdo_write(Obj.SYNC_PERIOD, round(sync_period_ms * 1000.0))
-        value, index = interpolation_period(sync_period_ms)
-        self._sdo_write(Obj.INTERPOLATION_PERIOD, value, 1)
-        self._sdo_write(Obj.INTERPOLATION_PERIOD, index, 2)
         self._target_inc = self._sdo_read(Obj.POSITION_ACTUAL)
         self._position_inc = self._target_inc
 
@@ -207,20 +190,17 @@ class Epos4Axis:
         """Turn the drive's heartbeat consumer off (0x1016 = 0), before the master's heartbeat stops."""
         self._sdo_write(Obj.HEARTBEAT_CONSUMER, 0, 1)
 
-    def _rpm(self, units_per_s: float) -> int:
-        return max(1, round(units_per_s * self._rpm_per_unit_s))
-
     # ------------------------------------------------------------------ SDO helpers
     def _sdo_call(self, fn: Callable[[], Any]) -> Any:
         try:
             return fn()
         except SdoAbortedError as exc:
-            raise DeviceError(f"{self.joint} drive (node {self.spec.node_id}) refused an SDO: {exc}") from None
+            raise DeviceError(f"{self.joint} drive (node {self.spec.node_id}) refused an SDO: {exc}") from exc
         except SdoCommunicationError as exc:
             raise DeviceTimeoutError(f"{self.joint} drive (node {self.spec.node_id}) does not answer SDO "
-                                     f"({exc}); is it powered and on the bus?") from None
+                                     f"({exc}); is it powered and on the bus?") from exc
         except can.CanError as exc:
-            raise DeviceConnectionError(f"CAN bus error talking to the {self.joint} drive: {exc}") from None
+            raise DeviceConnectionError(f"CAN bus error talking to the {self.joint} drive: {exc}") from exc
 
     def _sdo_read(self, index: int, subindex: int | None = None) -> Any:
         obj = self.node.sdo[index] if subindex is None else self.node.sdo[index][subindex]
@@ -362,7 +342,7 @@ class Epos4Axis:
             try:
                 self.node.rpdo[1].transmit()
             except (can.CanError, OSError) as exc:
-                raise DeviceConnectionError(f"cannot send to the {self.joint} drive: {exc}") from None
+                raise DeviceConnectionError(f"cannot send to the {self.joint} drive: {exc}") from exc
 
     # ------------------------------------------------------------------ commands
     def enable(self, timeout_s: float = STATE_STEP_TIMEOUT_S) -> None:
@@ -431,7 +411,7 @@ class Epos4Axis:
         if self.state != DriveState.OPERATION_ENABLED:
             raise DeviceError(f"{self.joint} drive is {self.state.name}, not OPERATION ENABLED; enable it first")
         self._set_mode(OpMode.PROFILE_POSITION)
-        rpm = self._rpm(speed)
+        rpm = velocity_rpm(self.spec, speed)
         if rpm != self._profile_velocity_rpm:
             self._sdo_write(Obj.PROFILE_VELOCITY, rpm)
             self._profile_velocity_rpm = rpm
@@ -530,7 +510,7 @@ class Epos4Bus:
         try:
             self.network.connect(**self.can_kwargs)
         except (can.CanError, OSError, TimeoutError) as exc:
-            raise DeviceConnectionError(f"cannot open the CAN bus {self.can_kwargs}: {exc}") from None
+            raise DeviceConnectionError(f"cannot open the CAN bus {self.can_kwargs}: {exc}") from exc
         self._connected = True
         try:
             self.network.nmt.state = "PRE-OPERATIONAL"  # broadcast: stops PDOs while we remap
@@ -541,8 +521,7 @@ class Epos4Bus:
                 HEARTBEAT_COB_BASE + MASTER_NODE_ID, bytes([NmtState.OPERATIONAL]),
                 can_spec.master_heartbeat_ms / 1000.0)
             for ax in self.axes.values():
-                ax.configure(can_spec.sync_period_ms, can_spec.heartbeat_consumer_ms,
-                             can_spec.heartbeat_producer_ms)
+                ax.configure(can_spec.heartbeat_consumer_ms)
             self.network.sync.start(can_spec.sync_period_ms / 1000.0)
             for ax in self.axes.values():
                 ax.node.nmt.state = "OPERATIONAL"

@@ -14,8 +14,9 @@ from dataclasses import replace
 
 import pytest
 
-from control_host.drivers.cia402 import DriveState, EmcyCode, OpMode, emcy_text
+from control_host.drivers.cia402 import emcy_text
 from control_host.drivers.epos4 import Epos4Bus
+from shared_schema.devices.cia402 import DriveState, EmcyCode, OpMode
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError, SafetyLimitError
 from shared_schema.robot import JOINT_NAMES, Robot, load_robot
@@ -58,7 +59,7 @@ def test_all_four_enabled_at_home(bus: Epos4Bus, emulator: DriveBusEmulator, rob
         assert value == pytest.approx(robot.joint(joint).home, abs=robot.joint(joint).resolution)
     assert bus.faults() == []
     # the driver asked every drive to watch the master's heartbeat
-    assert all(d._consumer_node == 0x7F for d in emulator.drives.values())
+    assert all(d.heartbeat.producer == 0x7F for d in emulator.drives.values())
     # and gave them the CSP interpolation period (0x60C2) = the SYNC period
     assert all(d.node.get_data(0x60C2, 1)[0] * 10.0 ** int.from_bytes(d.node.get_data(0x60C2, 2), "little",
                                                                        signed=True) == pytest.approx(0.01)

@@ -1,0 +1,117 @@
+"""The EPOS4 object dictionary: the shipped EDS, loaded once per node, with the rig's values written in.
+
+``epos4.eds`` (CiA 306 format, next to this module) declares every object the rig uses with its
+type, access right and a neutral default. :func:`load_od` reads it with ``canopen.import_od`` for
+one node id; :func:`rig_od` also writes the values that depend on the robot description
+(software position limits, velocity and acceleration limits converted from joint units through
+the gear ratio and encoder counts, heartbeat and SYNC periods) into the loaded dictionary. The
+driver downloads exactly those values by SDO at start-up (:data:`RIG_OBJECTS`); the emulator
+boots with them as a commissioned drive would. docs/protocols.md §3.
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from typing import Any
+
+import canopen
+from canopen.objectdictionary import ODVariable
+
+from shared_schema.devices.cia402 import Obj, interpolation_period, rpm_per_unit_s
+from shared_schema.errors import ConfigError
+from shared_schema.robot import CanSpec, JointSpec
+
+EDS_NAME = "epos4.eds"
+
+RIG_OBJECTS: tuple[tuple[int, int], ...] = (
+    (Obj.SOFTWARE_LIMITS, 1),
+    (Obj.SOFTWARE_LIMITS, 2),
+    (Obj.MAX_PROFILE_VELOCITY, 0),
+    (Obj.PROFILE_VELOCITY, 0),
+    (Obj.PROFILE_ACCEL, 0),
+    (Obj.PROFILE_DECEL, 0),
+    (Obj.QUICK_STOP_DECEL, 0),
+    (Obj.HEARTBEAT_PRODUCER, 0),
+    (Obj.SYNC_PERIOD, 0),
+    (Obj.INTERPOLATION_PERIOD, 1),
+    (Obj.INTERPOLATION_PERIOD, 2),
+)
+"""(index, sub-index) of every object whose value comes from the robot description, in the order
+the driver downloads them (limits first: the drive's own limit stops a bad command even if the
+master dies mid-configuration)."""
+
+
+def eds_text() -> str:
+    """The shipped EDS, as text."""
+    return resources.files(__name__.rpartition(".")[0]).joinpath(EDS_NAME).read_text(encoding="ascii")
+
+
+def load_od(node_id: int) -> canopen.ObjectDictionary:
+    """The EPOS4 dictionary for ``node_id`` (``$NODEID`` COB-IDs resolved), EDS defaults only."""
+    with resources.as_file(resources.files(__name__.rpartition(".")[0]).joinpath(EDS_NAME)) as path:
+        od = canopen.import_od(str(path), node_id=node_id)
+    od.node_id = node_id  # import_od sets it only from a [DeviceComissioning] section
+    return od
+
+
+def velocity_rpm(spec: JointSpec, units_per_s: float) -> int:
+    """Motor rpm (EPOS4 velocity unit, ≥ 1) of a joint speed in mm/s or deg/s; also rpm/s of mm/s²."""
+    return max(1, round(units_per_s * rpm_per_unit_s(spec.counts_per_unit, spec.encoder_quadcounts)))
+
+
+def rig_values(spec: JointSpec, can_spec: CanSpec) -> dict[tuple[int, int], int]:
+    """The value of each of :data:`RIG_OBJECTS` for the drive of joint ``spec``.
+
+    Limits in increments; velocities in rpm, accelerations in rpm/s; the default profile
+    velocity is half the joint's maximum; the quick-stop ramp brakes twice as hard as the profile.
+    """
+    try:
+        interp_value, interp_index = interpolation_period(can_spec.sync_period_ms)
+    except ValueError as exc:
+        raise ConfigError(f"can.sync_period_ms: {exc}") from exc
+    return {
+        (Obj.SOFTWARE_LIMITS, 1): spec.to_counts(spec.min),
+        (Obj.SOFTWARE_LIMITS, 2): spec.to_counts(spec.max),
+        (Obj.MAX_PROFILE_VELOCITY, 0): velocity_rpm(spec, spec.max_velocity),
+        (Obj.PROFILE_VELOCITY, 0): velocity_rpm(spec, spec.max_velocity / 2.0),
+        (Obj.PROFILE_ACCEL, 0): velocity_rpm(spec, spec.max_accel),
+        (Obj.PROFILE_DECEL, 0): velocity_rpm(spec, spec.max_accel),
+        (Obj.QUICK_STOP_DECEL, 0): velocity_rpm(spec, 2.0 * spec.max_accel),
+        (Obj.HEARTBEAT_PRODUCER, 0): can_spec.heartbeat_producer_ms,
+        (Obj.SYNC_PERIOD, 0): round(can_spec.sync_period_ms * 1000.0),
+        (Obj.INTERPOLATION_PERIOD, 1): interp_value,
+        (Obj.INTERPOLATION_PERIOD, 2): interp_index,
+    }
+
+
+def variable(od: canopen.ObjectDictionary, index: int, subindex: int = 0) -> ODVariable:
+    """The variable at ``index``/``subindex`` of ``od`` (a plain VAR for sub-index 0 of a VAR)."""
+    entry: Any = od[index]
+    var = entry if isinstance(entry, ODVariable) else entry[subindex]
+    if not isinstance(var, ODVariable):
+        raise KeyError(f"0x{index:04X} sub {subindex} is not a variable")
+    return var
+
+
+def set_default(od: canopen.ObjectDictionary, index: int, subindex: int, value: int | str) -> None:
+    """Write ``value`` as the default of ``index``/``subindex`` (what the node boots with)."""
+    variable(od, index, subindex).default = value  # type: ignore[assignment]  # VISIBLE_STRING takes str
+
+
+def rig_defaults(od: canopen.ObjectDictionary) -> dict[tuple[int, int], int]:
+    """The values of :data:`RIG_OBJECTS` in ``od`` (written there by :func:`rig_od`)."""
+    values: dict[tuple[int, int], int] = {}
+    for index, subindex in RIG_OBJECTS:
+        value = variable(od, index, subindex).default
+        if not isinstance(value, int):
+            raise ConfigError(f"0x{index:04X} sub {subindex} has no rig value in this dictionary")
+        values[index, subindex] = value
+    return values
+
+
+def rig_od(spec: JointSpec, can_spec: CanSpec) -> canopen.ObjectDictionary:
+    """:func:`load_od` for joint ``spec``'s node, with :func:`rig_values` written in as defaults."""
+    od = load_od(spec.node_id)
+    for (index, subindex), value in rig_values(spec, can_spec).items():
+        set_default(od, index, subindex, value)
+    return od
