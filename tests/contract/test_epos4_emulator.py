@@ -1,6 +1,10 @@
-"""Contract: the EPOS4 emulator against canopen's own master (RemoteNode / BaseNode402) over socketcand.
+"""Contract: the EPOS4 emulator against canopen's own master (RemoteNode / BaseNode402) and against
+raw frames, over socketcand on loopback.
 
-The master here is the library's, not ours: what passes here is the protocol, not a private agreement.
+The master here is the library's, not ours, and the raw frames are typed from the specifications
+(CiA 301, CiA 402, maxon's EPOS4 Firmware Specification; docs/protocols.md §3): what passes here
+is the protocol, not a private agreement between the project's driver and emulator. The numbers
+in this file are written out on purpose rather than imported from ``shared_schema.devices``.
 """
 
 from __future__ import annotations
@@ -8,24 +12,39 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
+import can
 import canopen
 import pytest
+from canopen.objectdictionary import INTEGER8, INTEGER16, INTEGER32, UNSIGNED8, UNSIGNED16, UNSIGNED32
 from canopen.profiles.p402 import BaseNode402
 
+from shared_schema.devices.epos4 import load_od, rig_od
 from shared_schema.robot import Robot, load_robot
 from sim_devices.emulators.epos4 import DriveBusEmulator, State
-from sim_devices.emulators.epos4_od import DEVICE_TYPE_CIA402, build_od, export_eds
 from tests.contract.conftest import EPOS4_SPEED_SCALE as SPEED_SCALE
 
 MASTER_ID = 0x7F
+DEVICE_TYPE_EPOS4 = 0x00020192  # CiA 402 drive (0x0192) with the servo-drive bit, as EPOS4 reports
 SW_TARGET_REACHED = 0x0400
 SW_INTERNAL_LIMIT = 0x0800
 SW_ACK = 0x1000
 CW_ENABLE = 0x0F
 CW_NEW_SET_POINT = 0x10
+CW_RELATIVE = 0x40
+CW_HALT = 0x100
+PPM = "PROFILED POSITION"
+CSP = "CYCLIC SYNCHRONOUS POSITION"
+
+# CiA 402 statusword state coding (CiA 402-2, "statusword 0x6041" state table; maxon EPOS4 Firmware
+# Specification, "Device Control" — statusword bits of the device states): (mask, value).
+SW_SWITCH_ON_DISABLED = (0x4F, 0x40)
+SW_READY_TO_SWITCH_ON = (0x6F, 0x21)
+SW_SWITCHED_ON = (0x6F, 0x23)
+SW_OPERATION_ENABLED = (0x6F, 0x27)
+SW_QUICK_STOP_ACTIVE = (0x6F, 0x07)
+SW_FAULT = (0x4F, 0x08)
 
 
 @pytest.fixture(scope="module")
@@ -45,9 +64,19 @@ def network(emulator: DriveBusEmulator) -> Iterator[canopen.Network]:
         net.disconnect()
 
 
+@pytest.fixture
+def raw(emulator: DriveBusEmulator) -> Iterator[Wire]:
+    """A bare python-can client on the emulator's socketcand server: frames exactly as on the wire."""
+    bus = can.Bus(interface="socketcand", host=emulator.host, port=emulator.port, channel=emulator.channel)
+    try:
+        yield Wire(bus)
+    finally:
+        bus.shutdown()
+
+
 def _node402(network: canopen.Network, robot: Robot, joint: str) -> BaseNode402:
     spec = robot.joint(joint)
-    node = BaseNode402(spec.node_id, build_od(spec, 50, 10.0))
+    node = BaseNode402(spec.node_id, rig_od(spec, robot.can))
     # generous timeouts: the machine is shared and loaded
     node.TIMEOUT_SWITCH_STATE_FINAL = 5.0
     node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
@@ -87,6 +116,22 @@ def _configure(node: BaseNode402, network: canopen.Network) -> None:
         network.sync.start(0.01)
 
 
+def _enabled(network: canopen.Network, robot: Robot, joint: str, mode: str | None = None,
+             hold_counts: int | None = None) -> BaseNode402:
+    """``joint``'s drive remapped, OPERATION ENABLED and (if given) in ``mode``; ``hold_counts``
+    is the target sent with a shutdown first, so a CSP drive holds it when enabled."""
+    node = _node402(network, robot, joint)
+    _configure(node, network)
+    if hold_counts is not None:
+        _send(node, 0x06, hold_counts)
+    node.state = "OPERATION ENABLED"
+    assert node.state == "OPERATION ENABLED"
+    if mode is not None:
+        node.op_mode = mode
+        assert node.op_mode == mode
+    return node
+
+
 def _wait(predicate: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition") -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -108,19 +153,161 @@ def _send(node: BaseNode402, cw: int, target: int | None = None) -> None:
     rpdo.transmit()
 
 
+def _ppm_set_point(node: BaseNode402, target: int, cw_extra: int = 0) -> None:
+    """Strict handshake: bit 4 up with the target, wait for the acknowledge (bit 12), bit 4 down."""
+    _send(node, CW_ENABLE | CW_NEW_SET_POINT | cw_extra, target)
+    _wait(lambda: bool(node.statusword & SW_ACK), what="set-point acknowledge")
+    _send(node, CW_ENABLE | cw_extra, target)
+
+
+def _arrived(node: BaseNode402) -> Callable[[], bool]:
+    return lambda: bool(node.statusword & SW_TARGET_REACHED) and not node.statusword & SW_ACK
+
+
+class Wire:
+    """A bare python-can client on the bus; frames it skipped while waiting for another stay
+    available to later :meth:`expect` calls (a drive may send an EMCY before its SDO answer)."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.backlog: list[can.Message] = []
+
+    def send(self, can_id: int, data: bytes) -> None:
+        """Put one standard frame on the bus."""
+        self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+
+    def expect(self, can_id: int, timeout_s: float = 3.0, accept: Callable[[bytes], bool] = lambda data: True) -> bytes:
+        """The data of the oldest frame with ``can_id`` that ``accept`` takes, within ``timeout_s``."""
+        for i, msg in enumerate(self.backlog):
+            if msg.arbitration_id == can_id and accept(bytes(msg.data)):
+                return bytes(self.backlog.pop(i).data)
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            msg = self.bus.recv(timeout=left)
+            if msg is None:
+                continue
+            if msg.arbitration_id == can_id and accept(bytes(msg.data)):
+                return bytes(msg.data)
+            self.backlog.append(msg)
+        raise AssertionError(f"no frame 0x{can_id:03X} within {timeout_s} s")
+
+    def sdo(self, node_id: int, request: bytes) -> bytes:
+        """Send one SDO request frame (0x600 + id) and return the response (0x580 + id)."""
+        self.send(0x600 + node_id, request)
+        return self.expect(0x580 + node_id, accept=lambda data: data[1:4] == request[1:4])
+
+
+def _statusword(wire: Wire, node_id: int) -> int:
+    # SDO upload initiate 0x6041 sub 0: request [40 41 60 00 ...]; an expedited 2-byte answer
+    # starts with 0x4B (scs = 2, n = 2, e = 1, s = 1) — CiA 301 §7.2.4.3.5 (SDO upload initiate).
+    response = wire.sdo(node_id, bytes([0x40, 0x41, 0x60, 0x00, 0, 0, 0, 0]))
+    assert response[0] == 0x4B and response[1:4] == bytes([0x41, 0x60, 0x00])
+    return int.from_bytes(response[4:6], "little")
+
+
+def _is(statusword: int, state: tuple[int, int]) -> bool:
+    return statusword & state[0] == state[1]
+
+
+@pytest.mark.timeout(60)
+def test_wire_bytes_nmt_heartbeat_sdo_and_state_coding(emulator: DriveBusEmulator, raw: Wire) -> None:
+    node_id = 1
+    # NMT reset node: COB-ID 0x000, [0x81, node]; the node answers with its boot-up frame 0x700 + id
+    # [00], then heartbeats [7F] in PRE-OPERATIONAL — CiA 301 §7.2.8.3.1 (NMT module control) and
+    # §7.2.8.3.2 (error control: heartbeat, boot-up).
+    raw.send(0x000, bytes([0x81, node_id]))
+    assert raw.expect(0x701, accept=lambda data: data == b"\x00") == b"\x00"
+    assert raw.expect(0x701) == b"\x7f"
+    # SDO download initiate, expedited, 2 bytes: 0x601 [2B 40 60 00 06 00 00 00] writes 0x6040 =
+    # 0x0006 (shutdown); the server confirms [60 40 60 00 00 00 00 00] — CiA 301 §7.2.4.3.3.
+    assert _statusword(raw, node_id) & 0x4F == 0x40, "SWITCH ON DISABLED after a reset"
+    shutdown = bytes([0x2B, 0x40, 0x60, 0x00, 0x06, 0x00, 0x00, 0x00])
+    assert raw.sdo(node_id, shutdown) == bytes([0x60, 0x40, 0x60, 0x00, 0, 0, 0, 0])
+    assert _is(_statusword(raw, node_id), SW_READY_TO_SWITCH_ON)
+    # Controlword commands (CiA 402-2 "controlword 0x6040" command table; EPOS4 Firmware
+    # Specification, "Device Control"): switch on 0x0007, enable operation 0x000F.
+    raw.sdo(node_id, bytes([0x2B, 0x40, 0x60, 0x00, 0x07, 0x00, 0x00, 0x00]))
+    assert _is(_statusword(raw, node_id), SW_SWITCHED_ON)
+    raw.sdo(node_id, bytes([0x2B, 0x40, 0x60, 0x00, 0x0F, 0x00, 0x00, 0x00]))
+    assert _is(_statusword(raw, node_id), SW_OPERATION_ENABLED)
+    # 0x605A = 6 (ramp, then stay in QUICK STOP ACTIVE), then quick stop 0x0002.
+    raw.sdo(node_id, bytes([0x2B, 0x5A, 0x60, 0x00, 0x06, 0x00, 0x00, 0x00]))
+    raw.sdo(node_id, bytes([0x2B, 0x40, 0x60, 0x00, 0x02, 0x00, 0x00, 0x00]))
+    assert _is(_statusword(raw, node_id), SW_QUICK_STOP_ACTIVE)
+    raw.sdo(node_id, bytes([0x2B, 0x40, 0x60, 0x00, 0x00, 0x00, 0x00, 0x00]))  # disable voltage
+    assert _is(_statusword(raw, node_id), SW_SWITCH_ON_DISABLED)
+    # Writing a read-only object: abort [80 41 60 00] + code 0x06010002 little-endian — CiA 301
+    # §7.2.4.3.17 (SDO abort transfer) and its abort code table.
+    write_sw = bytes([0x2B, 0x41, 0x60, 0x00, 0x00, 0x00, 0x00, 0x00])
+    assert raw.sdo(node_id, write_sw) == bytes([0x80, 0x41, 0x60, 0x00, 0x02, 0x00, 0x01, 0x06])
+    # NMT start remote node [01, node] → heartbeat 0x700 + id [05] (OPERATIONAL).
+    raw.send(0x000, bytes([0x01, node_id]))
+    assert raw.expect(0x701, accept=lambda data: data == b"\x05") == b"\x05"
+
+
+@pytest.mark.timeout(60)
+def test_wire_bytes_emcy_and_fault(emulator: DriveBusEmulator, raw: Wire) -> None:
+    node_id = 3
+    # EMCY on 0x080 + id: error code u16 LE, error register 0x1001, 5 manufacturer bytes — CiA 301
+    # §7.2.7 (emergency object). 0x8611 is EPOS4's following error (EPOS4 Firmware Specification,
+    # "Error Handling", error code list); its register has the generic bit (0x01) set.
+    assert _is(_statusword(raw, node_id), SW_SWITCH_ON_DISABLED)  # the raw client is live on the bus
+    emulator.inject_drive_fault("r", 0x8611)
+    emcy = raw.expect(0x083)
+    assert len(emcy) == 8 and emcy[0:2] == bytes([0x11, 0x86]) and emcy[2] & 0x01
+    assert _is(_statusword(raw, node_id), SW_FAULT)
+    # 0x603F (error code) reads back the same code: expedited upload of 2 bytes [4B 3F 60 00 11 86 ..].
+    assert raw.sdo(node_id, bytes([0x40, 0x3F, 0x60, 0x00, 0, 0, 0, 0]))[:6] == bytes(
+        [0x4B, 0x3F, 0x60, 0x00, 0x11, 0x86])
+    # Fault reset is the rising edge of bit 7: 0x0000 then 0x0080; the drive sends the EMCY
+    # "error reset / no error" frame (code 0x0000).
+    raw.sdo(node_id, bytes([0x2B, 0x40, 0x60, 0x00, 0x00, 0x00, 0x00, 0x00]))
+    raw.sdo(node_id, bytes([0x2B, 0x40, 0x60, 0x00, 0x80, 0x00, 0x00, 0x00]))
+    assert raw.expect(0x083)[0:2] == b"\x00\x00"
+    assert _is(_statusword(raw, node_id), SW_SWITCH_ON_DISABLED)
+
+
+def test_shipped_eds_declares_the_cia_types_and_access() -> None:
+    # Types and access rights of CiA 402 (CiA 402-2 object descriptions; docs/protocols.md §3.3)
+    # and CiA 301, as the EDS declares them for a node; $NODEID COB-IDs resolved for node 5.
+    od = load_od(5)
+    expected = {
+        (0x6040, 0): (UNSIGNED16, "rw"), (0x6041, 0): (UNSIGNED16, "ro"), (0x6060, 0): (INTEGER8, "rw"),
+        (0x6061, 0): (INTEGER8, "ro"), (0x6064, 0): (INTEGER32, "ro"), (0x607A, 0): (INTEGER32, "rw"),
+        (0x607D, 1): (INTEGER32, "rw"), (0x607D, 2): (INTEGER32, "rw"), (0x607F, 0): (UNSIGNED32, "rw"),
+        (0x6081, 0): (UNSIGNED32, "rw"), (0x6083, 0): (UNSIGNED32, "rw"), (0x6084, 0): (UNSIGNED32, "rw"),
+        (0x6085, 0): (UNSIGNED32, "rw"), (0x605A, 0): (INTEGER16, "rw"), (0x60C2, 1): (UNSIGNED8, "rw"),
+        (0x60C2, 2): (INTEGER8, "rw"), (0x1017, 0): (UNSIGNED16, "rw"), (0x1016, 1): (UNSIGNED32, "rw"),
+        (0x1001, 0): (UNSIGNED8, "ro"), (0x1000, 0): (UNSIGNED32, "ro"),
+    }
+    for (index, sub), (dtype, access) in expected.items():
+        var = od[index] if sub == 0 else od[index][sub]
+        assert (var.data_type, var.access_type) == (dtype, access), f"0x{index:04X} sub {sub}"
+    assert od[0x1000].default == DEVICE_TYPE_EPOS4
+    assert od[0x1018][1].default == 0x000000FB  # maxon's CiA vendor id
+    assert od[0x1014].default == 0x80 + 5
+    assert [od[0x1800 + n][1].default for n in range(2)] == [0x185, 0x285]
+    assert [od[0x1400 + n][1].default for n in range(2)] == [0x205, 0x305]
+    assert od[0x1402][1].default == 0x80000405, "unused PDOs are invalid (bit 31)"
+    assert od[0x1A00][1].default == 0x60410010  # statusword, 16 bits
+    assert all(od[i].pdo_mappable for i in (0x6040, 0x6041, 0x6064, 0x607A, 0x6061))
+
+
 @pytest.mark.timeout(60)
 def test_identity_limits_and_sdo_errors(emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
     for joint in ("z", "theta", "r", "psi"):
         spec = robot.joint(joint)
-        node = canopen.RemoteNode(spec.node_id, build_od(spec, 50, 10.0))
+        node = canopen.RemoteNode(spec.node_id, load_od(spec.node_id))
         node.sdo.RESPONSE_TIMEOUT = 1.0
         network.add_node(node)
-        assert node.sdo[0x1000].raw == DEVICE_TYPE_CIA402
+        assert node.sdo[0x1000].raw == DEVICE_TYPE_EPOS4
         assert node.sdo[0x1008].raw.startswith("EPOS4")  # segmented upload
+        assert node.sdo[0x1018][1].raw == 0x000000FB
         assert node.sdo[0x607D][1].raw == spec.to_counts(spec.min)
         assert node.sdo[0x607D][2].raw == spec.to_counts(spec.max)
         assert node.sdo[0x6064].raw == spec.to_counts(spec.home)
         assert node.sdo[0x1016][1].raw == 0, "heartbeat consumer must be off until the master sets it"
+        assert node.sdo[0x1017].raw == robot.can.heartbeat_producer_ms
         with pytest.raises(canopen.SdoAbortedError) as exc:
             node.sdo[0x6041].raw = 0
         assert exc.value.code == 0x06010002
@@ -133,12 +320,7 @@ def test_identity_limits_and_sdo_errors(emulator: DriveBusEmulator, network: can
 def test_state_machine_and_strict_ppm_handshake(emulator: DriveBusEmulator, network: canopen.Network,
                                                 robot: Robot) -> None:
     spec = robot.joint("z")
-    node = _node402(network, robot, "z")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
-    assert node.state == "OPERATION ENABLED"
-    node.op_mode = "PROFILED POSITION"
-    assert node.op_mode == "PROFILED POSITION"
+    node = _enabled(network, robot, "z", PPM)
     start = spec.to_counts(spec.home)
     target = spec.to_counts(30.0)
     # A target without the bit-4 edge is not taken.
@@ -154,8 +336,7 @@ def test_state_machine_and_strict_ppm_handshake(emulator: DriveBusEmulator, netw
     _send(node, CW_ENABLE | CW_NEW_SET_POINT, spec.to_counts(150.0))
     _send(node, CW_ENABLE, spec.to_counts(150.0))
     _wait(lambda: not node.statusword & SW_ACK, what="acknowledge to clear")
-    _wait(lambda: bool(node.statusword & SW_TARGET_REACHED) and node.tpdo_values[0x6064] == target,
-          what="arrival at the first target")
+    _wait(lambda: _arrived(node)() and node.tpdo_values[0x6064] == target, what="arrival at the first target")
     time.sleep(0.1)
     assert node.tpdo_values[0x6064] == target
     assert emulator.motor_positions()["z"] == pytest.approx(spec.from_counts(target))
@@ -165,14 +346,9 @@ def test_state_machine_and_strict_ppm_handshake(emulator: DriveBusEmulator, netw
 def test_software_limit_clamps_a_ppm_target(emulator: DriveBusEmulator, network: canopen.Network,
                                             robot: Robot) -> None:
     spec = robot.joint("psi")
-    node = _node402(network, robot, "psi")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
-    node.op_mode = "PROFILED POSITION"
-    _send(node, CW_ENABLE | CW_NEW_SET_POINT, spec.to_counts(spec.max + 20.0))
-    _wait(lambda: bool(node.statusword & SW_ACK))
-    _send(node, CW_ENABLE)
-    _wait(lambda: bool(node.statusword & SW_TARGET_REACHED) and not node.statusword & SW_ACK, what="arrival")
+    node = _enabled(network, robot, "psi", PPM)
+    _ppm_set_point(node, spec.to_counts(spec.max + 20.0))
+    _wait(_arrived(node), what="arrival")
     assert node.tpdo_values[0x6064] == spec.to_counts(spec.max)
     assert node.statusword & SW_INTERNAL_LIMIT
 
@@ -180,13 +356,8 @@ def test_software_limit_clamps_a_ppm_target(emulator: DriveBusEmulator, network:
 @pytest.mark.timeout(60)
 def test_csp_follows_target_each_sync(emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
     spec = robot.joint("theta")
-    node = _node402(network, robot, "theta")
-    _configure(node, network)
     home = spec.to_counts(spec.home)
-    _send(node, 0x06, home)
-    node.state = "OPERATION ENABLED"
-    node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
-    assert node.op_mode == "CYCLIC SYNCHRONOUS POSITION"
+    node = _enabled(network, robot, "theta", CSP, hold_counts=home)
     tpdos: list[int] = []
     node.tpdo[1].add_callback(lambda m: tpdos.append(int(m["Position actual value"].raw)))
     goal = spec.to_counts(spec.home + 10.0)
@@ -203,9 +374,7 @@ def test_csp_follows_target_each_sync(emulator: DriveBusEmulator, network: canop
 
 @pytest.mark.timeout(60)
 def test_emcy_fault_and_fault_reset(emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
-    node = _node402(network, robot, "r")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
+    node = _enabled(network, robot, "r")
     emulator.inject_drive_fault("r", 0x8611)
     emcy = _wait_emcy(node, 0x8611)
     assert emcy.register & 0x01
@@ -226,9 +395,7 @@ def test_emcy_fault_and_fault_reset(emulator: DriveBusEmulator, network: canopen
 def test_heartbeat_consumer_off_until_configured_then_quick_stops(
         emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
     spec = robot.joint("z")
-    node = _node402(network, robot, "z")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
+    node = _enabled(network, robot, "z")
     # No master heartbeat at all, consumer not configured: the drive stays enabled.
     time.sleep(0.6)
     assert node.state == "OPERATION ENABLED"
@@ -238,10 +405,8 @@ def test_heartbeat_consumer_off_until_configured_then_quick_stops(
         time.sleep(0.6)
         assert node.state == "OPERATION ENABLED", "a live master must not trip the consumer"
         # start a move so the quick stop has something to stop
-        node.op_mode = "PROFILED POSITION"
-        _send(node, CW_ENABLE | CW_NEW_SET_POINT, spec.to_counts(180.0))
-        _wait(lambda: bool(node.statusword & SW_ACK))
-        _send(node, CW_ENABLE)
+        node.op_mode = PPM
+        _ppm_set_point(node, spec.to_counts(180.0))
     finally:
         heartbeat.stop()
     _wait_emcy(node, 0x8130)
@@ -255,9 +420,7 @@ def test_heartbeat_consumer_off_until_configured_then_quick_stops(
 @pytest.mark.timeout(60)
 def test_can_silent_node_neither_talks_nor_listens(emulator: DriveBusEmulator, network: canopen.Network,
                                                    robot: Robot) -> None:
-    node = _node402(network, robot, "psi")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
+    node = _enabled(network, robot, "psi")
     emulator.set_silent("psi", True)
     node.sdo.RESPONSE_TIMEOUT = 0.3
     with pytest.raises(canopen.SdoCommunicationError):
@@ -266,10 +429,10 @@ def test_can_silent_node_neither_talks_nor_listens(emulator: DriveBusEmulator, n
         node.nmt.wait_for_heartbeat(0.5)
     _send(node, 0x00)  # disable voltage, sent while the node is deaf
     time.sleep(0.2)
-    assert emulator.drives["psi"].state == State.OPERATION_ENABLED
+    assert emulator.drives["psi"].state is State.OPERATION_ENABLED
     emulator.clear_faults()
     node.sdo.RESPONSE_TIMEOUT = 1.0
-    assert node.sdo[0x1000].raw == DEVICE_TYPE_CIA402
+    assert node.sdo[0x1000].raw == DEVICE_TYPE_EPOS4
     assert node.nmt.wait_for_heartbeat(2.0) == "OPERATIONAL"
 
 
@@ -295,12 +458,7 @@ def test_heartbeat_producer_follows_0x1017(emulator: DriveBusEmulator, network: 
 def test_csp_is_bounded_by_the_velocity_limit(emulator: DriveBusEmulator, network: canopen.Network,
                                               robot: Robot) -> None:
     spec = robot.joint("theta")
-    node = _node402(network, robot, "theta")
-    _configure(node, network)
-    home = spec.to_counts(spec.home)
-    _send(node, 0x06, home)
-    node.state = "OPERATION ENABLED"
-    node.op_mode = "CYCLIC SYNCHRONOUS POSITION"
+    node = _enabled(network, robot, "theta", CSP, hold_counts=spec.to_counts(spec.home))
     jump_deg = 60.0
     goal = spec.to_counts(spec.home + jump_deg)
     t0 = time.monotonic()
@@ -314,25 +472,17 @@ def test_csp_is_bounded_by_the_velocity_limit(emulator: DriveBusEmulator, networ
 @pytest.mark.timeout(60)
 def test_ppm_relative_and_halt(emulator: DriveBusEmulator, network: canopen.Network, robot: Robot) -> None:
     spec = robot.joint("r")
-    node = _node402(network, robot, "r")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
-    node.op_mode = "PROFILED POSITION"
+    node = _enabled(network, robot, "r", PPM)
     home = spec.to_counts(spec.home)
     step = -spec.to_counts(5.0)
-    cw_relative = 0x40
-    _send(node, CW_ENABLE | CW_NEW_SET_POINT | cw_relative, step)
-    _wait(lambda: bool(node.statusword & SW_ACK))
-    _send(node, CW_ENABLE | cw_relative, step)
-    _wait(lambda: bool(node.statusword & SW_TARGET_REACHED) and not node.statusword & SW_ACK, what="arrival")
+    _ppm_set_point(node, step, CW_RELATIVE)
+    _wait(_arrived(node), what="arrival")
     assert node.tpdo_values[0x6064] == home + step
     # halt (bit 8) mid-move: the drive stops short of the target and reports target reached (stopped)
     far = spec.to_counts(spec.min)
-    _send(node, CW_ENABLE | CW_NEW_SET_POINT, far)
-    _wait(lambda: bool(node.statusword & SW_ACK))
-    _send(node, CW_ENABLE)
+    _ppm_set_point(node, far)
     _wait(lambda: node.tpdo_values[0x6064] < home + step, what="motion")
-    _send(node, CW_ENABLE | 0x100)
+    _send(node, CW_ENABLE | CW_HALT)
     _wait(lambda: bool(node.statusword & SW_TARGET_REACHED), what="halt to report standstill")
     time.sleep(0.05)  # let the TPDO that carried the bit finish updating the cached position
     stopped = node.tpdo_values[0x6064]
@@ -340,21 +490,10 @@ def test_ppm_relative_and_halt(emulator: DriveBusEmulator, network: canopen.Netw
     assert far < node.tpdo_values[0x6064] == stopped < home + step
 
 
-def test_exported_eds_round_trips(tmp_path: Path, robot: Robot) -> None:
-    spec = robot.joint("psi")
-    path = export_eds(spec, tmp_path / "epos4_psi.eds")
-    od = canopen.import_od(str(path), node_id=spec.node_id)
-    assert od[0x1000].default == DEVICE_TYPE_CIA402
-    assert od[0x607D][2].default == spec.to_counts(spec.max)
-    assert {0x6040, 0x6041, 0x6060, 0x6061, 0x6064, 0x607A, 0x1016, 0x1017, 0x1A00} <= set(od.keys())
-
-
 @pytest.mark.timeout(60)
 def test_nmt_reset_node_boots_with_factory_settings(emulator: DriveBusEmulator, network: canopen.Network,
                                                     robot: Robot) -> None:
-    node = _node402(network, robot, "z")
-    _configure(node, network)
-    node.state = "OPERATION ENABLED"
+    node = _enabled(network, robot, "z")
     node.sdo[0x1016][1].raw = (MASTER_ID << 16) | 200
     states: list[int] = []
     node.nmt.add_heartbeat_callback(states.append)
@@ -386,7 +525,7 @@ def test_event_driven_tpdo_on_change_and_event_timer(emulator: DriveBusEmulator,
     time.sleep(1.0)
     assert 5 <= len(arrivals) <= 15, f"{len(arrivals)} TPDOs in 1 s with a 100 ms event timer"
     node.sdo[0x6040].raw = 0x06  # shutdown → READY TO SWITCH ON: a change is sent at once
-    _wait(lambda: node.tpdo_values.get(0x6041, 0) & 0x6F == 0x21, timeout_s=5.0, what="event TPDO")
+    _wait(lambda: _is(node.tpdo_values.get(0x6041, 0), SW_READY_TO_SWITCH_ON), timeout_s=5.0, what="event TPDO")
 
 
 @pytest.mark.timeout(60)
