@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import threading
 import math
 import signal
 import subprocess
@@ -12,6 +13,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
+import can
 import pytest
 
 from control_host.drivers.cia402 import emcy_text
@@ -42,6 +44,33 @@ def bus(emulator: DriveBusEmulator, robot: Robot) -> Iterator[Epos4Bus]:
         yield drives
     finally:
         drives.shutdown()
+
+
+@pytest.fixture
+def wire(emulator: DriveBusEmulator) -> Iterator[list[can.Message]]:
+    """Every frame on the emulator's bus, as a bare python-can client sees it, while the test runs."""
+    bus = can.Bus(interface="socketcand", host=emulator.host, port=emulator.port, channel=emulator.channel)
+    frames: list[can.Message] = []
+    stop = threading.Event()
+
+    def listen() -> None:
+        while not stop.is_set():
+            msg = bus.recv(timeout=0.05)
+            if msg is not None:
+                frames.append(msg)
+
+    listener = threading.Thread(target=listen, name="test-wire", daemon=True)
+    listener.start()
+    try:
+        yield frames
+    finally:
+        stop.set()
+        listener.join(2.0)
+        bus.shutdown()
+
+
+def _data(frames: list[can.Message], can_id: int) -> list[bytes]:
+    return [bytes(m.data) for m in frames if m.arbitration_id == can_id]
 
 
 def _wait(predicate: Callable[[], bool], timeout_s: float = 10.0, what: str = "condition") -> None:
@@ -217,3 +246,52 @@ def test_four_axes_move_at_once_from_threads(bus: Epos4Bus, robot: Robot) -> Non
     for joint, target in targets.items():
         assert sent[joint] == pytest.approx(target, abs=1.0 / robot.joint(joint).counts_per_unit)
         assert abs(bus.positions()[joint] - target) <= robot.joint(joint).resolution
+
+
+@pytest.mark.timeout(60)
+def test_driver_frames_match_the_specifications(emulator: DriveBusEmulator, wire: list[can.Message],
+                                                robot: Robot) -> None:
+    # The bytes the driver puts on the wire, typed from the specifications (docs/protocols.md §3),
+    # not from the project's own vocabulary.
+    time.sleep(0.1)  # the listener is connected before the master starts
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+    try:
+        drives.connect()
+        drives.enable_all()
+        drives.axis("z").move_to(robot.joint("z").home + 5.0)
+    finally:
+        drives.shutdown()
+    time.sleep(0.1)
+    # NMT (CiA 301 §7.2.8.3.1): enter PRE-OPERATIONAL for all nodes [80 00] before remapping, then
+    # start remote node [01 id] for each drive.
+    nmt = _data(wire, 0x000)
+    assert nmt[0] == bytes([0x80, 0x00])
+    assert [d for d in nmt if d[0] == 0x01] == [bytes([0x01, n]) for n in (1, 2, 3, 4)]
+    # The master's heartbeat: COB-ID 0x700 + 0x7F, one byte, 0x05 = OPERATIONAL (CiA 301
+    # §7.2.8.3.2); SYNC: COB-ID 0x080 without data (CiA 301 §7.2.5).
+    assert set(_data(wire, 0x77F)) == {b"\x05"}
+    assert _data(wire, 0x080) and set(_data(wire, 0x080)) == {b""}
+    # SDO download initiate, expedited (CiA 301 §7.2.4.3.3): 0x23 for 4 bytes, 0x2B for 2 bytes,
+    # then index LE, sub-index, data LE. 0x1016 sub 1 = master 0x7F, 500 ms; 0x1017 = producer ms.
+    sdo = _data(wire, 0x601)
+    assert bytes([0x23, 0x16, 0x10, 0x01, 0xF4, 0x01, 0x7F, 0x00]) in sdo
+    producer_ms = robot.can.heartbeat_producer_ms
+    assert bytes([0x2B, 0x17, 0x10, 0x00, producer_ms & 0xFF, producer_ms >> 8, 0x00, 0x00]) in sdo
+    # 0x6060 = 1 (profile position) is an expedited 1-byte download: command 0x2F.
+    assert bytes([0x2F, 0x60, 0x60, 0x00, 0x01, 0x00, 0x00, 0x00]) in sdo
+    # RPDO1 (COB-ID 0x200 + id) = controlword u16 LE + target i32 LE. Enabling walks CiA 402
+    # transitions 2, 3, 4: shutdown 0x0006, switch on 0x0007, enable operation 0x000F (CiA 402-2
+    # controlword command table; EPOS4 Firmware Specification, "Device Control"). The profile
+    # position set-point is bit 4 (new set-point) with bit 5 (change immediately): 0x003F, then
+    # 0x002F once the drive acknowledges; shutdown ends with disable voltage 0x0000.
+    controlwords = [int.from_bytes(d[0:2], "little") for d in _data(wire, 0x201)]
+    assert all(len(d) == 6 for d in _data(wire, 0x201))
+    assert controlwords[:3] == [0x0006, 0x0007, 0x000F]
+    handshake = controlwords.index(0x003F)
+    assert controlwords[handshake + 1] == 0x002F
+    assert controlwords[-1] == 0x0000
+    # TPDO1 (0x180 + id) the driver mapped: statusword u16 + position i32 + mode display i8; in
+    # OPERATION ENABLED the statusword reads 0x27 under mask 0x6F.
+    tpdo = _data(wire, 0x181)
+    assert tpdo and all(len(d) == 7 for d in tpdo)
+    assert any(int.from_bytes(d[0:2], "little") & 0x6F == 0x27 for d in tpdo)
