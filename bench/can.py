@@ -17,7 +17,6 @@ import math
 import statistics
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import replace
 from typing import Any
@@ -26,13 +25,12 @@ import can
 
 from bench.common import report
 from control_host.drivers.epos4 import Epos4Bus
+from shared_schema.devices.cia402 import SYNC_COB_ID, Obj, tpdo_cob_id
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.robot import JointSpec, Robot, load_robot
+from shared_schema.threads import Workers
 
-STATUSWORD = 0x6041
 BENCH_CONSUMER_MS = 500
-SYNC_COB_ID = 0x080
-TPDO1_COB_BASE = 0x180
 
 
 class Sniffer:
@@ -42,20 +40,18 @@ class Sniffer:
         self.bus = can.Bus(interface="socketcand", host=endpoint.host, port=endpoint.port,
                            channel=endpoint.channel)
         self.frames: list[tuple[float, int]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._workers = Workers("can-sniffer")
+        self._workers.start(self._run, "recv")
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             msg = self.bus.recv(timeout=0.1)
             if msg is not None:
                 self.frames.append((msg.timestamp, msg.arbitration_id))
 
     def close(self) -> None:
         """Stop recording and close the connection."""
-        self._stop.set()
-        self._thread.join(2.0)
+        self._workers.stop()
         self.bus.shutdown()
 
     def sync_to_tpdo_ms(self, node_id: int) -> list[float]:
@@ -65,7 +61,7 @@ class Sniffer:
         for stamp, can_id in self.frames:
             if can_id == SYNC_COB_ID:
                 last_sync = stamp
-            elif can_id == TPDO1_COB_BASE + node_id and last_sync is not None:
+            elif can_id == tpdo_cob_id(1, node_id) and last_sync is not None:
                 latencies.append((stamp - last_sync) * 1e3)
                 last_sync = None
         return latencies
@@ -107,7 +103,7 @@ def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> 
         rtt = []
         for _ in range(samples):
             t0 = time.perf_counter()
-            z.node.sdo.upload(STATUSWORD, 0)
+            z.node.sdo.upload(Obj.STATUSWORD, 0)
             rtt.append((time.perf_counter() - t0) * 1e3)
         rows.append(["SDO upload round trip", len(rtt), _pct(rtt, 0.5), _pct(rtt, 0.99), max(rtt), "ms"])
 

@@ -2,7 +2,7 @@
 
 The simulated drives live in this process and attach to a :class:`BusHub`; the control host
 reaches the same bus through python-can's ``socketcand`` interface, unchanged, exactly as it
-would reach a real ``socketcand`` daemon in front of a real CAN adapter (PROTOCOLS.md §4).
+would reach a real ``socketcand`` daemon in front of a real CAN adapter (docs/protocols.md §4).
 
 Wire protocol (RAW mode only, which is what python-can speaks):
 
@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import can
+
+from shared_schema.threads import Workers
 
 logger = logging.getLogger(__name__)
 
@@ -190,7 +192,6 @@ class _Client:
         self.max_backlog = max_backlog
         self.backlog: collections.deque[str] = collections.deque()
         self.wake = threading.Condition()
-        self.writer: threading.Thread | None = None
 
     def enqueue(self, text: str) -> bool:
         """Queue ``text`` for the writer thread; False if the client is gone or hopelessly behind."""
@@ -244,11 +245,10 @@ class SocketcandServer:
         self.port = port
         self.channel = channel
         self._listener: socket.socket | None = None
-        self._accept_thread: threading.Thread | None = None
-        self._threads: list[threading.Thread] = []
         self._clients: list[_Client] = []
         self._lock = threading.Lock()
-        self._stopping = threading.Event()
+        self._workers = Workers("socketcand", join_timeout_s=THREAD_JOIN_S)
+        self._workers.on_stop(self._close_all)
 
     def start(self) -> None:
         """Bind and listen; afterwards ``port`` is the real port."""
@@ -260,12 +260,13 @@ class SocketcandServer:
         listener.settimeout(0.2)
         self._listener = listener
         self.port = int(listener.getsockname()[1])
-        self._accept_thread = threading.Thread(target=self._accept_loop, name="socketcand-accept", daemon=True)
-        self._accept_thread.start()
+        self._workers.start(self._accept_loop, "accept")
 
     def stop(self) -> None:
         """Close the listener and every client; join the threads. Safe to call twice."""
-        self._stopping.set()
+        self._workers.stop()
+
+    def _close_all(self) -> None:
         if self._listener is not None:
             with contextlib.suppress(OSError):
                 self._listener.close()
@@ -273,10 +274,6 @@ class SocketcandServer:
             clients = list(self._clients)
         for client in clients:
             self._drop(client)
-        if self._accept_thread is not None:
-            self._accept_thread.join(THREAD_JOIN_S)
-        for thread in list(self._threads):
-            thread.join(THREAD_JOIN_S)
 
     @property
     def client_count(self) -> int:
@@ -286,7 +283,7 @@ class SocketcandServer:
 
     def _accept_loop(self) -> None:
         assert self._listener is not None
-        while not self._stopping.is_set():
+        while not self._workers.stopping:
             try:
                 sock, peer = self._listener.accept()
             except TimeoutError:
@@ -300,11 +297,11 @@ class SocketcandServer:
             client = _Client(sock, peer, self.max_backlog_frames)
             with self._lock:
                 self._clients.append(client)
-                self._threads = [t for t in self._threads if t.is_alive()]
-                thread = threading.Thread(target=self._serve, args=(client,),
-                                          name=f"socketcand-{peer[1]}", daemon=True)
-                self._threads.append(thread)
-            thread.start()
+            try:
+                self._workers.start(self._serve, str(peer[1]), client)
+            except RuntimeError:  # stopped between accept and here
+                self._drop(client)
+                return
 
     def _serve(self, client: _Client) -> None:
         try:
@@ -316,7 +313,7 @@ class SocketcandServer:
     def _read_loop(self, client: _Client) -> None:
         state = {"open": False, "raw": False}
         buffer = ""
-        while not self._stopping.is_set() and not client.closed:
+        while not self._workers.stopping and not client.closed:
             try:
                 chunk = client.sock.recv(RECV_CHUNK)
             except OSError:
@@ -375,10 +372,10 @@ class SocketcandServer:
                                client.peer, client.max_backlog)
                 self._drop(client)
 
-        client.writer = threading.Thread(target=client.drain, name=f"socketcand-tx-{client.peer[1]}", daemon=True)
-        with self._lock:
-            self._threads.append(client.writer)
-        client.writer.start()
+        try:
+            self._workers.start(client.drain, f"tx-{client.peer[1]}")
+        except RuntimeError:  # the server is stopping: this client will be dropped
+            return
         client.token = self.hub.subscribe(deliver)
 
     def _drop(self, client: _Client) -> None:
