@@ -339,16 +339,17 @@ class DriveBusEmulator:
         self._workers = Workers("epos4")
         self._started = False
 
-    def start(self) -> None:
-        """Listen on TCP, boot the four drives and start the motion thread."""
+    def start(self) -> DriveBusEmulator:
+        """Listen on TCP, boot the four drives and start the motion thread; returns the bus."""
         if self._started:
-            return
+            return self
         self._started = True
         self.server.start()
         self.port = self.server.port
         for drive in self.drives.values():
             drive.start()
         self._workers.start(self._run, "motion")
+        return self
 
     def stop(self) -> None:
         """Stop motion, drives and server; joins threads, closes sockets. Idempotent."""
@@ -361,8 +362,7 @@ class DriveBusEmulator:
         self.server.stop()
 
     def __enter__(self) -> DriveBusEmulator:
-        self.start()
-        return self
+        return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
