@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import json
-import threading
 import math
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
