@@ -11,11 +11,13 @@ boots with them as a commissioned drive would. docs/protocols.md §3.
 
 from __future__ import annotations
 
+import copy
+import functools
 from importlib import resources
 from typing import Any
 
 import canopen
-from canopen.objectdictionary import ODVariable
+from canopen.objectdictionary import ODArray, ODRecord, ODVariable
 
 from shared_schema.devices.cia402 import Obj, interpolation_period, rpm_per_unit_s
 from shared_schema.errors import ConfigError
@@ -46,11 +48,40 @@ def eds_text() -> str:
     return resources.files(__name__.rpartition(".")[0]).joinpath(EDS_NAME).read_text(encoding="ascii")
 
 
-def load_od(node_id: int) -> canopen.ObjectDictionary:
-    """The EPOS4 dictionary for ``node_id`` (``$NODEID`` COB-IDs resolved), EDS defaults only."""
+@functools.cache
+def _template() -> canopen.ObjectDictionary:
+    # Parsed once per process with node id 0: the EDS parse (configparser) costs tens of times
+    # more than copying the result, and a rig loads one dictionary per drive on each side.
     with resources.as_file(resources.files(__name__.rpartition(".")[0]).joinpath(EDS_NAME)) as path:
-        od = canopen.import_od(str(path), node_id=node_id)
+        return canopen.import_od(str(path), node_id=0)
+
+
+def _copy_for(var: ODVariable, node_id: int) -> ODVariable:
+    clone = copy.copy(var)
+    if var.relative and isinstance(var.default, int):  # "$NODEID+…" in the EDS (COB-IDs)
+        clone.default = var.default + node_id
+    return clone
+
+
+def load_od(node_id: int) -> canopen.ObjectDictionary:
+    """The EPOS4 dictionary for ``node_id`` (``$NODEID`` COB-IDs resolved), EDS defaults only.
+
+    Each call returns a dictionary of its own: writing a default into it changes no other."""
+    template = _template()
+    od = canopen.ObjectDictionary()  # type: ignore[no-untyped-call]
     od.node_id = node_id  # import_od sets it only from a [DeviceComissioning] section
+    od.device_information = template.device_information
+    od.comments = template.comments
+    for index in template:
+        entry: Any = template[index]
+        if isinstance(entry, ODVariable):
+            od.add_object(_copy_for(entry, node_id))
+            continue
+        group: ODRecord | ODArray = type(entry)(entry.name, entry.index)
+        group.storage_location = entry.storage_location
+        for subindex in entry:
+            group.add_member(_copy_for(entry[subindex], node_id))
+        od.add_object(group)
     return od
 
 
