@@ -62,11 +62,6 @@ def tpdo_cob_id(n: int, node_id: int) -> int:
     return TPDO_COB_BASE + PDO_COB_STEP * (n - 1) + node_id
 
 
-def pdo_entry(index: int, subindex: int, bits: int) -> int:
-    """A PDO mapping entry (0x16xx / 0x1Axx sub 1…8): ``index << 16 | sub << 8 | bits``."""
-    return index << 16 | subindex << 8 | bits
-
-
 class NmtCommand(enum.IntEnum):
     """NMT command specifiers (byte 0 of a frame on COB-ID 0x000), from ``canopen.nmt``."""
 
