@@ -8,13 +8,9 @@ for m and b. The result goes into the ``gravity`` section of the per-rig calibra
 
 from __future__ import annotations
 
-import json
-import math
-import os
-import tempfile
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +20,8 @@ from control_host.clock import Clock
 from control_host.config import ControlConfig
 from control_host.gravity import STANDARD_GRAVITY_M_S2, GravityModel, axial_reading_n, probe_axis_deg
 from control_host.rig_io import JointSpeeds, RigIO, pose_with
+from shared_schema.atomic import write_json_atomic
+from shared_schema.config import limits, load_dataclass, read_json_object
 from shared_schema.errors import ConfigError, DeviceTimeoutError, InputError
 from shared_schema.robot import Robot
 
@@ -37,12 +35,17 @@ DEFAULT_ORIENTATIONS_DEG: tuple[tuple[float, float], ...] = (
 
 @dataclass(frozen=True)
 class GravityCalibration:
-    """The fitted probe mass (kg), sensor bias (N) and the fit's RMS residual (N)."""
+    """The fitted probe mass (kg), sensor bias (N) and the fit's RMS residual (N).
 
-    probe_mass_kg: float
+    Also the calibration file's ``gravity`` section; a section written by hand needs only the
+    mass and the bias.
+    """
+
+    probe_mass_kg: float = field(metadata=limits(ge=0))
     bias_n: float
-    residual_rms_n: float
-    n_orientations: int
+    residual_rms_n: float = field(default=0.0, metadata=limits(ge=0))
+    n_orientations: int = field(default=0, metadata=limits(ge=0))
+    written_utc: str = ""
 
     def model(self) -> GravityModel:
         """The gravity model this calibration describes."""
@@ -113,39 +116,17 @@ def run_gravity_calibration(rig: RigIO, clock: Clock, config: ControlConfig, rob
 
 def read_calibration_file(path: str | Path) -> dict[str, Any]:
     """The whole calibration file as a dict ({} if it does not exist)."""
-    p = Path(path)
-    if not p.exists():
+    if not Path(path).exists():
         return {}
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"calibration file {p} unreadable: {exc}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"calibration file {p}: expected a JSON object")
-    return data
+    return read_json_object(path, "calibration file")
 
 
 def write_gravity_calibration(path: str | Path, calibration: GravityCalibration) -> None:
     """Store ``calibration`` in the ``gravity`` section of the file, atomically, keeping the rest."""
-    p = Path(path)
-    data = read_calibration_file(p)
-    data[GRAVITY_SECTION] = {
-        "probe_mass_kg": calibration.probe_mass_kg,
-        "bias_n": calibration.bias_n,
-        "residual_rms_n": calibration.residual_rms_n,
-        "n_orientations": calibration.n_orientations,
-        "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    }
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    data = read_calibration_file(path)
+    data[GRAVITY_SECTION] = {**asdict(calibration),
+                             "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    write_json_atomic(path, data)
 
 
 def load_gravity_model(config: ControlConfig, robot: Robot) -> GravityModel:
@@ -153,15 +134,8 @@ def load_gravity_model(config: ControlConfig, robot: Robot) -> GravityModel:
     if config.calibration_file is not None:
         section = read_calibration_file(config.calibration_file).get(GRAVITY_SECTION)
         if section is not None:
-            try:
-                mass = float(section["probe_mass_kg"])
-                bias = float(section["bias_n"])
-            except (KeyError, TypeError, ValueError) as exc:
-                raise ConfigError(f"calibration file {config.calibration_file}: bad gravity section "
-                                  f"({exc})") from None
-            if not (math.isfinite(mass) and math.isfinite(bias) and mass >= 0):
-                raise ConfigError(f"calibration file {config.calibration_file}: gravity values out of range")
-            return GravityModel(probe_mass_kg=mass, bias_n=bias)
+            where = f"calibration file {config.calibration_file}: bad gravity section"
+            return load_dataclass(GravityCalibration, section, where, prefix=f"{GRAVITY_SECTION}.").model()
     return GravityModel(probe_mass_kg=robot.probe_mass_kg, bias_n=0.0)
 
 

@@ -15,7 +15,10 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from types import TracebackType
 
 from control_host.drivers.cia402 import DriveState
 from control_host.drivers.epos4 import Epos4Bus
@@ -41,7 +44,7 @@ def _values(pose: JointPose) -> dict[str, float]:
 
 
 class HardwareRig:
-    """The rig behind its three drivers; ``close()`` disables the drives and closes every link."""
+    """The rig behind its three drivers; ``close()`` (or leaving ``with``) disables the drives and closes every link."""
 
     def __init__(self, config: ControlHostConfig, robot: Robot, ahrs_rate_hz: float = 100.0) -> None:
         self.robot = robot
@@ -53,12 +56,19 @@ class HardwareRig:
         try:
             self.bus.connect()
             self.bus.enable_all(reset_faults=True)
-            self.netft = NetFtDriver(config.netft.host, config.netft.rdt_port, config.netft.http_port)
-            self.ahrs = AhrsDriver(config.ahrs.port, config.ahrs.baudrate, rate_hz=ahrs_rate_hz)
+            self.netft = NetFtDriver.from_endpoint(config.netft)
+            self.ahrs = AhrsDriver.from_endpoint(config.ahrs, rate_hz=ahrs_rate_hz)
         except BaseException:
             self.close()
             raise
         self._pool = ThreadPoolExecutor(max_workers=len(JOINT_NAMES), thread_name_prefix="move")
+
+    def __enter__(self) -> HardwareRig:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ RigIO
 
@@ -146,3 +156,14 @@ class HardwareRig:
                 closer()
             except Exception as exc:  # close the others even if one link is already broken
                 log.warning("closing %s: %s", getattr(closer, "__self__", closer), exc)
+
+
+@contextmanager
+def open_hardware_rig(config: ControlHostConfig, robot: Robot, ahrs_rate_hz: float = 100.0) -> Iterator[HardwareRig]:
+    """``with open_hardware_rig(config, robot) as rig:`` — the connected, enabled rig, closed on exit.
+
+    ``ahrs_rate_hz`` is the attitude rate asked of the myAHRS+ (Hz). Leaving the block, normally
+    or by an exception, disables the drives and closes every link.
+    """
+    with HardwareRig(config, robot, ahrs_rate_hz=ahrs_rate_hz) as rig:
+        yield rig

@@ -16,7 +16,7 @@ from shared_schema.node import wait_for_tokens
 from shared_schema.transport import LOOPBACK_LISTEN, close_session, make_config, open_session
 
 HOST_WAIT_S = 15.0
-"""How long scan/stiffness wait for the hosts' liveliness tokens (DESIGN §6)."""
+"""How long scan/stiffness wait for the hosts' liveliness tokens (docs/cli.md)."""
 
 
 def add_connection_arguments(p: argparse.ArgumentParser) -> None:

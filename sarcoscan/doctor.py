@@ -10,6 +10,7 @@ from __future__ import annotations
 import struct
 import time
 from collections.abc import Callable
+from contextlib import closing
 from dataclasses import dataclass
 
 import canopen
@@ -69,21 +70,23 @@ def check_drives(config: ControlHostConfig, robot: Robot) -> list[Check]:
     return rows
 
 
+def _rate_hz(count: Callable[[], int]) -> float:
+    """How fast ``count()`` grows over ``SAMPLE_S`` seconds (records per second, Hz)."""
+    n0 = count()
+    time.sleep(SAMPLE_S)
+    return (count() - n0) / SAMPLE_S
+
+
 def check_netft(config: ControlHostConfig) -> Check:
     """Config XML and the achieved RDT rate."""
 
     def run() -> str:
-        drv = NetFtDriver(config.netft.host, config.netft.rdt_port, config.netft.http_port)
-        try:
+        with closing(NetFtDriver.from_endpoint(config.netft)) as drv:
             drv.wait_for_sample(2.0)
-            n0 = drv.stats.records
-            time.sleep(SAMPLE_S)
-            rate = (drv.stats.records - n0) / SAMPLE_S
+            rate = _rate_hz(lambda: drv.stats.records)
             c = drv.config
             return (f"{config.netft.host}: RDT {rate:.0f} Hz (configured {c.rdt_rate_hz}), "
                     f"counts/force {c.counts_per_force}, units {c.force_unit}/{c.torque_unit}")
-        finally:
-            drv.close()
 
     return _guard("Net F/T", run)
 
@@ -92,16 +95,11 @@ def check_ahrs(config: ControlHostConfig) -> Check:
     """Version and the achieved attitude rate."""
 
     def run() -> str:
-        drv = AhrsDriver(config.ahrs.port, config.ahrs.baudrate)
-        try:
+        with closing(AhrsDriver.from_endpoint(config.ahrs)) as drv:
             drv.wait_for_sample(2.0)
-            n0 = drv.stats.sentences
-            time.sleep(SAMPLE_S)
-            rate = (drv.stats.sentences - n0) / SAMPLE_S
+            rate = _rate_hz(lambda: drv.stats.sentences)
             v = drv.version
             return f"{config.ahrs.port}: {v.get('product', '?')} ver {v.get('ver', '?')}, {rate:.0f} Hz"
-        finally:
-            drv.close()
 
     return _guard("myAHRS+", run)
 
@@ -116,9 +114,7 @@ def check_probe(host: str, port: int) -> Check:
             first = client.get(timeout_s=3.0)
             if first is None:
                 raise SarcoscanError(f"{host}:{port} accepts connections but sends no IMAGE")
-            n0 = client.stats().frames_received
-            time.sleep(SAMPLE_S)
-            rate = (client.stats().frames_received - n0) / SAMPLE_S
+            rate = _rate_hz(lambda: client.stats().frames_received)
             h, w = first.image.shape
             return (f"{host}:{port} device {first.device_name!r}: {w}×{h} px, {first.axial_spacing_mm:.3f} × "
                     f"{first.lateral_spacing_mm:.3f} mm/px, {rate:.0f} fps")

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,8 +25,9 @@ import zenoh
 from sarcoscan import telemetry as tel
 from shared_schema import messages as m
 from shared_schema.keys import Keys
-from shared_schema.node import DecodeCounter, subscribe
+from shared_schema.node import Declarations, DecodeCounter, subscribe
 from shared_schema.robot import Robot, load_robot
+from shared_schema.threads import Workers
 
 log = logging.getLogger(__name__)
 
@@ -61,19 +61,20 @@ class ViewerBridge:
         self._last_depth = 0.0
         self._axial_mm = 0.0
         self._width_px = 0
-        self._stop = threading.Event()
+        # the logger drains the queue before it ends, which may take a while on a slow disk
+        self._workers = Workers("viewer", join_timeout_s=30.0)
+        self._stop = self._workers.stop_event
         k = self.keys
-        self._subs = [
-            subscribe(session, k.state, m.ControlState, self._enqueue, self.decode_errors),
-            subscribe(session, k.scan_status, m.ScanStatus, self._enqueue, self.decode_errors),
-            subscribe(session, k.surface, m.SurfaceSlice, self._enqueue, self.decode_errors),
-            subscribe(session, k.depth, m.DepthFrame, self._on_depth, self.decode_errors),
-            subscribe(session, k.us_frame, m.UsFrame, self._on_us, self.decode_errors),
-            subscribe(session, k.thickness, m.ThicknessMeasurement, self._enqueue, self.decode_errors),
-            subscribe(session, k.scan_result, m.ScanResult, self._enqueue, self.decode_errors),
-        ]
-        self._thread = threading.Thread(target=self._run, name="rerun-logger", daemon=True)
-        self._thread.start()
+        self._decls = Declarations(session, owner="viewer")
+        add, errors = self._decls.add, self.decode_errors
+        add(subscribe(session, k.state, m.ControlState, self._enqueue, errors))
+        add(subscribe(session, k.scan_status, m.ScanStatus, self._enqueue, errors))
+        add(subscribe(session, k.surface, m.SurfaceSlice, self._enqueue, errors))
+        add(subscribe(session, k.depth, m.DepthFrame, self._on_depth, errors))
+        add(subscribe(session, k.us_frame, m.UsFrame, self._on_us, errors))
+        add(subscribe(session, k.thickness, m.ThicknessMeasurement, self._enqueue, errors))
+        add(subscribe(session, k.scan_result, m.ScanResult, self._enqueue, errors))
+        self._workers.start(self._run, "rerun-logger")
 
     # Zenoh side: quick
     def _enqueue(self, msg: Any) -> None:
@@ -166,11 +167,6 @@ class ViewerBridge:
         """Undeclare, drain the queue, flush and close the recording (safe twice)."""
         if self._stop.is_set():
             return
-        for sub in self._subs:
-            try:
-                sub.undeclare()  # type: ignore[no-untyped-call]
-            except Exception as exc:  # the session may be closing already
-                log.debug("viewer undeclare: %s", exc)
-        self._stop.set()
-        self._thread.join(timeout=30.0)
+        self._decls.close()
+        self._workers.stop()
         self._close_recording()

@@ -1,47 +1,87 @@
-"""The rig's endpoints file (``sarcoscan rig --endpoints FILE``): where every device listens.
+"""Where each device is: one address type per device, and the rig's endpoints file.
 
-Written by the (simulated) rig once every emulator listens; read by the hosts and the CLI so
-they find every device and the Zenoh endpoint without further configuration (DESIGN §6).
+The same types serve the host config files (``[can]``, ``[netft]``, ``[ahrs]`` of the control
+host; the probe of the imaging host) and the endpoints file (``sarcoscan rig --endpoints
+FILE``), which the (simulated) rig writes once every emulator listens and the hosts and the CLI
+read to find every device and the Zenoh endpoint without further configuration (docs/cli.md).
+Defaults are the real rig's factory addresses.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from shared_schema.atomic import write_json_atomic
+from shared_schema.config import check_fields, extra_field, limits, load_dataclass, read_json_object
 from shared_schema.errors import ConfigError
+
+SOCKETCAND = "socketcand"
+"""python-can's interface for a CAN bus behind a socketcand daemon (the simulated rig's bus)."""
 
 
 @dataclass(frozen=True)
 class CanEndpoint:
-    interface: str
-    host: str
-    port: int
-    channel: str
-    node_ids: dict[str, int]
+    """A CAN bus as python-can opens it: ``socketcan`` + ``can0`` on the real rig, ``socketcand`` on the sim.
+
+    ``node_ids`` (joint → CANopen node id) is what the rig reports; the master takes its ids
+    from the robot description.
+    """
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = field(default=1_000_000, metadata=limits(gt=0))
+    host: str = ""
+    port: int = field(default=0, metadata=limits(ge=0, le=65535))
+    node_ids: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "CAN bus")
+        if self.interface == SOCKETCAND and not (self.host and self.port):
+            raise ConfigError("CAN bus: the socketcand interface needs a host and a port")
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for python-can's ``can.Bus`` and canopen's ``Network.connect`` (one builder)."""
+        kwargs: dict[str, Any] = {"interface": self.interface, "channel": self.channel}
+        if self.interface == SOCKETCAND:
+            # tcp_tune: python-can sets TCP_NODELAY and TCP_QUICKACK on the link (docs/library-notes.md §3)
+            kwargs.update(host=self.host, port=self.port, tcp_tune=True)
+        else:
+            kwargs["bitrate"] = self.bitrate
+        return kwargs
 
 
 @dataclass(frozen=True)
 class NetFtEndpoint:
-    host: str
-    rdt_port: int
-    http_port: int
+    """An ATI Net F/T box: RDT over UDP, its configuration over HTTP (192.168.1.1 is ATI's factory address)."""
+
+    host: str = "192.168.1.1"
+    rdt_port: int = field(default=49152, metadata=limits(gt=0, le=65535))
+    http_port: int = field(default=80, metadata=limits(gt=0, le=65535))
 
 
 @dataclass(frozen=True)
 class AhrsEndpoint:
-    port: str
-    baudrate: int
+    """The myAHRS+ serial port (a pty on the simulated rig)."""
+
+    port: str = "/dev/ttyACM0"
+    baudrate: int = field(default=115200, metadata=limits(gt=0))
 
 
 @dataclass(frozen=True)
 class IgtlEndpoint:
-    host: str
-    port: int
+    """An OpenIGTLink server sending the ultrasound IMAGE messages (PlusServer, or the rig)."""
+
+    host: str = "127.0.0.1"
+    port: int = field(default=18944, metadata=limits(gt=0, le=65535))
+
+
+@dataclass(frozen=True)
+class ZenohListen:
+    """The endpoints file's ``zenoh`` object: where the rig's Zenoh peer listens."""
+
+    listen: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -55,10 +95,10 @@ class RigEndpoints:
     ahrs: AhrsEndpoint
     igtl: IgtlEndpoint
     pid: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict, metadata=extra_field())
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON object of DESIGN §6."""
+        """The JSON object of the endpoints file (docs/cli.md)."""
         return {
             "rig_id": self.rig_id,
             "pid": self.pid,
@@ -71,37 +111,18 @@ class RigEndpoints:
         }
 
     def write(self, path: str | Path) -> None:
-        """Write atomically (readers never see a half-written file)."""
-        target = Path(path)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(self.to_json(), fh, indent=2)
-            fh.write("\n")
-        os.replace(tmp, target)
+        """Write atomically and durably (readers never see a half-written file)."""
+        write_json_atomic(path, self.to_json())
 
 
 def load_endpoints(path: str | Path) -> RigEndpoints:
-    """Read an endpoints file; ConfigError (one clear line) if it is missing or malformed."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"cannot read endpoints file {path}: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"endpoints file {path} is not JSON: {exc.msg} at line {exc.lineno}") from None
-    try:
-        can = data["can"]
-        return RigEndpoints(
-            rig_id=str(data["rig_id"]),
-            pid=int(data.get("pid", 0)),
-            zenoh_listen=tuple(str(e) for e in data["zenoh"]["listen"]),
-            can=CanEndpoint(interface=str(can["interface"]), host=str(can["host"]), port=int(can["port"]),
-                            channel=str(can["channel"]),
-                            node_ids={str(k): int(v) for k, v in dict(can["node_ids"]).items()}),
-            netft=NetFtEndpoint(host=str(data["netft"]["host"]), rdt_port=int(data["netft"]["rdt_port"]),
-                                http_port=int(data["netft"]["http_port"])),
-            ahrs=AhrsEndpoint(port=str(data["ahrs"]["port"]), baudrate=int(data["ahrs"]["baudrate"])),
-            igtl=IgtlEndpoint(host=str(data["igtl"]["host"]), port=int(data["igtl"]["port"])),
-        )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ConfigError(f"endpoints file {path} is missing or has a bad field: {exc}") from None
+    """Read an endpoints file; ConfigError (one line naming the file and key) if missing or malformed.
+
+    Keys beyond the devices (``phantom``, ``truth_log``, …) are kept in ``extra``.
+    """
+    where = f"endpoints file {path}"
+    data = read_json_object(path, "endpoints file")
+    if "zenoh" not in data:
+        raise ConfigError(f"{where}: missing zenoh")
+    zenoh = load_dataclass(ZenohListen, data.pop("zenoh"), where, prefix="zenoh.")
+    return load_dataclass(RigEndpoints, data, where, zenoh_listen=zenoh.listen)

@@ -1,9 +1,10 @@
 """Typed Zenoh endpoints: publishers that number and stamp, subscribers and services that decode.
 
-The wire rules of DESIGN §3 in one place: every message is stamped with a per-publisher
+The wire rules of docs/architecture.md in one place: every message is stamped with a per-publisher
 sequence number and ``stamp_ns``; a receiver that cannot decode a payload logs it, counts it
 and carries on; a service replies with an encoded message or an error reply whose text says
 what was wrong. Callbacks run on Zenoh's threads: they must be quick and never block.
+:class:`Declarations` owns what a process declares and undeclares it, last first, on exit.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from types import TracebackType
+from typing import Any, Protocol, TypeVar
 
 import zenoh
 
@@ -27,6 +29,15 @@ log = logging.getLogger(__name__)
 
 M = TypeVar("M", bound=Message)
 R = TypeVar("R", bound=Message)
+
+
+class Undeclarable(Protocol):
+    """Anything Zenoh lets one undeclare: subscribers, queryables, publishers, liveliness tokens."""
+
+    def undeclare(self) -> None: ...
+
+
+D = TypeVar("D", bound=Undeclarable)
 
 
 def now_ns() -> int:
@@ -182,3 +193,55 @@ def serve_in_thread(session: zenoh.Session, key: str, request_type: type[M], han
         threading.Thread(target=reply_to, args=(query,), name=f"{name}-query", daemon=True).start()
 
     return session.declare_queryable(key, on_query)
+
+
+class Declarations:
+    """What one owner declared on a session, undeclared in reverse order on ``close`` (or leaving ``with``).
+
+    ``self._sub = decls.add(subscribe(...))`` keeps the declaration and returns it. Closing is
+    idempotent; a declaration that cannot be undeclared is logged, never raised, so the rest
+    are still undeclared: at debug level when the session is already closed (Zenoh dropped
+    everything with it), as a warning otherwise. Undeclare before closing the session: a
+    callback subscriber left declared keeps Zenoh's threads alive at interpreter exit.
+    """
+
+    def __init__(self, session: zenoh.Session | None = None, owner: str = "zenoh") -> None:
+        self.session = session
+        self.owner = owner
+        self._items: list[Undeclarable] = []
+        self._lock = threading.Lock()
+
+    def add(self, declaration: D) -> D:
+        """Keep ``declaration`` to undeclare it on close; returns it."""
+        with self._lock:
+            self._items.append(declaration)
+        return declaration
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def close(self) -> None:
+        """Undeclare everything, the last declared first (safe to call twice)."""
+        with self._lock:
+            items, self._items = self._items, []
+        for item in reversed(items):
+            try:
+                item.undeclare()
+            except Exception as exc:  # already gone with the session, or a peer that vanished
+                level = logging.DEBUG if self._session_closed() else logging.WARNING
+                log.log(level, "%s: undeclare %s: %s", self.owner, type(item).__name__, exc)
+
+    def _session_closed(self) -> bool:
+        if self.session is None:
+            return True
+        try:
+            return bool(self.session.is_closed())  # type: ignore[no-untyped-call]
+        except Exception:  # a session in the middle of closing may refuse even this question
+            return True
+
+    def __enter__(self) -> Declarations:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()

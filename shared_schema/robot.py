@@ -9,17 +9,20 @@ model.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
-from dataclasses import MISSING, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from shared_schema.config import limits, load_dataclass, one_of, parse_toml, read_toml
 from shared_schema.errors import ConfigError
 
 JOINT_NAMES: tuple[str, ...] = ("z", "theta", "r", "psi")
 """The four joints in their nesting order (Z carries θ carries r carries ψ)."""
+
+_POSITIVE = limits(gt=0)
+_NON_NEGATIVE = limits(ge=0)
 
 
 @dataclass(frozen=True)
@@ -27,17 +30,17 @@ class JointSpec:
     """One joint: limits and resolution in joint units (mm or deg), and its drive wiring."""
 
     name: str
-    unit: str
+    unit: str = field(metadata=one_of("mm", "deg"))
     min: float
     max: float
     home: float
-    resolution: float
-    node_id: int
-    encoder_quadcounts: int
-    gear_ratio: float
-    units_per_output_turn: float
-    max_velocity: float
-    max_accel: float
+    resolution: float = field(metadata=_POSITIVE)
+    node_id: int = field(metadata=limits(ge=1, le=127))      # CANopen node ids 1 … 127
+    encoder_quadcounts: int = field(metadata=_POSITIVE)
+    gear_ratio: float = field(metadata=_POSITIVE)
+    units_per_output_turn: float = field(metadata=_POSITIVE)
+    max_velocity: float = field(metadata=_POSITIVE)
+    max_accel: float = field(metadata=_POSITIVE)
 
     @property
     def counts_per_unit(self) -> float:
@@ -70,16 +73,16 @@ class CameraSpec:
     """The fixed RGB-D camera: pose in robot coordinates and pinhole intrinsics from its FOV."""
 
     position_mm: tuple[float, float, float]
-    rotation: tuple[tuple[float, float, float], ...]
-    width_px: int
-    height_px: int
-    hfov_deg: float
-    vfov_deg: float
-    min_range_mm: float
-    max_range_mm: float
+    rotation: tuple[tuple[float, float, float], ...]  # three rows
+    width_px: int = field(metadata=_POSITIVE)
+    height_px: int = field(metadata=_POSITIVE)
+    hfov_deg: float = field(metadata=limits(gt=0, lt=180))
+    vfov_deg: float = field(metadata=limits(gt=0, lt=180))
+    min_range_mm: float = field(metadata=_POSITIVE)
+    max_range_mm: float = field(metadata=_POSITIVE)
     # calibrated intrinsics (docs/camera-calibration.md); unset = derived from the FOV
-    calibrated_fx_px: float | None = None
-    calibrated_fy_px: float | None = None
+    calibrated_fx_px: float | None = field(default=None, metadata=_POSITIVE)
+    calibrated_fy_px: float | None = field(default=None, metadata=_POSITIVE)
     calibrated_cx_px: float | None = None
     calibrated_cy_px: float | None = None
 
@@ -123,31 +126,31 @@ class CameraSpec:
 class CanSpec:
     """CAN bus timing shared by the master and the drives."""
 
-    bitrate: int
-    sync_period_ms: float
-    heartbeat_producer_ms: int
-    master_heartbeat_ms: int
-    heartbeat_consumer_ms: int
+    bitrate: int = field(metadata=_POSITIVE)
+    sync_period_ms: float = field(metadata=_POSITIVE)
+    heartbeat_producer_ms: int = field(metadata=_NON_NEGATIVE)   # 0: off (CiA 301)
+    master_heartbeat_ms: int = field(metadata=_NON_NEGATIVE)
+    heartbeat_consumer_ms: int = field(metadata=_NON_NEGATIVE)
 
 
 @dataclass(frozen=True)
 class NetFtSpec:
     """The ATI Nano17 behind a Net F/T box."""
 
-    counts_per_force: int
-    counts_per_torque: int
-    rdt_rate_hz: int
-    force_resolution_n: float
-    force_range_n: float
+    counts_per_force: int = field(metadata=_POSITIVE)
+    counts_per_torque: int = field(metadata=_POSITIVE)
+    rdt_rate_hz: int = field(metadata=_POSITIVE)
+    force_resolution_n: float = field(metadata=_POSITIVE)
+    force_range_n: float = field(metadata=_POSITIVE)
 
 
 @dataclass(frozen=True)
 class AhrsSpec:
     """The myAHRS+ on the roll frame."""
 
-    baudrate: int
-    rate_hz: int
-    resolution_deg: float
+    baudrate: int = field(metadata=_POSITIVE)
+    rate_hz: int = field(metadata=_POSITIVE)
+    resolution_deg: float = field(metadata=_POSITIVE)
 
 
 @dataclass(frozen=True)
@@ -155,10 +158,10 @@ class Robot:
     """The whole rig description."""
 
     name: str
-    arch_radius_mm: float
-    probe_offset_mm: float
-    probe_aperture_mm: float
-    probe_mass_kg: float
+    arch_radius_mm: float = field(metadata=_POSITIVE)
+    probe_offset_mm: float = field(metadata=_NON_NEGATIVE)
+    probe_aperture_mm: float = field(metadata=_POSITIVE)
+    probe_mass_kg: float = field(metadata=_NON_NEGATIVE)
     joints: Mapping[str, JointSpec]
     camera: CameraSpec
     can: CanSpec
@@ -180,70 +183,48 @@ class Robot:
         return replace(self, probe_offset_mm=probe_offset_mm)
 
 
-def _section(data: Mapping[str, Any], key: str, where: str) -> Mapping[str, Any]:
-    value = data.get(key)
-    if not isinstance(value, Mapping):
-        raise ConfigError(f"{where}: missing table [{key}]")
-    return value
+@dataclass(frozen=True)
+class _RobotFile:
+    """The file's layout: ``name``, ``[geometry]`` (the Robot's own numbers), ``[joints.<name>]`` and the devices."""
 
-
-def _build(cls: type[Any], table: Mapping[str, Any], where: str, **extra: Any) -> Any:
-    fields = {n: f for n, f in cls.__dataclass_fields__.items() if n not in extra and n != "source"}
-    optional = {n for n, f in fields.items() if f.default is not MISSING}
-    missing = [n for n in fields if n not in table and n not in optional]
-    if missing:
-        raise ConfigError(f"{where}: missing {', '.join(missing)}")
-    unknown = [k for k in table if k not in fields]
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}")
-    kwargs = {n: table[n] for n in fields if n in table}
-    for n, v in kwargs.items():
-        if isinstance(v, list):
-            kwargs[n] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
-    return cls(**kwargs, **extra)
+    geometry: Mapping[str, Any]
+    joints: Mapping[str, Mapping[str, Any]]
+    camera: CameraSpec
+    can: CanSpec
+    netft: NetFtSpec
+    ahrs: AhrsSpec
+    name: str = "rig"
 
 
 def robot_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> Robot:
-    """Build a :class:`Robot` from parsed TOML data; raises ``ConfigError`` naming what is wrong."""
-    geometry = _section(data, "geometry", source)
-    joints_table = _section(data, "joints", source)
+    """Build a :class:`Robot` from parsed TOML data; raises ``ConfigError`` naming the file and key."""
+    layout = load_dataclass(_RobotFile, data, source)
+    unknown = [j for j in layout.joints if j not in JOINT_NAMES]
+    missing = [j for j in JOINT_NAMES if j not in layout.joints]
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {', '.join('joints.' + j for j in unknown)} "
+                          f"(the joints are {', '.join(JOINT_NAMES)})")
+    if missing:
+        raise ConfigError(f"{source}: missing {', '.join('joints.' + j for j in missing)}")
+    if len(layout.camera.rotation) != 3:
+        raise ConfigError(f"{source}: camera.rotation must have 3 rows, got {len(layout.camera.rotation)}")
     joints: dict[str, JointSpec] = {}
     for name in JOINT_NAMES:
-        joints[name] = _build(JointSpec, _section(joints_table, name, f"{source} [joints]"),
-                              f"{source} [joints.{name}]", name=name)
-        spec = joints[name]
+        spec = load_dataclass(JointSpec, layout.joints[name], source, prefix=f"joints.{name}.", name=name)
         if not spec.min < spec.max:
-            raise ConfigError(f"{source} [joints.{name}]: min must be below max")
+            raise ConfigError(f"{source}: joints.{name}: min must be below max")
         if not spec.contains(spec.home):
-            raise ConfigError(f"{source} [joints.{name}]: home {spec.home} outside [{spec.min}, {spec.max}]")
-    return Robot(
-        name=str(data.get("name", "rig")),
-        arch_radius_mm=float(geometry["arch_radius_mm"]),
-        probe_offset_mm=float(geometry["probe_offset_mm"]),
-        probe_aperture_mm=float(geometry["probe_aperture_mm"]),
-        probe_mass_kg=float(geometry["probe_mass_kg"]),
-        joints=joints,
-        camera=_build(CameraSpec, _section(data, "camera", source), f"{source} [camera]"),
-        can=_build(CanSpec, _section(data, "can", source), f"{source} [can]"),
-        netft=_build(NetFtSpec, _section(data, "netft", source), f"{source} [netft]"),
-        ahrs=_build(AhrsSpec, _section(data, "ahrs", source), f"{source} [ahrs]"),
-        source=source,
-    )
+            raise ConfigError(f"{source}: joints.{name}.home {spec.home} outside [{spec.min}, {spec.max}]")
+        joints[name] = spec
+    return load_dataclass(Robot, layout.geometry, source, prefix="geometry.", name=layout.name, joints=joints,
+                          camera=layout.camera, can=layout.can, netft=layout.netft, ahrs=layout.ahrs,
+                          source=source)
 
 
 def load_robot(path: str | Path | None = None) -> Robot:
     """Load a robot description (TOML); ``None`` loads the shipped ``robot.toml``."""
     if path is None:
-        text = resources.files("shared_schema").joinpath("robot.toml").read_text(encoding="utf-8")
         source = "shared_schema/robot.toml"
-    else:
-        try:
-            text = Path(path).read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot read robot description {path}: {exc.strerror}") from None
-        source = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML ({exc})") from None
-    return robot_from_mapping(data, source)
+        text = resources.files("shared_schema").joinpath("robot.toml").read_text(encoding="utf-8")
+        return robot_from_mapping(parse_toml(text, source), source)
+    return robot_from_mapping(read_toml(path, "robot description"), str(path))

@@ -1,4 +1,4 @@
-"""Opening Zenoh sessions the one way sarcoscan does (DESIGN §3, TECH-NOTES §1).
+"""Opening Zenoh sessions the one way sarcoscan does (docs/architecture.md, docs/library-notes.md §1).
 
 Every process opens a *peer* session that listens on its own endpoint (loopback, a free port,
 unless configured) and connects to the endpoints it is given. Multicast scouting is always off;
@@ -11,13 +11,14 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import zenoh
 
 from shared_schema.codec import encode
+from shared_schema.config import load_dataclass, path_field
 from shared_schema.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -37,9 +38,9 @@ def make_config(listen: Iterable[str] = (LOOPBACK_LISTEN,), connect: Iterable[st
         try:
             conf = zenoh.Config.from_json5(Path(config_file).read_text(encoding="utf-8"))
         except OSError as exc:
-            raise ConfigError(f"cannot read Zenoh config {config_file}: {exc.strerror}") from None
+            raise ConfigError(f"cannot read Zenoh config {config_file}: {exc.strerror}") from exc
         except Exception as exc:  # zenoh raises ZError for bad JSON5
-            raise ConfigError(f"Zenoh config {config_file} is invalid: {exc}") from None
+            raise ConfigError(f"Zenoh config {config_file} is invalid: {exc}") from exc
     else:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps("peer"))
@@ -62,7 +63,7 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(conf)
     except Exception as exc:
-        raise ConfigError(f"cannot open Zenoh session: {exc}") from None
+        raise ConfigError(f"cannot open Zenoh session: {exc}") from exc
 
 
 def close_session(session: zenoh.Session) -> None:
@@ -99,7 +100,7 @@ def listen_endpoints(session: zenoh.Session) -> list[str]:
 class ZenohSettings:
     """A host's Zenoh settings: an optional JSON5 file, where it listens, what it connects to."""
 
-    config_file: str = ""
+    config_file: str = field(default="", metadata=path_field())
     listen: tuple[str, ...] = (LOOPBACK_LISTEN,)
     connect: tuple[str, ...] = ()
 
@@ -114,21 +115,14 @@ class ZenohSettings:
 
 
 def zenoh_settings_from_table(table: Any, where: str, base_dir: Path | None = None) -> ZenohSettings:
-    """Parse a host config's ``[zenoh]`` table (``config_file``, ``listen``, ``connect``)."""
+    """Parse a host config's ``[zenoh]`` table (``config_file``, ``listen``, ``connect``).
+
+    A relative ``config_file`` is resolved against ``base_dir`` (the host config's folder); with
+    a config file and no ``listen`` here, the file's own listen endpoints apply.
+    """
     if table is None:
         return ZenohSettings()
-    if not isinstance(table, Mapping):
-        raise ConfigError(f"{where}: [zenoh] must be a table")
-    unknown = set(table) - {"config_file", "listen", "connect"}
-    if unknown:
-        raise ConfigError(f"{where}: unknown [zenoh] key(s) {', '.join(sorted(unknown))}")
-    config_file = str(table.get("config_file", ""))
-    if config_file and base_dir is not None and not Path(config_file).is_absolute():
-        config_file = str(base_dir / config_file)
-    # a config file brings its own endpoints unless the table names them
-    default_listen: list[str] = [] if config_file else [LOOPBACK_LISTEN]
-    listen, connect = table.get("listen", default_listen), table.get("connect", [])
-    if not isinstance(listen, list) or not isinstance(connect, list):
-        raise ConfigError(f"{where}: [zenoh] listen and connect must be lists of endpoints")
-    return ZenohSettings(config_file=config_file, listen=tuple(str(e) for e in listen),
-                         connect=tuple(str(e) for e in connect))
+    settings = load_dataclass(ZenohSettings, table, where, prefix="zenoh.", base_dir=base_dir)
+    if settings.config_file and "listen" not in table:
+        settings = replace(settings, listen=())
+    return settings

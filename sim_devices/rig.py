@@ -26,6 +26,7 @@ from shared_schema.endpoints import RigEndpoints
 from shared_schema.errors import ConfigError, InputError, SchemaError
 from shared_schema.keys import DEFAULT_RIG_ID, Keys, check_rig_id
 from shared_schema.messages import Ack, FaultInjection
+from shared_schema.node import Declarations
 from shared_schema.robot import Robot, load_robot
 from shared_schema.transport import ENCODING, close_session, listen_endpoints, make_config, open_session
 from sim_devices.emulators.astra import AstraEmulator
@@ -87,7 +88,7 @@ class Rig:
         self.ahrs: AhrsEmulator | None = None
         self.igtl: IgtlEmulator | None = None
         self.astra: AstraEmulator | None = None
-        self._queryable: zenoh.Queryable[None] | None = None
+        self._decls = Declarations(owner="rig")
         self.endpoints: RigEndpoints | None = None
 
     def __enter__(self) -> Rig:
@@ -106,11 +107,12 @@ class Rig:
         try:
             return self._start()
         except OSError as exc:
-            raise ConfigError(f"cannot start the rig on {self.options.bind}: {exc}") from None
+            raise ConfigError(f"cannot start the rig on {self.options.bind}: {exc}") from exc
 
     def _start(self) -> RigEndpoints:
         o = self.options
         self.session = open_session(make_config(listen=[zenoh_listen_endpoint(o.bind)]))
+        self._decls.session = self.session
         self.drives = DriveBusEmulator(o.robot, host=o.bind, port=0, speed_scale=o.speed_scale)
         self.drives.start()
         if o.truth_log_path is not None:
@@ -126,7 +128,7 @@ class Rig:
         self.igtl.start()
         self.astra = AstraEmulator(o.robot, self.world.phantom, self.session, o.rig_id, fps=o.astra_fps)
         self.astra.start()
-        self._queryable = self.session.declare_queryable(self.keys.sim_fault, self._on_fault_query)
+        self._decls.add(self.session.declare_queryable(self.keys.sim_fault, self._on_fault_query))
         listen = tuple(listen_endpoints(self.session))
         self.endpoints = RigEndpoints(
             rig_id=o.rig_id, zenoh_listen=listen, can=self.drives.endpoint(), netft=self.netft.endpoint(),
@@ -142,9 +144,7 @@ class Rig:
     def stop(self) -> None:
         """Stop everything in reverse order; the Zenoh session is closed last (safe to call twice)."""
         try:
-            if self._queryable is not None:
-                _stop_quietly("fault queryable", self._queryable.undeclare)
-                self._queryable = None
+            self._decls.close()
             for name, device in (("astra", self.astra), ("igtl", self.igtl), ("ahrs", self.ahrs),
                                  ("netft", self.netft), ("world", self.world), ("truth log", self.truth),
                                  ("drives", self.drives)):

@@ -1,4 +1,4 @@
-"""``sarcoscan rig``: run the simulated rig until SIGINT/SIGTERM (DESIGN §6)."""
+"""``sarcoscan rig``: run the simulated rig until SIGINT/SIGTERM (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from sim_devices.world.phantom import load_phantom, shipped_phantoms
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of DESIGN §6 (plus ``--robot``)."""
+    """The options of docs/cli.md (plus ``--robot``)."""
     p.add_argument("--phantom", metavar="FILE.toml|NAME",
                    help=f"phantom file or shipped name ({', '.join(shipped_phantoms())}; default ham_gelatin)")
     p.add_argument("--rig-id", default=DEFAULT_RIG_ID, help="rig id in every Zenoh key (default rig0)")

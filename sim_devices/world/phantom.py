@@ -8,8 +8,8 @@ ellipse it is exact at the four vertices and a close approximation elsewhere (th
 of an ellipse is not an ellipse). Truth, contact and the ultrasound beam profiles all use this
 one definition, so they agree with each other by construction.
 
-The phantom file format is DESIGN §6 (TOML); :func:`load_phantom` reads it. Optional extras
-beyond DESIGN §6: ``table_y_mm`` (the table under it, default: touching its lowest point) and
+The phantom file format is in docs/cli.md (TOML); :func:`load_phantom` reads it. Optional extras
+beyond the basic keys: ``table_y_mm`` (the table under it, default: touching its lowest point) and
 ``skin_modulus_rel``, ``fat_modulus_rel``, ``muscle_modulus_rel`` (how a push divides between
 the layers, see ``tissue.py``).
 """
@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import enum
 import math
-import tomllib
-from dataclasses import dataclass, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from shared_schema.config import check_fields, check_value, limits, load_dataclass, parse_toml, read_toml
 from shared_schema.errors import ConfigError
 from sim_devices.world.interfaces import Tissue
 
@@ -43,6 +44,9 @@ _PHANTOMS_PACKAGE = "sim_devices.world"
 _PHANTOMS_DIR = "phantoms"
 
 FloatArray = npt.NDArray[np.float64]
+
+_POSITIVE = limits(gt=0)
+_NON_NEGATIVE = limits(ge=0)
 
 
 class Shape(enum.StrEnum):
@@ -75,18 +79,19 @@ class Phantom:
     shape: Shape
     center_x_mm: float
     center_y_mm: float
-    semi_x_mm: float
-    semi_y_mm: float
-    length_mm: float
+    semi_x_mm: float = field(metadata=_POSITIVE)
+    semi_y_mm: float = field(metadata=_POSITIVE)
+    length_mm: float = field(metadata=_POSITIVE)
     z_center_mm: float
-    stiffness_n_per_mm: float
-    fat_mm: float
-    muscle_mm: float
-    skin_mm: float = DEFAULT_SKIN_MM
-    table_y_mm: float | None = None   # the table it rests on; None = touching its lowest point
-    skin_modulus_rel: float = DEFAULT_MODULUS_REL["skin"]
-    fat_modulus_rel: float = DEFAULT_MODULUS_REL["fat"]
-    muscle_modulus_rel: float = DEFAULT_MODULUS_REL["muscle"]
+    stiffness_n_per_mm: float = field(metadata=_POSITIVE)
+    fat_mm: float = field(metadata=_NON_NEGATIVE)
+    muscle_mm: float = field(metadata=_NON_NEGATIVE)
+    skin_mm: float = field(default=DEFAULT_SKIN_MM, metadata=_NON_NEGATIVE)
+    # the table it rests on; None = touching its lowest point
+    table_y_mm: float | None = None
+    skin_modulus_rel: float = field(default=DEFAULT_MODULUS_REL["skin"], metadata=_POSITIVE)
+    fat_modulus_rel: float = field(default=DEFAULT_MODULUS_REL["fat"], metadata=_POSITIVE)
+    muscle_modulus_rel: float = field(default=DEFAULT_MODULUS_REL["muscle"], metadata=_POSITIVE)
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -274,83 +279,42 @@ def _ellipse_root(r0: float, z0: float, z1: float, g: float) -> float:
 
 # ---------------------------------------------------------------------- validation and loading
 
-_REQUIRED = ("name", "shape", "center_x_mm", "center_y_mm", "length_mm", "z_center_mm",
-             "stiffness_n_per_mm", "fat_mm", "muscle_mm")
-_MODULI = ("skin_modulus_rel", "fat_modulus_rel", "muscle_modulus_rel")
-_OPTIONAL = ("radius_mm", "semi_x_mm", "semi_y_mm", "skin_mm", "table_y_mm", *_MODULI)
-
-
 def _validate(p: Phantom) -> None:
-    where = p.source or p.name
+    """What no single field says: each field's own type and range is declared on it (shared_schema.config)."""
+    where = f"phantom {p.source or p.name}"
     if not isinstance(p.shape, Shape):
-        raise ConfigError(f"phantom {where}: shape must be a Shape (cylinder or ellipse), got {p.shape!r}")
-    for name in ("center_x_mm", "center_y_mm", "semi_x_mm", "semi_y_mm", "length_mm", "z_center_mm",
-                 "stiffness_n_per_mm", "skin_mm", "fat_mm", "muscle_mm", *_MODULI):
-        value = getattr(p, name)
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise ConfigError(f"phantom {where}: {name} must be a finite number, got {value!r}")
-    if p.table_y_mm is not None and not math.isfinite(p.table_y_mm):
-        raise ConfigError(f"phantom {where}: table_y_mm must be finite")
-    for name in ("semi_x_mm", "semi_y_mm", "length_mm", "stiffness_n_per_mm", *_MODULI):
-        if getattr(p, name) <= 0.0:
-            raise ConfigError(f"phantom {where}: {name} must be > 0, got {getattr(p, name)}")
-    for name in ("skin_mm", "fat_mm", "muscle_mm"):
-        if getattr(p, name) < 0.0:
-            raise ConfigError(f"phantom {where}: {name} must be >= 0, got {getattr(p, name)}")
+        raise ConfigError(f"{where}: shape must be a Shape (cylinder or ellipse), got {p.shape!r}")
+    check_fields(p, where)
     if p.shape is Shape.CYLINDER and p.semi_x_mm != p.semi_y_mm:
-        raise ConfigError(f"phantom {where}: a cylinder has one radius (semi_x_mm == semi_y_mm)")
+        raise ConfigError(f"{where}: a cylinder has one radius (semi_x_mm == semi_y_mm)")
     if p.soft_mm >= min(p.semi_x_mm, p.semi_y_mm):
-        raise ConfigError(f"phantom {where}: skin + fat + muscle = {p.soft_mm} mm leaves no bone inside "
+        raise ConfigError(f"{where}: skin + fat + muscle = {p.soft_mm} mm leaves no bone inside "
                           f"semi-axes {p.semi_x_mm} x {p.semi_y_mm} mm")
     if p.table_y_mm is not None and p.table_y_mm > p.center_y_mm - p.semi_y_mm + 1e-9:
-        raise ConfigError(f"phantom {where}: table_y_mm {p.table_y_mm} cuts through the phantom "
+        raise ConfigError(f"{where}: table_y_mm {p.table_y_mm} cuts through the phantom "
                           f"(lowest point y = {p.center_y_mm - p.semi_y_mm:.2f} mm)")
     if not p.name:
-        raise ConfigError(f"phantom {where}: name must not be empty")
+        raise ConfigError(f"{where}: name must not be empty")
 
 
-def _number(table: dict[str, Any], key: str, where: str) -> float:
-    value = table[key]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(f"phantom {where}: {key} must be a number, got {value!r}")
-    return float(value)
+def phantom_from_mapping(table: Mapping[str, Any], source: str = "<mapping>") -> Phantom:
+    """Build a :class:`Phantom` from parsed TOML (docs/cli.md keys); ConfigError names what is wrong.
 
-
-def phantom_from_mapping(table: dict[str, Any], source: str = "<mapping>") -> Phantom:
-    """Build a :class:`Phantom` from parsed TOML (DESIGN §6 keys); ConfigError names what is wrong."""
-    unknown = sorted(set(table) - set(_REQUIRED) - set(_OPTIONAL))
-    if unknown:
-        raise ConfigError(f"phantom {source}: unknown key(s) {', '.join(unknown)}")
-    missing = [k for k in _REQUIRED if k not in table]
-    if missing:
-        raise ConfigError(f"phantom {source}: missing {', '.join(missing)}")
-    try:
-        shape = Shape(table["shape"])
-    except ValueError:
-        raise ConfigError(f"phantom {source}: shape must be 'cylinder' or 'ellipse', "
-                          f"got {table['shape']!r}") from None
-    if shape is Shape.CYLINDER:
-        if "radius_mm" not in table or "semi_x_mm" in table or "semi_y_mm" in table:
-            raise ConfigError(f"phantom {source}: a cylinder takes radius_mm (and no semi_x_mm/semi_y_mm)")
-        semi_x = semi_y = _number(table, "radius_mm", source)
-    else:
-        if "semi_x_mm" not in table or "semi_y_mm" not in table or "radius_mm" in table:
-            raise ConfigError(f"phantom {source}: an ellipse takes semi_x_mm and semi_y_mm (and no radius_mm)")
-        semi_x, semi_y = _number(table, "semi_x_mm", source), _number(table, "semi_y_mm", source)
-    if not isinstance(table["name"], str):
-        raise ConfigError(f"phantom {source}: name must be a string")
-    return Phantom(
-        name=table["name"], shape=shape,
-        center_x_mm=_number(table, "center_x_mm", source), center_y_mm=_number(table, "center_y_mm", source),
-        semi_x_mm=semi_x, semi_y_mm=semi_y,
-        length_mm=_number(table, "length_mm", source), z_center_mm=_number(table, "z_center_mm", source),
-        stiffness_n_per_mm=_number(table, "stiffness_n_per_mm", source),
-        skin_mm=_number(table, "skin_mm", source) if "skin_mm" in table else DEFAULT_SKIN_MM,
-        fat_mm=_number(table, "fat_mm", source), muscle_mm=_number(table, "muscle_mm", source),
-        table_y_mm=_number(table, "table_y_mm", source) if "table_y_mm" in table else None,
-        **{k: _number(table, k, source) for k in _MODULI if k in table},
-        source=source,
-    )
+    The file gives a cylinder as ``radius_mm`` and an ellipse as ``semi_x_mm`` + ``semi_y_mm``;
+    every other key is a field of :class:`Phantom`, read by the one config loader.
+    """
+    where = f"phantom {source}"
+    data = dict(table)
+    radius = data.pop("radius_mm", None)
+    if "shape" in data:
+        shape = check_value(Phantom, "shape", data["shape"], where)
+        if shape is Shape.CYLINDER:
+            if radius is None or "semi_x_mm" in data or "semi_y_mm" in data:
+                raise ConfigError(f"{where}: a cylinder takes radius_mm (and no semi_x_mm/semi_y_mm)")
+            data["semi_x_mm"] = data["semi_y_mm"] = check_value(Phantom, "semi_x_mm", radius, where, "radius_mm")
+        elif radius is not None or "semi_x_mm" not in data or "semi_y_mm" not in data:
+            raise ConfigError(f"{where}: an ellipse takes semi_x_mm and semi_y_mm (and no radius_mm)")
+    return load_dataclass(Phantom, data, where, source=source)
 
 
 def shipped_phantoms() -> tuple[str, ...]:
@@ -363,21 +327,12 @@ def load_phantom(name_or_path: str | Path | None = None) -> Phantom:
     """Load a phantom: ``None`` → the default, a shipped name (``pig_doll``) or a path to a TOML file."""
     name = DEFAULT_PHANTOM if name_or_path is None else str(name_or_path)
     if name in shipped_phantoms():
+        source = f"{_PHANTOMS_DIR}/{name}.toml"
         text = (resources.files(_PHANTOMS_PACKAGE).joinpath(_PHANTOMS_DIR, f"{name}.toml")
                 .read_text(encoding="utf-8"))
-        source = f"{_PHANTOMS_DIR}/{name}.toml"
-    else:
-        path = Path(name)
-        if not path.suffix and not path.exists():
-            raise ConfigError(f"no phantom {name!r}: shipped are {', '.join(shipped_phantoms())}, "
-                              "or give a path to a .toml file")
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot read phantom file {path}: {exc.strerror}") from None
-        source = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"phantom {source}: not valid TOML ({exc})") from None
-    return phantom_from_mapping(data, source)
+        return phantom_from_mapping(parse_toml(text, f"phantom {source}"), source)
+    path = Path(name)
+    if not path.suffix and not path.exists():
+        raise ConfigError(f"no phantom {name!r}: shipped are {', '.join(shipped_phantoms())}, "
+                          "or give a path to a .toml file")
+    return phantom_from_mapping(read_toml(path, "phantom file"), str(path))
