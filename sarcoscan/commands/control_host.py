@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import threading
 
 from control_host.hardware import HardwareRig
 from control_host.host_config import load_control_host_config
 from control_host.node import ControlNode
 from sarcoscan.realtime import enable_realtime
-from sarcoscan.service import run_until_signal
+from sarcoscan.service import run_node, run_until_signal
 from shared_schema.endpoints import load_endpoints
 from shared_schema.robot import load_robot
-
-log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,12 +29,6 @@ def run(args: argparse.Namespace) -> int:
 
     def body(stop: threading.Event) -> None:
         node = ControlNode(config, robot, lambda: HardwareRig(config, robot))
-        try:
-            node.start()
-            log.info("control host up (rig %s)", config.rig_id)
-            while not stop.wait(0.5):
-                pass
-        finally:
-            node.stop()
+        run_node(node, stop, f"control host up (rig {config.rig_id})")
 
     return run_until_signal(body)

@@ -6,8 +6,8 @@ import argparse
 from dataclasses import replace
 
 from imaging_host.config import load_imaging_config
-from imaging_host.node import run_imaging_host
-from sarcoscan.service import run_until_signal
+from imaging_host.node import ImagingNode
+from sarcoscan.service import run_node, run_until_signal
 from shared_schema.endpoints import load_endpoints
 
 
@@ -26,4 +26,5 @@ def run(args: argparse.Namespace) -> int:
         config = replace(config, records_dir=args.records)
     if args.phantom:
         config = replace(config, phantom=args.phantom)
-    return run_until_signal(lambda stop: run_imaging_host(config, stop))
+    banner = f"imaging host up (rig {config.rig_id})"
+    return run_until_signal(lambda stop: run_node(ImagingNode(config), stop, banner))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 
 import pytest
@@ -10,6 +11,7 @@ import zenoh
 from shared_schema import messages as m
 from shared_schema.errors import DeviceTimeoutError
 from shared_schema.node import (
+    Declarations,
     DecodeCounter,
     ServiceError,
     TypedPublisher,
@@ -89,3 +91,74 @@ def test_liveliness_wait(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
         assert wait_for_tokens(b, ["test/node/alive/x"], 10.0) == []
     finally:
         tok.undeclare()  # type: ignore[no-untyped-call]
+
+
+@pytest.mark.timeout(60)
+def test_declarations_undeclare_everything_last_first(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    a, b = pair
+    got: list[m.Fault] = []
+    order: list[str] = []
+
+    class Recorded:
+        """A real declaration that notes when it is undeclared."""
+
+        def __init__(self, name: str, inner: zenoh.LivelinessToken) -> None:
+            self.name, self.inner = name, inner
+
+        def undeclare(self) -> None:
+            order.append(self.name)
+            self.inner.undeclare()  # type: ignore[no-untyped-call]
+
+    pub = TypedPublisher(a, "test/node/decl")
+    with Declarations(b, owner="test") as decls:
+        sub = decls.add(subscribe(b, "test/node/decl", m.Fault, got.append))
+        assert isinstance(sub, zenoh.Subscriber)
+        decls.add(Recorded("first", b.liveliness().declare_token("test/node/decl/alive/1")))
+        decls.add(Recorded("second", b.liveliness().declare_token("test/node/decl/alive/2")))
+        assert len(decls) == 3
+        assert wait_for_tokens(a, ["test/node/decl/alive/1", "test/node/decl/alive/2"], 10.0) == []
+        for _ in range(100):  # the subscription needs a moment to propagate
+            pub.put(m.Fault(rig_id="r", sender="t", source="s", code="c", text="x"))
+            if got:
+                break
+            threading.Event().wait(0.1)
+        assert got
+    assert order == ["second", "first"] and len(decls) == 0
+    # the tokens are gone for the other peer, and the subscriber no longer receives
+    def gone(key: str) -> bool:
+        return not any(r.ok is not None for r in a.liveliness().get(key, timeout=1.0))
+
+    for _ in range(50):  # the undeclaration needs a moment to propagate
+        if gone("test/node/decl/alive/1") and gone("test/node/decl/alive/2"):
+            break
+        threading.Event().wait(0.1)
+    assert gone("test/node/decl/alive/1") and gone("test/node/decl/alive/2")
+    received = len(got)
+    pub.put(m.Fault(rig_id="r", sender="t", source="s", code="c", text="after"))
+    threading.Event().wait(0.5)
+    assert len(got) == received
+    decls.close()  # twice is fine
+    pub.undeclare()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("session_closed", [False, True])
+def test_a_failed_undeclare_is_logged_at_debug_only_after_the_session_closed(
+        caplog: pytest.LogCaptureFixture, session_closed: bool) -> None:
+    from shared_schema.transport import close_session, make_config, open_session
+
+    session = open_session(make_config())
+    decls = Declarations(session, owner="late")
+    token = decls.add(session.liveliness().declare_token("test/node/late"))
+    token.undeclare()  # type: ignore[no-untyped-call]  # so Zenoh refuses the second undeclare
+    decls.add(TypedPublisher(session, "test/node/late/pub"))
+    if session_closed:
+        close_session(session)
+    try:
+        with caplog.at_level(logging.DEBUG, logger="shared_schema.node"):
+            decls.close()   # never raises
+    finally:
+        close_session(session)
+    failures = [r for r in caplog.records if "late: undeclare LivelinessToken" in r.getMessage()]
+    assert [r.levelno for r in failures] == [logging.DEBUG if session_closed else logging.WARNING]
+    assert len(decls) == 0

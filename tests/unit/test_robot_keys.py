@@ -78,3 +78,25 @@ def test_calibrated_intrinsics_override_the_fov_and_unknown_keys_are_refused(tmp
     typo.write_text(text.replace("max_range_mm = 1000.0", "max_range_mm = 1000.0\ncalibrated_fx = 570.5"))
     with pytest.raises(ConfigError, match="unknown key"):
         load_robot(typo)
+
+
+@pytest.mark.parametrize(("old", "new", "message"), [
+    ("node_id = 3\n", "node_id = 300\n", "joints.r.node_id must be >= 1 and <= 127, got 300"),
+    ("gear_ratio = 4.4\n", 'gear_ratio = "4.4"\n', "joints.r.gear_ratio must be a number, got '4.4'"),
+    ("probe_mass_kg = 0.15 ", "probe_mas_kg = 0.15 ", "unknown key(s) geometry.probe_mas_kg"),
+    ("width_px = 640\n", "width_px = 640.0\n", "camera.width_px must be an integer, got 640.0"),
+    ("rate_hz = 100\n", "rate_hz = 0\n", "ahrs.rate_hz must be > 0, got 0"),
+    ('name = "sarcoscan-rig"\n', 'name = "sarcoscan-rig"\nversion = 2\n', "unknown key(s) version"),
+    ("[joints.psi]", "[joints.phi]", "unknown key(s) joints.phi"),
+    ("home = 60.0 ", "home = 70.0 ", "joints.r.home 70.0 outside [20.0, 60.0]"),
+])
+def test_robot_file_errors_name_the_file_and_key(tmp_path: Path, old: str, new: str, message: str) -> None:
+    from importlib import resources
+
+    text = resources.files("shared_schema").joinpath("robot.toml").read_text(encoding="utf-8")
+    assert old in text
+    path = tmp_path / "rig.toml"
+    path.write_text(text.replace(old, new, 1), encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        load_robot(path)
+    assert str(info.value).startswith(f"{path}: {message}")
