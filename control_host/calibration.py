@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +21,7 @@ from control_host.config import ControlConfig
 from control_host.gravity import STANDARD_GRAVITY_M_S2, GravityModel, axial_reading_n, probe_axis_deg
 from control_host.rig_io import JointSpeeds, RigIO, pose_with
 from shared_schema.atomic import write_json_atomic
-from shared_schema.config import limits, load_dataclass, read_json_object
+from shared_schema.config import NonNegative, NonNegativeInt, load_dataclass, read_json_object
 from shared_schema.errors import ConfigError, DeviceTimeoutError, InputError
 from shared_schema.robot import Robot
 
@@ -41,10 +41,10 @@ class GravityCalibration:
     mass and the bias.
     """
 
-    probe_mass_kg: float = field(metadata=limits(ge=0))
+    probe_mass_kg: NonNegative
     bias_n: float
-    residual_rms_n: float = field(default=0.0, metadata=limits(ge=0))
-    n_orientations: int = field(default=0, metadata=limits(ge=0))
+    residual_rms_n: NonNegative = 0.0
+    n_orientations: NonNegativeInt = 0
     written_utc: str = ""
 
     def model(self) -> GravityModel:

@@ -12,13 +12,20 @@ import enum
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from shared_schema.config import check_fields, limits, load_dataclass, one_of, path_field, read_toml
+from shared_schema.config import (
+    NonNegative,
+    NonNegativeInt,
+    OneOf,
+    Positive,
+    Range,
+    check_fields,
+    load_dataclass,
+    path_field,
+    read_toml,
+)
 from shared_schema.errors import ConfigError
-
-_POSITIVE = limits(gt=0)
-_NON_NEGATIVE = limits(ge=0)
 
 
 class HomingMode(enum.StrEnum):
@@ -34,64 +41,59 @@ class ControlConfig:
     """All control settings (mm, deg, N, s; gains in the units their names say)."""
 
     # loop timing
-    loop_rate_hz: float = field(default=50.0, metadata=_POSITIVE)  # Fig. 11: the paper's 50 Hz
-    theta_speed_deg_s: float = field(default=25.0, metadata=_POSITIVE)  # 0.5° per 50 Hz cycle, as the paper stepped
-    timer_slack_ns: int = field(default=1, metadata=_NON_NEGATIVE)  # Linux timer slack for the loop thread (0: leave)
+    loop_rate_hz: Positive = 50.0               # Fig. 11: the paper's 50 Hz
+    theta_speed_deg_s: Positive = 25.0          # 0.5° per 50 Hz cycle, as the paper stepped
+    timer_slack_ns: NonNegativeInt = 1          # Linux timer slack for the loop thread (0: leave)
 
     # radial force loop (r = planned r − correction; correction > 0 pushes into tissue)
-    force_ref_n: float = field(default=2.5, metadata=_POSITIVE)  # §3.2.2
-    force_limit_n: float = field(default=6.0, metadata=_POSITIVE)  # supervisor limit, well below the 12 N range
-    force_contact_n: float = field(default=0.2, metadata=_POSITIVE)  # "in contact" / "released" threshold
-    force_kp_mm_per_n: float = field(default=0.25, metadata=_NON_NEGATIVE)
-    force_ki_mm_per_n_s: float = field(default=6.0, metadata=_NON_NEGATIVE)
-    force_correction_limit_mm: float = field(default=12.0, metadata=_POSITIVE)  # |correction| bound (beyond the plan)
-    force_correction_rate_mm_s: float = field(default=15.0, metadata=_POSITIVE)  # how fast the correction may change
-    ft_axis: int = field(default=2, metadata=one_of(0, 1, 2))  # sensor component along the probe axis (0=x,1=y,2=z)
-    # +1: pressing the probe onto tissue reads positive
-    ft_axis_sign: float = field(default=1.0, metadata=one_of(1.0, -1.0))
+    force_ref_n: Positive = 2.5                 # §3.2.2
+    force_limit_n: Positive = 6.0               # supervisor limit, well below the 12 N range
+    force_contact_n: Positive = 0.2             # "in contact" / "released" threshold
+    force_kp_mm_per_n: NonNegative = 0.25
+    force_ki_mm_per_n_s: NonNegative = 6.0
+    force_correction_limit_mm: Positive = 12.0  # |correction| bound (beyond the plan)
+    force_correction_rate_mm_s: Positive = 15.0  # how fast the correction may change
+    ft_axis: Annotated[int, OneOf(0, 1, 2)] = 2  # sensor component along the probe axis (0=x,1=y,2=z)
+    ft_axis_sign: Annotated[float, OneOf(1.0, -1.0)] = 1.0  # +1: pressing the probe onto tissue reads positive
 
     # ψ correction from the AHRS (cable compliance between ψ motor and roll frame)
-    psi_correction_time_constant_s: float = field(default=0.3, metadata=_POSITIVE)
-    psi_correction_limit_deg: float = field(default=3.0, metadata=_NON_NEGATIVE)
+    psi_correction_time_constant_s: Positive = 0.3
+    psi_correction_limit_deg: NonNegative = 3.0
 
     # approach, settle, lift-off, retract
-    standoff_mm: float = field(default=5.0, metadata=_POSITIVE)  # r above the planned contact pose before approach
-    approach_speed_mm_s: float = field(default=4.0, metadata=_POSITIVE)  # until first contact
-    approach_contact_speed_mm_s: float = field(default=1.5, metadata=_POSITIVE)  # from first contact to F_ref
-    # beyond the stand-off without contact → abort
-    approach_max_travel_mm: float = field(default=20.0, metadata=_POSITIVE)
-    settle_s: float = field(default=0.4, metadata=_NON_NEGATIVE)  # hold at F_ref before the sweep starts
-    settle_tolerance_n: float = field(default=0.15, metadata=_POSITIVE)
-    settle_timeout_s: float = field(default=5.0, metadata=_POSITIVE)
-    # retract on this far once the force reads released
-    release_clearance_mm: float = field(default=3.0, metadata=_NON_NEGATIVE)
-    # lift-off and safety retract: faster than a patient moving 10 mm/s
-    retract_speed_mm_s: float = field(default=18.0, metadata=_POSITIVE)
+    standoff_mm: Positive = 5.0                 # r above the planned contact pose before approach
+    approach_speed_mm_s: Positive = 4.0         # until first contact
+    approach_contact_speed_mm_s: Positive = 1.5  # from first contact to F_ref
+    approach_max_travel_mm: Positive = 20.0     # beyond the stand-off without contact → abort
+    settle_s: NonNegative = 0.4                 # hold at F_ref before the sweep starts
+    settle_tolerance_n: Positive = 0.15
+    settle_timeout_s: Positive = 5.0
+    release_clearance_mm: NonNegative = 3.0     # retract on this far once the force reads released
+    retract_speed_mm_s: Positive = 18.0         # lift-off and safety retract: faster than a patient moving 10 mm/s
 
     # safety supervisor (thresholds in time)
-    ft_stale_s: float = field(default=0.060, metadata=_POSITIVE)
-    ahrs_stale_s: float = field(default=0.100, metadata=_POSITIVE)
-    # 4 drive heartbeat periods of 100 ms (robot.toml [can])
-    heartbeat_timeout_s: float = field(default=0.400, metadata=_POSITIVE)
+    ft_stale_s: Positive = 0.060
+    ahrs_stale_s: Positive = 0.100
+    heartbeat_timeout_s: Positive = 0.400       # 4 drive heartbeat periods of 100 ms (robot.toml [can])
     imaging_lost_abort: bool = True
-    retract_timeout_s: float = field(default=6.0, metadata=_POSITIVE)  # longest safety retract before a quick stop
+    retract_timeout_s: Positive = 6.0           # longest safety retract before a quick stop
 
     # profile-position moves
-    move_z_speed_mm_s: float = field(default=15.0, metadata=_POSITIVE)
-    move_theta_speed_deg_s: float = field(default=30.0, metadata=_POSITIVE)
-    move_r_speed_mm_s: float = field(default=15.0, metadata=_POSITIVE)
-    move_psi_speed_deg_s: float = field(default=45.0, metadata=_POSITIVE)
-    move_timeout_s: float = field(default=30.0, metadata=_POSITIVE)
+    move_z_speed_mm_s: Positive = 15.0
+    move_theta_speed_deg_s: Positive = 30.0
+    move_r_speed_mm_s: Positive = 15.0
+    move_psi_speed_deg_s: Positive = 45.0
+    move_timeout_s: Positive = 30.0
     homing: HomingMode = HomingMode.IF_INVALID
-    homing_timeout_s: float = field(default=60.0, metadata=_POSITIVE)
+    homing_timeout_s: Positive = 60.0
     bias_before_approach: bool = True           # tare the F/T in air before each approach
-    bias_settle_s: float = field(default=0.1, metadata=_NON_NEGATIVE)
+    bias_settle_s: NonNegative = 0.1
 
     # stiffness routine (§3.1)
-    stiffness_push_speed_mm_s: float = field(default=1.0, metadata=_POSITIVE)
-    stiffness_hold_s: float = field(default=0.5, metadata=_POSITIVE)
+    stiffness_push_speed_mm_s: Positive = 1.0
+    stiffness_hold_s: Positive = 0.5
     # stop the push at this fraction of force_limit_n
-    stiffness_limit_fraction: float = field(default=0.9, metadata=limits(gt=0, le=1))
+    stiffness_limit_fraction: Annotated[float, Range(gt=0, le=1)] = 0.9
 
     # per-rig calibration (probe mass, sensor bias)
     calibration_file: str | None = field(default=None, metadata=path_field())

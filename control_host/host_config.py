@@ -10,9 +10,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated
 
 from control_host.config import ControlConfig
-from shared_schema.config import check_fields, limits, load_dataclass, path_field, read_toml
+from shared_schema.config import Range, check_fields, load_dataclass, path_field, read_toml
 from shared_schema.endpoints import AhrsEndpoint, CanEndpoint, NetFtEndpoint, RigEndpoints
 from shared_schema.keys import DEFAULT_RIG_ID, check_rig_id
 from shared_schema.transport import ZenohSettings, zenoh_settings_from_table
@@ -31,7 +32,7 @@ class ControlHostConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     rig_pid: int = 0                # the simulated rig's process (from its endpoints file)
     # SCHED_FIFO priority of the whole process (0: normal scheduling)
-    realtime_priority: int = field(default=20, metadata=limits(ge=0, le=99))
+    realtime_priority: Annotated[int, Range(ge=0, le=99)] = 20
     lock_memory: bool = False       # mlockall: no page faults in the loop (set on the lab PC)
 
     def __post_init__(self) -> None:

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated
 
-from shared_schema.config import check_fields, limits, load_dataclass, one_of, read_toml
+from shared_schema.config import OneOf, Port, Positive, Range, check_fields, load_dataclass, read_toml
 from shared_schema.endpoints import IgtlEndpoint, RigEndpoints
 from shared_schema.keys import DEFAULT_RIG_ID, check_rig_id
 from shared_schema.transport import ZenohSettings, zenoh_settings_from_table
@@ -24,19 +25,19 @@ class ImagingConfig:
     records_dir: str = "scans"
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     # "rig" (the simulated rig's stream) | "astra" (OpenNI2)
-    camera_source: str = field(default="rig", metadata=one_of("rig", "astra"))
+    camera_source: Annotated[str, OneOf("rig", "astra")] = "rig"
     # depth frames averaged per surface extraction
-    camera_frames_per_fit: int = field(default=5, metadata=limits(ge=1))
+    camera_frames_per_fit: Annotated[int, Range(ge=1)] = 5
     # throttled DepthFrame on imaging/depth for the viewer
-    depth_preview_hz: float = field(default=5.0, metadata=limits(gt=0, le=30))
+    depth_preview_hz: Annotated[float, Range(gt=0, le=30)] = 5.0
     probe_host: str = "127.0.0.1"         # the ultrasound's OpenIGTLink server (see ``probe``)
-    probe_port: int = field(default=18944, metadata=limits(gt=0, lt=65536))
-    fit_method: str = field(default="fast", metadata=one_of("fast", "paper"))
-    band_mm: float = field(default=2.0, metadata=limits(gt=0, le=20))
+    probe_port: Port = 18944
+    fit_method: Annotated[str, OneOf("fast", "paper")] = "fast"
+    band_mm: Annotated[float, Range(gt=0, le=20)] = 2.0
     screening_criterion: str = "hida2018_tmt"
     screening_file: str = ""
     # a frame farther than this from any ControlState gets no pose
-    frame_pose_max_gap_s: float = field(default=0.2, metadata=limits(gt=0))
+    frame_pose_max_gap_s: Positive = 0.2
     phantom: str = ""                     # what the subject is, when it is a phantom (for the record)
 
     def __post_init__(self) -> None:

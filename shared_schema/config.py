@@ -9,9 +9,9 @@ dataclasses from nested tables) and checks, in this one place, what every file n
 * types, from the field annotations: ``bool``, ``int``, ``float`` (finite; an integer is
   accepted), ``str``, enums (by value), ``X | None``, ``tuple[X, ...]``, fixed tuples,
   ``dict[str, X]`` and nested dataclasses,
-* ranges and choices, declared on the field: ``x_mm: float = field(default=1.0,
-  metadata=limits(gt=0))`` or ``metadata=one_of("fast", "paper")``,
-* relative paths (``metadata=path_field()``), resolved against the file's folder.
+* ranges and choices, declared in the field's type: ``x_mm: Positive = 1.0``,
+  ``port: Annotated[int, Range(gt=0, le=65535)]``, ``mode: Annotated[str, OneOf("fast", "paper")]``,
+* relative paths (``field(metadata=path_field())``), resolved against the file's folder.
 
 Every failure is one :class:`~shared_schema.errors.ConfigError` line that names the file and
 the dotted key (``control-host.toml: can.bitrate must be an integer, got '1M'``). Checks that
@@ -31,14 +31,12 @@ import types
 import typing
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 from shared_schema.errors import ConfigError
 
 T = TypeVar("T")
 
-RANGE = "range"
-CHOICES = "choices"
 PATH = "path"
 EXTRA = "extra"
 
@@ -52,10 +50,11 @@ class Range:
     lt: float | None = None
     le: float | None = None
 
-    def contains(self, value: float) -> bool:
-        """True if ``value`` satisfies every bound."""
-        return ((self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
-                and (self.lt is None or value < self.lt) and (self.le is None or value <= self.le))
+    def check(self, value: Any, label: str) -> None:
+        """ConfigError ``<label> must be > 0, got -1`` unless ``value`` satisfies every bound."""
+        if not ((self.gt is None or value > self.gt) and (self.ge is None or value >= self.ge)
+                and (self.lt is None or value < self.lt) and (self.le is None or value <= self.le)):
+            raise ConfigError(f"{label} must be {self}, got {value!r}")
 
     def __str__(self) -> str:
         parts = [f"{op} {bound:g}" for op, bound in ((">", self.gt), (">=", self.ge), ("<", self.lt),
@@ -63,15 +62,31 @@ class Range:
         return " and ".join(parts)
 
 
-def limits(*, gt: float | None = None, ge: float | None = None, lt: float | None = None,
-           le: float | None = None) -> dict[str, Any]:
-    """Field metadata: the number must lie within these bounds (``field(metadata=limits(gt=0))``)."""
-    return {RANGE: Range(gt=gt, ge=ge, lt=lt, le=le)}
+@dataclasses.dataclass(frozen=True)
+class OneOf:
+    """The value must be one of ``choices``."""
+
+    choices: tuple[Any, ...]
+
+    def __init__(self, *choices: Any) -> None:
+        object.__setattr__(self, "choices", tuple(choices))
+
+    def check(self, value: Any, label: str) -> None:
+        """ConfigError ``<label> must be one of …`` unless ``value`` is one of the choices."""
+        if value not in self.choices:
+            raise ConfigError(f"{label} must be one of {', '.join(repr(c) for c in self.choices)}, got {value!r}")
 
 
-def one_of(*choices: Any) -> dict[str, Any]:
-    """Field metadata: the value must be one of ``choices``."""
-    return {CHOICES: tuple(choices)}
+Positive = Annotated[float, Range(gt=0)]
+"""A number > 0 (a length, speed, time or gain with its unit in the field's name)."""
+NonNegative = Annotated[float, Range(ge=0)]
+"""A number >= 0."""
+PositiveInt = Annotated[int, Range(gt=0)]
+"""An integer > 0."""
+NonNegativeInt = Annotated[int, Range(ge=0)]
+"""An integer >= 0."""
+Port = Annotated[int, Range(gt=0, le=65535)]
+"""A TCP or UDP port number."""
 
 
 def path_field() -> dict[str, Any]:
@@ -124,10 +139,10 @@ _HINTS: dict[type[Any], dict[str, Any]] = {}
 
 
 def _hints(cls: type[Any]) -> dict[str, Any]:
-    """The resolved field annotations of ``cls`` (cached: resolving them is slow)."""
+    """The resolved field annotations of ``cls``, constraints included (cached: resolving them is slow)."""
     hints = _HINTS.get(cls)
     if hints is None:
-        hints = _HINTS[cls] = typing.get_type_hints(cls)
+        hints = _HINTS[cls] = typing.get_type_hints(cls, include_extras=True)
     return hints
 
 
@@ -186,18 +201,24 @@ def check_fields(obj: Any, label: str) -> None:
         value = getattr(obj, f.name)
         if value is None:
             continue
-        is_float = _base(hints[f.name]) is float
-        if is_float and (isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value)):
+        bare, constraints = _unwrap(hints[f.name])
+        if bare is float and (isinstance(value, bool) or not isinstance(value, numbers.Real)
+                              or not math.isfinite(value)):
             raise ConfigError(f"{label}: {f.name} must be a finite number, got {value!r}")
-        _check_meta(f, value, f"{label}: {f.name}")
+        for constraint in constraints:
+            constraint.check(value, f"{label}: {f.name}")
 
 
-def _base(hint: Any) -> Any:
-    """``X`` for ``X | None``, else ``hint``."""
-    args = typing.get_args(hint)
-    if _is_union(hint) and len(args) == 2 and type(None) in args:
-        return next(a for a in args if a is not type(None))
-    return hint
+def _unwrap(hint: Any) -> tuple[Any, tuple[Range | OneOf, ...]]:
+    """The bare type of ``X``, ``X | None``, ``Annotated[X, …]`` or ``Annotated[X, …] | None`` and its constraints."""
+    if _is_union(hint):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1:
+            hint = args[0]
+    if typing.get_origin(hint) is Annotated:
+        extras = tuple(x for x in hint.__metadata__ if isinstance(x, Range | OneOf))
+        return typing.get_args(hint)[0], extras
+    return hint, ()
 
 
 def _is_union(hint: Any) -> bool:
@@ -206,20 +227,9 @@ def _is_union(hint: Any) -> bool:
 
 def _value(f: dataclasses.Field[Any], hint: Any, raw: Any, where: str, key: str, base_dir: Path | None) -> Any:
     value = _coerce(hint, raw, where, key, base_dir)
-    if value is not None:
-        _check_meta(f, value, f"{where}: {key}")
-        if f.metadata.get(PATH) and base_dir is not None and value and not Path(value).is_absolute():
-            value = str(base_dir / value)
+    if f.metadata.get(PATH) and base_dir is not None and value and not Path(value).is_absolute():
+        value = str(base_dir / value)
     return value
-
-
-def _check_meta(f: dataclasses.Field[Any], value: Any, label: str) -> None:
-    bounds = f.metadata.get(RANGE)
-    if bounds is not None and not bounds.contains(value):
-        raise ConfigError(f"{label} must be {bounds}, got {value!r}")
-    choices = f.metadata.get(CHOICES)
-    if choices is not None and value not in choices:
-        raise ConfigError(f"{label} must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
 
 
 def _coerce(hint: Any, raw: Any, where: str, key: str, base_dir: Path | None) -> Any:
@@ -228,9 +238,18 @@ def _coerce(hint: Any, raw: Any, where: str, key: str, base_dir: Path | None) ->
         return raw
     if _is_union(hint):
         args = typing.get_args(hint)
+        others = [a for a in args if a is not type(None)]
+        if len(others) != 1:
+            raise TypeError(f"config loader: no rule for the union {hint!r} of {key}")  # a programming error
         if raw is None and type(None) in args:
             return None
-        return _coerce(_base(hint), raw, where, key, base_dir)
+        return _coerce(others[0], raw, where, key, base_dir)
+    if typing.get_origin(hint) is Annotated:
+        bare, constraints = _unwrap(hint)
+        value = _coerce(bare, raw, where, key, base_dir)
+        for constraint in constraints:
+            constraint.check(value, f"{where}: {key}")
+        return value
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         if isinstance(raw, hint):

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from shared_schema.atomic import write_json_atomic
-from shared_schema.config import check_fields, extra_field, limits, load_dataclass, read_json_object
+from shared_schema.config import Port, PositiveInt, Range, check_fields, extra_field, load_dataclass, read_json_object
 from shared_schema.errors import ConfigError
 
 SOCKETCAND = "socketcand"
@@ -31,9 +31,9 @@ class CanEndpoint:
 
     interface: str = "socketcan"
     channel: str = "can0"
-    bitrate: int = field(default=1_000_000, metadata=limits(gt=0))
+    bitrate: PositiveInt = 1_000_000
     host: str = ""
-    port: int = field(default=0, metadata=limits(ge=0, le=65535))
+    port: Annotated[int, Range(ge=0, le=65535)] = 0    # 0: none (socketcan)
     node_ids: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -57,8 +57,8 @@ class NetFtEndpoint:
     """An ATI Net F/T box: RDT over UDP, its configuration over HTTP (192.168.1.1 is ATI's factory address)."""
 
     host: str = "192.168.1.1"
-    rdt_port: int = field(default=49152, metadata=limits(gt=0, le=65535))
-    http_port: int = field(default=80, metadata=limits(gt=0, le=65535))
+    rdt_port: Port = 49152
+    http_port: Port = 80
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ class AhrsEndpoint:
     """The myAHRS+ serial port (a pty on the simulated rig)."""
 
     port: str = "/dev/ttyACM0"
-    baudrate: int = field(default=115200, metadata=limits(gt=0))
+    baudrate: PositiveInt = 115200
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ class IgtlEndpoint:
     """An OpenIGTLink server sending the ultrasound IMAGE messages (PlusServer, or the rig)."""
 
     host: str = "127.0.0.1"
-    port: int = field(default=18944, metadata=limits(gt=0, le=65535))
+    port: Port = 18944
 
 
 @dataclass(frozen=True)

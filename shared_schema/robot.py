@@ -13,16 +13,24 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from shared_schema.config import limits, load_dataclass, one_of, parse_toml, read_toml
+from shared_schema.config import (
+    NonNegative,
+    NonNegativeInt,
+    OneOf,
+    Positive,
+    PositiveInt,
+    Range,
+    load_dataclass,
+    parse_toml,
+    read_toml,
+)
 from shared_schema.errors import ConfigError
 
 JOINT_NAMES: tuple[str, ...] = ("z", "theta", "r", "psi")
 """The four joints in their nesting order (Z carries θ carries r carries ψ)."""
 
-_POSITIVE = limits(gt=0)
-_NON_NEGATIVE = limits(ge=0)
 
 
 @dataclass(frozen=True)
@@ -30,17 +38,17 @@ class JointSpec:
     """One joint: limits and resolution in joint units (mm or deg), and its drive wiring."""
 
     name: str
-    unit: str = field(metadata=one_of("mm", "deg"))
+    unit: Annotated[str, OneOf("mm", "deg")]
     min: float
     max: float
     home: float
-    resolution: float = field(metadata=_POSITIVE)
-    node_id: int = field(metadata=limits(ge=1, le=127))      # CANopen node ids 1 … 127
-    encoder_quadcounts: int = field(metadata=_POSITIVE)
-    gear_ratio: float = field(metadata=_POSITIVE)
-    units_per_output_turn: float = field(metadata=_POSITIVE)
-    max_velocity: float = field(metadata=_POSITIVE)
-    max_accel: float = field(metadata=_POSITIVE)
+    resolution: Positive
+    node_id: Annotated[int, Range(ge=1, le=127)]      # CANopen node ids 1 … 127
+    encoder_quadcounts: PositiveInt
+    gear_ratio: Positive
+    units_per_output_turn: Positive
+    max_velocity: Positive
+    max_accel: Positive
 
     @property
     def counts_per_unit(self) -> float:
@@ -74,15 +82,15 @@ class CameraSpec:
 
     position_mm: tuple[float, float, float]
     rotation: tuple[tuple[float, float, float], ...]  # three rows
-    width_px: int = field(metadata=_POSITIVE)
-    height_px: int = field(metadata=_POSITIVE)
-    hfov_deg: float = field(metadata=limits(gt=0, lt=180))
-    vfov_deg: float = field(metadata=limits(gt=0, lt=180))
-    min_range_mm: float = field(metadata=_POSITIVE)
-    max_range_mm: float = field(metadata=_POSITIVE)
+    width_px: PositiveInt
+    height_px: PositiveInt
+    hfov_deg: Annotated[float, Range(gt=0, lt=180)]
+    vfov_deg: Annotated[float, Range(gt=0, lt=180)]
+    min_range_mm: Positive
+    max_range_mm: Positive
     # calibrated intrinsics (docs/camera-calibration.md); unset = derived from the FOV
-    calibrated_fx_px: float | None = field(default=None, metadata=_POSITIVE)
-    calibrated_fy_px: float | None = field(default=None, metadata=_POSITIVE)
+    calibrated_fx_px: Positive | None = None
+    calibrated_fy_px: Positive | None = None
     calibrated_cx_px: float | None = None
     calibrated_cy_px: float | None = None
 
@@ -126,31 +134,31 @@ class CameraSpec:
 class CanSpec:
     """CAN bus timing shared by the master and the drives."""
 
-    bitrate: int = field(metadata=_POSITIVE)
-    sync_period_ms: float = field(metadata=_POSITIVE)
-    heartbeat_producer_ms: int = field(metadata=_NON_NEGATIVE)   # 0: off (CiA 301)
-    master_heartbeat_ms: int = field(metadata=_NON_NEGATIVE)
-    heartbeat_consumer_ms: int = field(metadata=_NON_NEGATIVE)
+    bitrate: PositiveInt
+    sync_period_ms: Positive
+    heartbeat_producer_ms: NonNegativeInt   # 0: off (CiA 301)
+    master_heartbeat_ms: NonNegativeInt
+    heartbeat_consumer_ms: NonNegativeInt
 
 
 @dataclass(frozen=True)
 class NetFtSpec:
     """The ATI Nano17 behind a Net F/T box."""
 
-    counts_per_force: int = field(metadata=_POSITIVE)
-    counts_per_torque: int = field(metadata=_POSITIVE)
-    rdt_rate_hz: int = field(metadata=_POSITIVE)
-    force_resolution_n: float = field(metadata=_POSITIVE)
-    force_range_n: float = field(metadata=_POSITIVE)
+    counts_per_force: PositiveInt
+    counts_per_torque: PositiveInt
+    rdt_rate_hz: PositiveInt
+    force_resolution_n: Positive
+    force_range_n: Positive
 
 
 @dataclass(frozen=True)
 class AhrsSpec:
     """The myAHRS+ on the roll frame."""
 
-    baudrate: int = field(metadata=_POSITIVE)
-    rate_hz: int = field(metadata=_POSITIVE)
-    resolution_deg: float = field(metadata=_POSITIVE)
+    baudrate: PositiveInt
+    rate_hz: PositiveInt
+    resolution_deg: Positive
 
 
 @dataclass(frozen=True)
@@ -158,10 +166,10 @@ class Robot:
     """The whole rig description."""
 
     name: str
-    arch_radius_mm: float = field(metadata=_POSITIVE)
-    probe_offset_mm: float = field(metadata=_NON_NEGATIVE)
-    probe_aperture_mm: float = field(metadata=_POSITIVE)
-    probe_mass_kg: float = field(metadata=_NON_NEGATIVE)
+    arch_radius_mm: Positive
+    probe_offset_mm: NonNegative
+    probe_aperture_mm: Positive
+    probe_mass_kg: NonNegative
     joints: Mapping[str, JointSpec]
     camera: CameraSpec
     can: CanSpec

@@ -19,7 +19,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from shared_schema.config import check_fields, check_value, limits, load_dataclass, parse_toml, read_toml
+from shared_schema.config import NonNegative, Positive, check_fields, check_value, load_dataclass, parse_toml, read_toml
 from shared_schema.errors import ConfigError
 from sim_devices.world.interfaces import Tissue
 
@@ -45,8 +45,6 @@ _PHANTOMS_DIR = "phantoms"
 
 FloatArray = npt.NDArray[np.float64]
 
-_POSITIVE = limits(gt=0)
-_NON_NEGATIVE = limits(ge=0)
 
 
 class Shape(enum.StrEnum):
@@ -79,19 +77,19 @@ class Phantom:
     shape: Shape
     center_x_mm: float
     center_y_mm: float
-    semi_x_mm: float = field(metadata=_POSITIVE)
-    semi_y_mm: float = field(metadata=_POSITIVE)
-    length_mm: float = field(metadata=_POSITIVE)
+    semi_x_mm: Positive
+    semi_y_mm: Positive
+    length_mm: Positive
     z_center_mm: float
-    stiffness_n_per_mm: float = field(metadata=_POSITIVE)
-    fat_mm: float = field(metadata=_NON_NEGATIVE)
-    muscle_mm: float = field(metadata=_NON_NEGATIVE)
-    skin_mm: float = field(default=DEFAULT_SKIN_MM, metadata=_NON_NEGATIVE)
+    stiffness_n_per_mm: Positive
+    fat_mm: NonNegative
+    muscle_mm: NonNegative
+    skin_mm: NonNegative = DEFAULT_SKIN_MM
     # the table it rests on; None = touching its lowest point
     table_y_mm: float | None = None
-    skin_modulus_rel: float = field(default=DEFAULT_MODULUS_REL["skin"], metadata=_POSITIVE)
-    fat_modulus_rel: float = field(default=DEFAULT_MODULUS_REL["fat"], metadata=_POSITIVE)
-    muscle_modulus_rel: float = field(default=DEFAULT_MODULUS_REL["muscle"], metadata=_POSITIVE)
+    skin_modulus_rel: Positive = DEFAULT_MODULUS_REL["skin"]
+    fat_modulus_rel: Positive = DEFAULT_MODULUS_REL["fat"]
+    muscle_modulus_rel: Positive = DEFAULT_MODULUS_REL["muscle"]
     source: str = ""
 
     def __post_init__(self) -> None:

@@ -8,7 +8,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import pytest
 
@@ -16,11 +16,12 @@ from control_host.config import ControlConfig, load_control_config
 from control_host.host_config import load_control_host_config
 from imaging_host.config import load_imaging_config
 from shared_schema.config import (
+    OneOf,
+    Port,
+    Range,
     check_fields,
     extra_field,
-    limits,
     load_dataclass,
-    one_of,
     path_field,
     read_toml,
 )
@@ -42,18 +43,18 @@ class Colour(enum.StrEnum):
 
 @dataclass(frozen=True)
 class Inner:
-    port: int = field(default=80, metadata=limits(gt=0, le=65535))
+    port: Port = 80
     host: str = "localhost"
 
 
 @dataclass(frozen=True)
 class Outer:
     name: str
-    gain: float = field(default=1.0, metadata=limits(ge=0))
+    gain: Annotated[float, Range(ge=0)] = 1.0
     count: int = 3
     enabled: bool = False
     colour: Colour = Colour.RED
-    mode: str = field(default="fast", metadata=one_of("fast", "paper"))
+    mode: Annotated[str, OneOf("fast", "paper")] = "fast"
     limit_mm: float | None = None
     points: tuple[float, ...] = ()
     origin_mm: tuple[float, float] = (0.0, 0.0)
@@ -70,7 +71,7 @@ class Open:
 
 @dataclass(frozen=True)
 class Checked:
-    speed_mm_s: float = field(default=1.0, metadata=limits(gt=0, lt=10))
+    speed_mm_s: Annotated[float, Range(gt=0, lt=10)] = 1.0
 
     def __post_init__(self) -> None:
         check_fields(self, "checked")
