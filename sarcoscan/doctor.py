@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from contextlib import closing
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import canopen
 
@@ -77,31 +78,48 @@ def _rate_hz(count: Callable[[], int]) -> float:
     return (count() - n0) / SAMPLE_S
 
 
+class _StreamDriver(Protocol):
+    def wait_for_sample(self, timeout_s: float) -> object: ...
+
+    def close(self) -> None: ...
+
+
+D = TypeVar("D", bound=_StreamDriver)
+
+
+def _check_stream(device: str, open_driver: Callable[[], D], count: Callable[[D], int],
+                  describe: Callable[[D, float], str]) -> Check:
+    """Open a streaming driver, wait for its first sample, measure its rate (Hz) and describe it."""
+
+    def run() -> str:
+        with closing(open_driver()) as drv:
+            drv.wait_for_sample(2.0)
+            return describe(drv, _rate_hz(lambda: count(drv)))
+
+    return _guard(device, run)
+
+
 def check_netft(config: ControlHostConfig) -> Check:
     """Config XML and the achieved RDT rate."""
 
-    def run() -> str:
-        with closing(NetFtDriver.from_endpoint(config.netft)) as drv:
-            drv.wait_for_sample(2.0)
-            rate = _rate_hz(lambda: drv.stats.records)
-            c = drv.config
-            return (f"{config.netft.host}: RDT {rate:.0f} Hz (configured {c.rdt_rate_hz}), "
-                    f"counts/force {c.counts_per_force}, units {c.force_unit}/{c.torque_unit}")
+    def describe(drv: NetFtDriver, rate_hz: float) -> str:
+        c = drv.config
+        return (f"{config.netft.host}: RDT {rate_hz:.0f} Hz (configured {c.rdt_rate_hz}), "
+                f"counts/force {c.counts_per_force}, units {c.force_unit}/{c.torque_unit}")
 
-    return _guard("Net F/T", run)
+    return _check_stream("Net F/T", lambda: NetFtDriver.from_endpoint(config.netft),
+                         lambda drv: drv.stats.records, describe)
 
 
 def check_ahrs(config: ControlHostConfig) -> Check:
     """Version and the achieved attitude rate."""
 
-    def run() -> str:
-        with closing(AhrsDriver.from_endpoint(config.ahrs)) as drv:
-            drv.wait_for_sample(2.0)
-            rate = _rate_hz(lambda: drv.stats.sentences)
-            v = drv.version
-            return f"{config.ahrs.port}: {v.get('product', '?')} ver {v.get('ver', '?')}, {rate:.0f} Hz"
+    def describe(drv: AhrsDriver, rate_hz: float) -> str:
+        v = drv.version
+        return f"{config.ahrs.port}: {v.get('product', '?')} ver {v.get('ver', '?')}, {rate_hz:.0f} Hz"
 
-    return _guard("myAHRS+", run)
+    return _check_stream("myAHRS+", lambda: AhrsDriver.from_endpoint(config.ahrs),
+                         lambda drv: drv.stats.sentences, describe)
 
 
 def check_probe(host: str, port: int) -> Check:

@@ -2,17 +2,29 @@
 
 from __future__ import annotations
 
+import argparse
 import logging
 import signal
 import threading
 from collections.abc import Callable
 from types import FrameType
-from typing import Protocol
+from typing import Protocol, TypeVar
+
+from shared_schema.endpoints import RigEndpoints, load_endpoints
 
 log = logging.getLogger(__name__)
 
 _POLL_S = 0.5
 """How often a waiting body looks at the stop event (s); a timed wait keeps signals prompt."""
+
+
+class HostConfig(Protocol):
+    """A host's config that can be pointed at a (simulated) rig's endpoints file."""
+
+    def with_endpoints(self: C, ep: RigEndpoints) -> C: ...
+
+
+C = TypeVar("C", bound=HostConfig)
 
 
 class Node(Protocol):
@@ -52,3 +64,15 @@ def run_node(node: Node, stop: threading.Event, banner: str) -> None:
             pass
     finally:
         node.stop()
+
+
+def add_host_arguments(p: argparse.ArgumentParser, host: str) -> None:
+    """``--config`` and ``--endpoints``, the options every host command takes."""
+    p.add_argument("--config", help=f"{host} host config (TOML)")
+    p.add_argument("--endpoints", help="the rig's endpoints file (simulated rig)")
+
+
+def load_host_config(load: Callable[[str | None], C], args: argparse.Namespace) -> C:
+    """The host config of ``--config`` (``load(None)``: the defaults), pointed at ``--endpoints`` if given."""
+    config = load(args.config)
+    return config.with_endpoints(load_endpoints(args.endpoints)) if args.endpoints else config

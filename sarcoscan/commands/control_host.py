@@ -9,20 +9,16 @@ from control_host.hardware import HardwareRig
 from control_host.host_config import load_control_host_config
 from control_host.node import ControlNode
 from sarcoscan.realtime import enable_realtime
-from sarcoscan.service import run_node, run_until_signal
-from shared_schema.endpoints import load_endpoints
+from sarcoscan.service import add_host_arguments, load_host_config, run_node, run_until_signal
 from shared_schema.robot import load_robot
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="control host config (TOML)")
-    p.add_argument("--endpoints", help="the rig's endpoints file (simulated rig)")
+    add_host_arguments(p, "control")
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_control_host_config(args.config)
-    if args.endpoints:
-        config = config.with_endpoints(load_endpoints(args.endpoints))
+    config = load_host_config(load_control_host_config, args)
     robot = load_robot(config.robot_file or None)
     # before any thread exists, so the loop, the receivers and Zenoh's threads all inherit it
     enable_realtime(config.realtime_priority, config.lock_memory)

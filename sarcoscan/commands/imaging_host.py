@@ -7,21 +7,17 @@ from dataclasses import replace
 
 from imaging_host.config import load_imaging_config
 from imaging_host.node import ImagingNode
-from sarcoscan.service import run_node, run_until_signal
-from shared_schema.endpoints import load_endpoints
+from sarcoscan.service import add_host_arguments, load_host_config, run_node, run_until_signal
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", help="imaging host config (TOML)")
-    p.add_argument("--endpoints", help="the rig's endpoints file (simulated rig)")
+    add_host_arguments(p, "imaging")
     p.add_argument("--records", help="folder for scan records (default: scans/)")
     p.add_argument("--phantom", help="name of the phantom being scanned, for the record")
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_imaging_config(args.config)
-    if args.endpoints:
-        config = config.with_endpoints(load_endpoints(args.endpoints))
+    config = load_host_config(load_imaging_config, args)
     if args.records:
         config = replace(config, records_dir=args.records)
     if args.phantom:
