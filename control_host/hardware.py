@@ -17,8 +17,7 @@ import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
-from types import TracebackType
+from contextlib import closing, contextmanager
 
 from control_host.drivers.cia402 import DriveState
 from control_host.drivers.epos4 import Epos4Bus
@@ -44,7 +43,10 @@ def _values(pose: JointPose) -> dict[str, float]:
 
 
 class HardwareRig:
-    """The rig behind its three drivers; ``close()`` (or leaving ``with``) disables the drives and closes every link."""
+    """The rig behind its three drivers; ``close()`` disables the drives and closes every link.
+
+    Code that owns the rig for a block opens it with :func:`open_hardware_rig`.
+    """
 
     def __init__(self, config: ControlHostConfig, robot: Robot, ahrs_rate_hz: float = 100.0) -> None:
         self.robot = robot
@@ -62,13 +64,6 @@ class HardwareRig:
             self.close()
             raise
         self._pool = ThreadPoolExecutor(max_workers=len(JOINT_NAMES), thread_name_prefix="move")
-
-    def __enter__(self) -> HardwareRig:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ RigIO
 
@@ -165,5 +160,5 @@ def open_hardware_rig(config: ControlHostConfig, robot: Robot, ahrs_rate_hz: flo
     ``ahrs_rate_hz`` is the attitude rate asked of the myAHRS+ (Hz). Leaving the block, normally
     or by an exception, disables the drives and closes every link.
     """
-    with HardwareRig(config, robot, ahrs_rate_hz=ahrs_rate_hz) as rig:
+    with closing(HardwareRig(config, robot, ahrs_rate_hz=ahrs_rate_hz)) as rig:
         yield rig

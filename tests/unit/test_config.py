@@ -180,22 +180,30 @@ def test_read_toml_names_the_file(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------- the real files
 
 
-def test_control_host_file_errors_name_file_and_dotted_key(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("load", "text", "message"), [
+    (load_control_host_config, '[can]\nbitrate = "1M"\n', "{path}: can.bitrate must be an integer, got '1M'"),
+    (load_control_host_config, "[netft]\nrdt_port = 0\n", "{path}: netft.rdt_port must be > 0 and <= 65535, got 0"),
+    (load_control_host_config, "[control]\nforce_ref_n = -1.0\n", "{path}: control.force_ref_n must be > 0, got -1.0"),
+    (load_control_host_config, "[control]\nforse_ref_n = 2.0\n", "{path}: unknown key(s) control.forse_ref_n"),
+    (load_control_host_config, '[zenoh]\nlisten = "tcp/127.0.0.1:0"\n',
+     "{path}: zenoh.listen must be a list, got 'tcp/127.0.0.1:0'"),
+    (load_control_host_config, "realtime_priority = 100\n",
+     "{path}: realtime_priority must be >= 0 and <= 99, got 100"),
+    (load_control_host_config, "rig_pid = 5\n", "{path}: unknown key(s) rig_pid"),
+    (load_control_host_config, '[can]\ninterface = "socketcand"\n',
+     "{path}: CAN bus: the socketcand interface needs a host and a port"),
+    (load_control_config, "ft_axis = 3\n", "{path}: ft_axis must be one of 0, 1, 2, got 3"),
+    (load_control_config, "forse_ref_n = 2.0\n", "{path}: unknown control setting(s) forse_ref_n"),
+    (load_imaging_config, 'camera_source = "kinect"\n',
+     "imaging config {path}: camera_source must be one of 'rig', 'astra', got 'kinect'"),
+    (load_imaging_config, "band_mm = 25\n", "imaging config {path}: band_mm must be > 0 and <= 20, got 25.0"),
+])
+def test_host_file_errors_name_the_file_and_dotted_key(tmp_path: Path, load: Any, text: str, message: str) -> None:
     path = tmp_path / "host.toml"
-    for text, message in [
-        ('[can]\nbitrate = "1M"\n', f"{path}: can.bitrate must be an integer, got '1M'"),
-        ("[netft]\nrdt_port = 0\n", f"{path}: netft.rdt_port must be > 0 and <= 65535, got 0"),
-        ("[control]\nforce_ref_n = -1.0\n", f"{path}: control.force_ref_n must be > 0, got -1.0"),
-        ("[control]\nforse_ref_n = 2.0\n", f"{path}: unknown key(s) control.forse_ref_n"),
-        ('[zenoh]\nlisten = "tcp/127.0.0.1:0"\n', f"{path}: zenoh.listen must be a list, got 'tcp/127.0.0.1:0'"),
-        ("realtime_priority = 100\n", f"{path}: realtime_priority must be >= 0 and <= 99, got 100"),
-        ("rig_pid = 5\n", f"{path}: unknown key(s) rig_pid"),
-        ('[can]\ninterface = "socketcand"\n', f"{path}: CAN bus: the socketcand interface needs a host and a port"),
-    ]:
-        path.write_text(text, encoding="utf-8")
-        with pytest.raises(ConfigError) as info:
-            load_control_host_config(path)
-        assert str(info.value) == message
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        load(path)
+    assert str(info.value) == message.format(path=path)
 
 
 def test_control_host_file_resolves_relative_paths(tmp_path: Path) -> None:
@@ -219,20 +227,8 @@ def test_control_config_ranges_hold_for_overrides_too() -> None:
         ControlConfig(ft_axis_sign=0.5)
 
 
-def test_control_config_at_top_level_names_bare_keys(tmp_path: Path) -> None:
-    path = tmp_path / "control.toml"
-    path.write_text("ft_axis = 3\n", encoding="utf-8")
-    with pytest.raises(ConfigError) as info:
-        load_control_config(path)
-    assert str(info.value) == f"{path}: ft_axis must be one of 0, 1, 2, got 3"
-
-
-def test_imaging_file_errors_name_file_and_key(tmp_path: Path) -> None:
+def test_imaging_file_gives_the_probe_address(tmp_path: Path) -> None:
     path = tmp_path / "imaging.toml"
-    path.write_text('camera_source = "kinect"\n', encoding="utf-8")
-    with pytest.raises(ConfigError) as info:
-        load_imaging_config(path)
-    assert str(info.value) == f"imaging config {path}: camera_source must be one of 'rig', 'astra', got 'kinect'"
     path.write_text('probe_host = "10.0.0.2"\nprobe_port = 18945\n', encoding="utf-8")
     assert load_imaging_config(path).probe == IgtlEndpoint(host="10.0.0.2", port=18945)
 
