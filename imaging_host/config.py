@@ -24,20 +24,16 @@ class ImagingConfig:
     rig_id: str = DEFAULT_RIG_ID
     records_dir: str = "scans"
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
-    # "rig" (the simulated rig's stream) | "astra" (OpenNI2)
-    camera_source: Annotated[str, OneOf("rig", "astra")] = "rig"
-    # depth frames averaged per surface extraction
-    camera_frames_per_fit: Annotated[int, Range(ge=1)] = 5
-    # throttled DepthFrame on imaging/depth for the viewer
-    depth_preview_hz: Annotated[float, Range(gt=0, le=30)] = 5.0
+    camera_source: Annotated[str, OneOf("rig", "astra")] = "rig"   # the simulated rig's stream | OpenNI2
+    camera_frames_per_fit: Annotated[int, Range(ge=1)] = 5       # depth frames averaged per surface extraction
+    depth_preview_hz: Annotated[float, Range(gt=0, le=30)] = 5.0  # throttled DepthFrame on imaging/depth
     probe_host: str = "127.0.0.1"         # the ultrasound's OpenIGTLink server (see ``probe``)
     probe_port: Port = 18944
     fit_method: Annotated[str, OneOf("fast", "paper")] = "fast"
     band_mm: Annotated[float, Range(gt=0, le=20)] = 2.0
     screening_criterion: str = "hida2018_tmt"
     screening_file: str = ""
-    # a frame farther than this from any ControlState gets no pose
-    frame_pose_max_gap_s: Positive = 0.2
+    frame_pose_max_gap_s: Positive = 0.2  # a frame farther than this from any ControlState gets no pose
     phantom: str = ""                     # what the subject is, when it is a phantom (for the record)
 
     def __post_init__(self) -> None:
@@ -59,6 +55,7 @@ def load_imaging_config(path: str | Path | None = None) -> ImagingConfig:
     """Read the host config (TOML: top-level keys of :class:`ImagingConfig` plus a [zenoh] table)."""
     if path is None:
         return ImagingConfig()
+    where = f"imaging config {path}"
     data = read_toml(path, "imaging config")
-    zenoh = zenoh_settings_from_table(data.pop("zenoh", None), str(path), Path(path).parent)
-    return load_dataclass(ImagingConfig, data, f"imaging config {path}", zenoh=zenoh)
+    zenoh = zenoh_settings_from_table(data.pop("zenoh", None), where, Path(path).parent)
+    return load_dataclass(ImagingConfig, data, where, zenoh=zenoh)

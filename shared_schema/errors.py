@@ -12,7 +12,10 @@ class SarcoscanError(Exception):
 
 
 class ConfigError(SarcoscanError):
-    """A configuration file, robot description or command-line value is wrong."""
+    """A configuration file, robot description or command-line value is wrong.
+
+    From a file, the one line names the file and the dotted key (shared_schema.config).
+    """
 
 
 class SchemaError(SarcoscanError):

@@ -14,7 +14,7 @@ import itertools
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Any, Protocol, TypeVar
 
@@ -216,6 +216,11 @@ class Declarations:
         with self._lock:
             self._items.append(declaration)
         return declaration
+
+    def extend(self, declarations: Iterable[Undeclarable]) -> None:
+        """Keep several declarations, in order (the last one is undeclared first)."""
+        with self._lock:
+            self._items.extend(declarations)
 
     def __len__(self) -> int:
         return len(self._items)

@@ -46,7 +46,6 @@ _PHANTOMS_DIR = "phantoms"
 FloatArray = npt.NDArray[np.float64]
 
 
-
 class Shape(enum.StrEnum):
     """Cross-section of the phantom."""
 
@@ -85,8 +84,7 @@ class Phantom:
     fat_mm: NonNegative
     muscle_mm: NonNegative
     skin_mm: NonNegative = DEFAULT_SKIN_MM
-    # the table it rests on; None = touching its lowest point
-    table_y_mm: float | None = None
+    table_y_mm: float | None = None   # the table it rests on; None = touching its lowest point
     skin_modulus_rel: Positive = DEFAULT_MODULUS_REL["skin"]
     fat_modulus_rel: Positive = DEFAULT_MODULUS_REL["fat"]
     muscle_modulus_rel: Positive = DEFAULT_MODULUS_REL["muscle"]

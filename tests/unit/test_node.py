@@ -113,8 +113,8 @@ def test_declarations_undeclare_everything_last_first(pair: tuple[zenoh.Session,
     with Declarations(b, owner="test") as decls:
         sub = decls.add(subscribe(b, "test/node/decl", m.Fault, got.append))
         assert isinstance(sub, zenoh.Subscriber)
-        decls.add(Recorded("first", b.liveliness().declare_token("test/node/decl/alive/1")))
-        decls.add(Recorded("second", b.liveliness().declare_token("test/node/decl/alive/2")))
+        decls.extend([Recorded("first", b.liveliness().declare_token("test/node/decl/alive/1")),
+                      Recorded("second", b.liveliness().declare_token("test/node/decl/alive/2"))])
         assert len(decls) == 3
         assert wait_for_tokens(a, ["test/node/decl/alive/1", "test/node/decl/alive/2"], 10.0) == []
         for _ in range(100):  # the subscription needs a moment to propagate
