@@ -10,7 +10,9 @@ from __future__ import annotations
 import struct
 import time
 from collections.abc import Callable
+from contextlib import closing
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import canopen
 
@@ -69,41 +71,55 @@ def check_drives(config: ControlHostConfig, robot: Robot) -> list[Check]:
     return rows
 
 
+def _rate_hz(count: Callable[[], int]) -> float:
+    """How fast ``count()`` grows over ``SAMPLE_S`` seconds (records per second, Hz)."""
+    n0 = count()
+    time.sleep(SAMPLE_S)
+    return (count() - n0) / SAMPLE_S
+
+
+class _StreamDriver(Protocol):
+    def wait_for_sample(self, timeout_s: float) -> object: ...
+
+    def close(self) -> None: ...
+
+
+D = TypeVar("D", bound=_StreamDriver)
+
+
+def _check_stream(device: str, open_driver: Callable[[], D], count: Callable[[D], int],
+                  describe: Callable[[D, float], str]) -> Check:
+    """Open a streaming driver, wait for its first sample, measure its rate (Hz) and describe it."""
+
+    def run() -> str:
+        with closing(open_driver()) as drv:
+            drv.wait_for_sample(2.0)
+            return describe(drv, _rate_hz(lambda: count(drv)))
+
+    return _guard(device, run)
+
+
 def check_netft(config: ControlHostConfig) -> Check:
     """Config XML and the achieved RDT rate."""
 
-    def run() -> str:
-        drv = NetFtDriver(config.netft.host, config.netft.rdt_port, config.netft.http_port)
-        try:
-            drv.wait_for_sample(2.0)
-            n0 = drv.stats.records
-            time.sleep(SAMPLE_S)
-            rate = (drv.stats.records - n0) / SAMPLE_S
-            c = drv.config
-            return (f"{config.netft.host}: RDT {rate:.0f} Hz (configured {c.rdt_rate_hz}), "
-                    f"counts/force {c.counts_per_force}, units {c.force_unit}/{c.torque_unit}")
-        finally:
-            drv.close()
+    def describe(drv: NetFtDriver, rate_hz: float) -> str:
+        c = drv.config
+        return (f"{config.netft.host}: RDT {rate_hz:.0f} Hz (configured {c.rdt_rate_hz}), "
+                f"counts/force {c.counts_per_force}, units {c.force_unit}/{c.torque_unit}")
 
-    return _guard("Net F/T", run)
+    return _check_stream("Net F/T", lambda: NetFtDriver.from_endpoint(config.netft),
+                         lambda drv: drv.stats.records, describe)
 
 
 def check_ahrs(config: ControlHostConfig) -> Check:
     """Version and the achieved attitude rate."""
 
-    def run() -> str:
-        drv = AhrsDriver(config.ahrs.port, config.ahrs.baudrate)
-        try:
-            drv.wait_for_sample(2.0)
-            n0 = drv.stats.sentences
-            time.sleep(SAMPLE_S)
-            rate = (drv.stats.sentences - n0) / SAMPLE_S
-            v = drv.version
-            return f"{config.ahrs.port}: {v.get('product', '?')} ver {v.get('ver', '?')}, {rate:.0f} Hz"
-        finally:
-            drv.close()
+    def describe(drv: AhrsDriver, rate_hz: float) -> str:
+        v = drv.version
+        return f"{config.ahrs.port}: {v.get('product', '?')} ver {v.get('ver', '?')}, {rate_hz:.0f} Hz"
 
-    return _guard("myAHRS+", run)
+    return _check_stream("myAHRS+", lambda: AhrsDriver.from_endpoint(config.ahrs),
+                         lambda drv: drv.stats.sentences, describe)
 
 
 def check_probe(host: str, port: int) -> Check:
@@ -116,9 +132,7 @@ def check_probe(host: str, port: int) -> Check:
             first = client.get(timeout_s=3.0)
             if first is None:
                 raise SarcoscanError(f"{host}:{port} accepts connections but sends no IMAGE")
-            n0 = client.stats().frames_received
-            time.sleep(SAMPLE_S)
-            rate = (client.stats().frames_received - n0) / SAMPLE_S
+            rate = _rate_hz(lambda: client.stats().frames_received)
             h, w = first.image.shape
             return (f"{host}:{port} device {first.device_name!r}: {w}×{h} px, {first.axial_spacing_mm:.3f} × "
                     f"{first.lateral_spacing_mm:.3f} mm/px, {rate:.0f} fps")
