@@ -1,6 +1,7 @@
 """ATI Net F/T driver: configuration from ``netftapi2.xml``, samples over UDP RDT.
 
-The same code talks to a real Net F/T box and to the rig's emulator (PROTOCOLS.md §1). A
+The same code talks to a real Net F/T box and to the rig's emulator (docs/protocols.md §1); the
+packet layouts and the page's tag names are ``shared_schema.devices.netft``. A
 receiver thread keeps only the newest sample; the control loop reads it with :meth:`latest`
 without ever blocking, and asks :meth:`stale` whether the stream still lives.
 """
@@ -8,9 +9,7 @@ without ever blocking, and asks :meth:`stale` whether the stream still lives.
 from __future__ import annotations
 
 import contextlib
-import enum
 import socket
-import struct
 import threading
 import time
 import urllib.error
@@ -19,30 +18,29 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
 from control_host.drivers.stream import LatestSample
+from shared_schema.devices.netft import (
+    CONFIG_PATH,
+    FORCE_UNIT_N,
+    HTTP_PORT,
+    LIST_SEPARATOR,
+    RDT_ENABLED_TEXT,
+    RDT_PORT,
+    REQUIRED_TAGS,
+    SEQUENCE_MODULUS,
+    TORQUE_UNIT_NM,
+    ConfigTag,
+    RdtCommand,
+    counts_to_si,
+    pack_request,
+    unpack_records,
+)
 from shared_schema.endpoints import NetFtEndpoint
 from shared_schema.errors import DeviceConnectionError
+from shared_schema.threads import Workers
 
-RDT_HEADER = 0x1234
-RDT_REQUEST = struct.Struct(">HHI")
-RDT_RECORD = struct.Struct(">3I6i")
-RDT_PORT = 49152
-HTTP_PORT = 80
-CONFIG_PATH = "/netftapi2.xml"
-FORCE_UNIT = "N"
-TORQUE_UNIT = "N-m"
-RDT_ENABLED = "Enabled"
-UINT32_MODULUS = 1 << 32
 RECV_POLL_S = 0.05          # receiver wakes this often to notice close()
 RECV_BUFFER_BYTES = 65536   # a buffered datagram of 40 records is 1440 bytes; be generous
-
-
-class RdtCommand(enum.IntEnum):
-    """RDT request commands the driver sends."""
-
-    STOP = 0x0000
-    START_REALTIME = 0x0002
-    SET_BIAS = 0x0042
-
+CLOSE_JOIN_S = 2.0          # how long close() waits for the receiver to end (s)
 
 @dataclass(frozen=True)
 class NetFtConfig:
@@ -108,8 +106,8 @@ class SequenceTracker:
         if self.last is None:
             self.last = rdt_sequence
             return True
-        ahead = (rdt_sequence - self.last) % UINT32_MODULUS
-        if ahead == 0 or ahead >= UINT32_MODULUS // 2:
+        ahead = (rdt_sequence - self.last) % SEQUENCE_MODULUS
+        if ahead == 0 or ahead >= SEQUENCE_MODULUS // 2:
             self.out_of_order += 1
             return False
         self.lost += ahead - 1
@@ -122,22 +120,23 @@ def parse_config_xml(text: str) -> NetFtConfig:
     try:
         root = ET.fromstring(text)
     except ET.ParseError as exc:
-        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} is not XML ({exc})") from None
+        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} is not XML ({exc})") from exc
     tags = {el.tag: (el.text or "").strip() for el in root.iter()}
-    missing = [t for t in ("cfgcpf", "cfgcpt", "scfgfu", "scfgtu", "comrdte") if t not in tags]
+    missing = [t.value for t in REQUIRED_TAGS if t not in tags]
     if missing:
         raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} lacks {', '.join(missing)}; is this a Net F/T box?")
     try:
-        cpf, cpt = float(tags["cfgcpf"]), float(tags["cfgcpt"])
-        rate = float(tags["comrdtrate"]) if tags.get("comrdtrate") else None
-        bsiz = int(tags["comrdtbsiz"]) if tags.get("comrdtbsiz") else None
-        rated = tuple(float(v) for v in tags.get("cfgmr", "").split(";") if v.strip())
+        cpf, cpt = float(tags[ConfigTag.COUNTS_PER_FORCE]), float(tags[ConfigTag.COUNTS_PER_TORQUE])
+        rate = float(tags[ConfigTag.RDT_RATE]) if tags.get(ConfigTag.RDT_RATE) else None
+        bsiz = int(tags[ConfigTag.RDT_BUFFER_SIZE]) if tags.get(ConfigTag.RDT_BUFFER_SIZE) else None
+        rated = tuple(float(v) for v in tags.get(ConfigTag.MAX_RATED, "").split(LIST_SEPARATOR) if v.strip())
     except ValueError as exc:
-        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} has a bad number ({exc})") from None
+        raise DeviceConnectionError(f"Net F/T {CONFIG_PATH} has a bad number ({exc})") from exc
     if not (cpf > 0 and cpt > 0):
         raise DeviceConnectionError(f"Net F/T counts per unit must be positive, got cfgcpf={cpf} cfgcpt={cpt}")
-    return NetFtConfig(counts_per_force=cpf, counts_per_torque=cpt, force_unit=tags["scfgfu"],
-                       torque_unit=tags["scfgtu"], rdt_enabled=tags["comrdte"] == RDT_ENABLED,
+    return NetFtConfig(counts_per_force=cpf, counts_per_torque=cpt, force_unit=tags[ConfigTag.FORCE_UNIT],
+                       torque_unit=tags[ConfigTag.TORQUE_UNIT],
+                       rdt_enabled=tags[ConfigTag.RDT_ENABLED] == RDT_ENABLED_TEXT,
                        rdt_rate_hz=rate, rdt_buffer_size=bsiz, max_rated=rated)
 
 
@@ -150,7 +149,7 @@ def fetch_config(host: str, http_port: int = HTTP_PORT, timeout_s: float = 2.0) 
             text = resp.read().decode("utf-8", errors="replace")
     except (urllib.error.URLError, OSError) as exc:
         raise DeviceConnectionError(f"cannot read Net F/T configuration at {url}: {exc}; "
-                                    "check the box's address and that it is powered") from None
+                                    "check the box's address and that it is powered") from exc
     return parse_config_xml(text)
 
 
@@ -164,10 +163,10 @@ class NetFtDriver:
     def __init__(self, host: str, rdt_port: int = RDT_PORT, http_port: int = HTTP_PORT,
                  timeout_s: float = 2.0) -> None:
         self.config = fetch_config(host, http_port, timeout_s)
-        if self.config.force_unit != FORCE_UNIT or self.config.torque_unit != TORQUE_UNIT:
+        if self.config.force_unit != FORCE_UNIT_N or self.config.torque_unit != TORQUE_UNIT_NM:
             raise DeviceConnectionError(
                 f"Net F/T at {host} reports units {self.config.force_unit!r} / {self.config.torque_unit!r}; "
-                f"set the active configuration to {FORCE_UNIT} / {TORQUE_UNIT} in its web page")
+                f"set the active configuration to {FORCE_UNIT_N} / {TORQUE_UNIT_NM} in its web page")
         if not self.config.rdt_enabled:
             raise DeviceConnectionError(f"Net F/T at {host} has RDT output disabled; enable it (comrdte)")
         self.host = host
@@ -178,8 +177,7 @@ class NetFtDriver:
         self._records = 0
         self._malformed = 0
         self._recv_errors = 0
-        self._closed = False
-        self._stop = threading.Event()
+        self._workers = Workers("netft", join_timeout_s=CLOSE_JOIN_S)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -189,9 +187,8 @@ class NetFtDriver:
             self._send(RdtCommand.START_REALTIME, 0)
         except OSError as exc:
             self._sock.close()
-            raise DeviceConnectionError(f"cannot start RDT streaming from {host}:{rdt_port}: {exc}") from None
-        self._thread = threading.Thread(target=self._receive_loop, name="netft-rx", daemon=True)
-        self._thread.start()
+            raise DeviceConnectionError(f"cannot start RDT streaming from {host}:{rdt_port}: {exc}") from exc
+        self._workers.start(self._receive_loop, "rx")
 
     @classmethod
     def from_endpoint(cls, endpoint: NetFtEndpoint, timeout_s: float = 2.0) -> NetFtDriver:
@@ -201,24 +198,21 @@ class NetFtDriver:
     # ------------------------------------------------------------------ commands
 
     def _send(self, command: RdtCommand, count: int) -> None:
-        self._sock.send(RDT_REQUEST.pack(RDT_HEADER, command, count))
+        self._sock.send(pack_request(command, count))
 
     def bias(self) -> None:
         """Tare the sensor (RDT 0x0042): the box subtracts its current load from what follows."""
         try:
             self._send(RdtCommand.SET_BIAS, 0)
         except OSError as exc:
-            raise DeviceConnectionError(f"cannot send bias to Net F/T {self.host}: {exc}") from None
+            raise DeviceConnectionError(f"cannot send bias to Net F/T {self.host}: {exc}") from exc
 
     def close(self) -> None:
         """Stop streaming, end the receiver and close the socket; safe to call twice."""
-        if self._closed:
+        if not self._workers.stop():
             return
-        self._closed = True
         with contextlib.suppress(OSError):  # the box is gone: nothing left to stop
             self._send(RdtCommand.STOP, 0)
-        self._stop.set()
-        self._thread.join(timeout=2.0)
         self._sock.close()
 
     def __enter__(self) -> NetFtDriver:
@@ -253,8 +247,7 @@ class NetFtDriver:
 
     def _receive_loop(self) -> None:
         cpf, cpt = self.config.counts_per_force, self.config.counts_per_torque
-        size = RDT_RECORD.size
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             try:
                 data = self._sock.recv(RECV_BUFFER_BYTES)
             except TimeoutError:
@@ -263,22 +256,23 @@ class NetFtDriver:
                 # ICMP "port unreachable" from a box that is not (yet) listening; keep waiting.
                 with self._lock:
                     self._recv_errors += 1
-                if self._stop.wait(RECV_POLL_S):
+                if self._workers.stop_event.wait(RECV_POLL_S):
                     return
                 continue
             mono_ns, epoch_ns = time.monotonic_ns(), time.time_ns()
-            if not data or len(data) % size:
+            try:
+                records = list(unpack_records(data))
+            except ValueError:
                 with self._lock:
                     self._malformed += 1
                 continue
             newest: FtSample | None = None
             with self._lock:
-                for offset in range(0, len(data), size):
-                    rdt_seq, ft_seq, status, fx, fy, fz, tx, ty, tz = RDT_RECORD.unpack_from(data, offset)
-                    if not self._tracker.accept(rdt_seq):
+                for rec in records:
+                    if not self._tracker.accept(rec.rdt_sequence):
                         continue
                     self._records += 1
-                    newest = FtSample(fx / cpf, fy / cpf, fz / cpf, tx / cpt, ty / cpt, tz / cpt,
-                                      rdt_seq, ft_seq, status, mono_ns, epoch_ns)
+                    newest = FtSample(*counts_to_si(rec.counts, cpf, cpt), rec.rdt_sequence, rec.ft_sequence,
+                                      rec.status, mono_ns, epoch_ns)
                 if newest is not None:
                     self._slot.put(newest)

@@ -1,10 +1,10 @@
 """ATI Net F/T emulator: RDT over UDP and ``netftapi2.xml`` over HTTP, on loopback.
 
-Speaks the box's wire protocol (PROTOCOLS.md §1): 8-byte ``>HHI`` requests with header 0x1234,
-36-byte ``>3I6i`` records back to the address that sent the request. The load it reports is the
-world's ``sensor_force_n`` / ``sensor_torque_nm`` (sensor frame, z along the probe axis), with
-white noise and quantised to the Nano17's resolution (1/320 N, 1/64 N·mm), then scaled by the
-counts-per-unit it advertises in ``netftapi2.xml``.
+Speaks the box's wire protocol (docs/protocols.md §1; layouts in ``shared_schema.devices.netft``):
+8-byte requests with header 0x1234, 36-byte records back to the address that sent the request.
+The load it reports is the world's ``sensor_force_n`` / ``sensor_torque_nm`` (sensor frame, z
+along the probe axis), with white noise and quantised to the Nano17's resolution (1/320 N,
+1/64 N·mm), then scaled by the counts-per-unit it advertises in ``netftapi2.xml``.
 
 Choices where the sources are silent (documented so a reader knows what is emulated):
 
@@ -21,11 +21,9 @@ Choices where the sources are silent (documented so a reader knows what is emula
 
 from __future__ import annotations
 
-import enum
 import random
 import select
 import socket
-import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -34,40 +32,37 @@ from typing import Any
 from urllib.parse import parse_qs, urlsplit
 from xml.sax.saxutils import escape
 
+from shared_schema.devices.netft import (
+    COMM_CGI_PATH,
+    CONFIG_PATH,
+    DEFAULT_BUFFER_SIZE,
+    FORCE_UNIT_N,
+    LIST_SEPARATOR,
+    MAX_BUFFER_SIZE,
+    MAX_RDT_RATE_HZ,
+    RDT_DISABLED_TEXT,
+    RDT_ENABLED_TEXT,
+    SEQUENCE_MODULUS,
+    STATUS_OK,
+    STREAM_COMMANDS,
+    TORQUE_UNIT_NM,
+    ConfigTag,
+    RdtCommand,
+    format_status,
+    pack_record,
+    parse_request,
+)
 from shared_schema.endpoints import NetFtEndpoint
 from shared_schema.robot import Robot
+from shared_schema.threads import Workers
 from sim_devices.world.interfaces import WorldView
 
-RDT_HEADER = 0x1234
-RDT_REQUEST = struct.Struct(">HHI")
-RDT_RECORD = struct.Struct(">3I6i")
-UINT32_MASK = 0xFFFFFFFF
-
-FT_INTERNAL_RATE_HZ = 7000          # ft_sequence ticks at the box's internal sample rate
-MAX_RDT_RATE_HZ = 7000
+FT_INTERNAL_RATE_HZ = MAX_RDT_RATE_HZ  # ft_sequence ticks at the box's internal sample rate
 TORQUE_RESOLUTION_NM = 1.0 / 64000.0  # Nano17 SI-12-0.12: 1/64 N·mm
 TORQUE_RANGE_NM = 0.12              # ±120 N·mm
-DEFAULT_BUFFER_SIZE = 10            # comrdtbsiz (chosen; the box's default is not documented)
-MAX_BUFFER_SIZE = 40                # third-party clients' cap (PROTOCOLS.md §1.3, unverified)
 IDLE_POLL_S = 0.05                  # how long the loop sleeps with no stream (bounds stop() latency)
 MAX_CATCHUP_S = 0.05                # when later than this, skip slots instead of bursting them all
 RECV_BUFFER_BYTES = 2048
-
-
-class RdtCommand(enum.IntEnum):
-    """RDT request command codes (Net F/T manual Table 10.1; 0x0001 from ATI's Java demo)."""
-
-    STOP = 0x0000
-    START_SINGLE = 0x0001
-    START_REALTIME = 0x0002
-    START_BUFFERED = 0x0003
-    START_MULTI_UNIT = 0x0004
-    RESET_LATCH = 0x0041
-    SET_BIAS = 0x0042
-
-
-_STREAM_COMMANDS = {RdtCommand.START_SINGLE, RdtCommand.START_REALTIME, RdtCommand.START_BUFFERED,
-                    RdtCommand.START_MULTI_UNIT}
 
 
 @dataclass(frozen=True)
@@ -112,8 +107,8 @@ class NetFtEmulator:
 
     def __init__(self, world: WorldView, robot: Robot, host: str = "127.0.0.1", rdt_port: int = 0,
                  http_port: int = 0, rate_hz: float | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
-                 noise: bool = True, seed: int | None = None, force_unit: str = "N",
-                 torque_unit: str = "N-m", rdt_enabled: bool = True) -> None:
+                 noise: bool = True, seed: int | None = None, force_unit: str = FORCE_UNIT_N,
+                 torque_unit: str = TORQUE_UNIT_NM, rdt_enabled: bool = True) -> None:
         self._world = world
         self._spec = robot.netft
         self._host = host
@@ -137,45 +132,32 @@ class NetFtEmulator:
         self._stalled = False
         self._drop_pending = 0
         self._counts = dict.fromkeys(NetFtCounters.__dataclass_fields__, 0)
-        self._stop = threading.Event()
+        self._workers = Workers("netft")
         self._sock: socket.socket | None = None
         self._http: ThreadingHTTPServer | None = None
-        self._threads: list[threading.Thread] = []
         self._t0_s = time.monotonic()
-        self._started = False
-        self._stopped = False
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
         """Bind the UDP and HTTP sockets and start serving (returns at once)."""
-        if self._started:
-            raise RuntimeError("NetFtEmulator already started")
-        self._started = True
+        if self._sock is not None or self._workers.stopping:
+            raise RuntimeError("NetFtEmulator already started or stopped")
         sock = socket.socket(_family(self._host), socket.SOCK_DGRAM)
         sock.bind((self._host, self._rdt_port_req))
         sock.setblocking(False)
         self._sock = sock
-        self._http = _make_http_server(self, self._host, self._http_port_req)
-        self._threads = [
-            threading.Thread(target=self._rdt_loop, name="netft-rdt", daemon=True),
-            threading.Thread(target=self._http.serve_forever, kwargs={"poll_interval": IDLE_POLL_S},
-                             name="netft-http", daemon=True),
-        ]
-        for t in self._threads:
-            t.start()
+        self._http = http = _make_http_server(self, self._host, self._http_port_req)
+        self._workers.start(self._rdt_loop, "rdt")
+        self._workers.start(http.serve_forever, "http", poll_interval=IDLE_POLL_S)
+        self._workers.on_stop(http.shutdown)  # ends serve_forever, so the join below returns
 
     def stop(self) -> None:
         """Stop serving and close both sockets; safe to call twice or before start()."""
-        if self._stopped:
+        if not self._workers.stop():
             return
-        self._stopped = True
-        self._stop.set()
         if self._http is not None:
-            self._http.shutdown()
             self._http.server_close()
-        for t in self._threads:
-            t.join(timeout=5.0)
         if self._sock is not None:
             self._sock.close()
 
@@ -238,23 +220,23 @@ class NetFtEmulator:
             self._buffer_size = n_records
 
     def config_xml(self) -> str:
-        """The body of ``/netftapi2.xml`` (tags after PROTOCOLS.md §1.4)."""
+        """The body of ``/netftapi2.xml`` (tags after docs/protocols.md §1.4)."""
         with self._lock:
             rate, bsiz, bias = self._rate_hz, self._buffer_size, self._bias_counts
         rated = [self._spec.force_range_n] * 3 + [TORQUE_RANGE_NM] * 3
         fields = {
-            "netip": self._host,
-            "cfgcpf": str(self._spec.counts_per_force),
-            "cfgcpt": str(self._spec.counts_per_torque),
-            "scfgfu": self._force_unit,
-            "scfgtu": self._torque_unit,
-            "comrdte": "Enabled" if self._rdt_enabled else "Disabled",
-            "comrdtrate": f"{rate:g}",
-            "comrdtbsiz": str(bsiz),
-            "runstat": "0x00000000",
-            "cfgmr": ";".join(f"{v:g}" for v in rated),
-            "setbias": ";".join(str(c) for c in bias),
-            "runft": ";".join(str(c) for c in self._measure_counts(with_noise=True)),
+            ConfigTag.NET_IP: self._host,
+            ConfigTag.COUNTS_PER_FORCE: str(self._spec.counts_per_force),
+            ConfigTag.COUNTS_PER_TORQUE: str(self._spec.counts_per_torque),
+            ConfigTag.FORCE_UNIT: self._force_unit,
+            ConfigTag.TORQUE_UNIT: self._torque_unit,
+            ConfigTag.RDT_ENABLED: RDT_ENABLED_TEXT if self._rdt_enabled else RDT_DISABLED_TEXT,
+            ConfigTag.RDT_RATE: f"{rate:g}",
+            ConfigTag.RDT_BUFFER_SIZE: str(bsiz),
+            ConfigTag.RUN_STATUS: format_status(STATUS_OK),
+            ConfigTag.MAX_RATED: LIST_SEPARATOR.join(f"{v:g}" for v in rated),
+            ConfigTag.BIAS: LIST_SEPARATOR.join(str(c) for c in bias),
+            ConfigTag.RUN_FT: LIST_SEPARATOR.join(str(c) for c in self._measure_counts(with_noise=True)),
         }
         body = "".join(f"<{k}>{escape(v)}</{k}>" for k, v in fields.items())
         return f'<?xml version="1.0" encoding="utf-8"?>\n<netft>{body}</netft>\n'
@@ -283,7 +265,7 @@ class NetFtEmulator:
         return tuple(r - b for r, b in zip(raw, bias, strict=True))
 
     def _ft_sequence(self, now_s: float) -> int:
-        return int((now_s - self._t0_s) * FT_INTERNAL_RATE_HZ) & UINT32_MASK
+        return int((now_s - self._t0_s) * FT_INTERNAL_RATE_HZ) % SEQUENCE_MODULUS
 
     # ------------------------------------------------------------------ RDT loop
 
@@ -298,7 +280,7 @@ class NetFtEmulator:
         stream: _Stream | None = None
         pending = bytearray()      # buffered mode: records waiting for a full datagram
         pending_n = 0
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             now = time.monotonic()
             timeout = IDLE_POLL_S if stream is None else max(0.0, stream.next_deadline_s - now)
             readable, _, _ = select.select([sock], [], [], min(timeout, IDLE_POLL_S))
@@ -350,14 +332,14 @@ class NetFtEmulator:
     def _next_record(self, stream: _Stream, sample_time_s: float) -> bytes | None:
         """Pack the next record of ``stream``, or None when the ``drop`` fault swallows it."""
         seq = stream.next_rdt_sequence
-        stream.next_rdt_sequence = (seq + 1) & UINT32_MASK
+        stream.next_rdt_sequence = (seq + 1) % SEQUENCE_MODULUS
         with self._lock:
             if self._drop_pending > 0:
                 self._drop_pending -= 1
                 self._counts["records_dropped"] += 1
                 return None
         counts = self._measure_counts(with_noise=True)
-        return RDT_RECORD.pack(seq, self._ft_sequence(sample_time_s), 0, *counts)
+        return pack_record(seq, self._ft_sequence(sample_time_s), STATUS_OK, counts)
 
     def _send(self, sock: socket.socket, payload: bytes, n_records: int, addr: Any) -> None:
         try:
@@ -383,15 +365,12 @@ class NetFtEmulator:
             stream = self._handle_request(data, addr, stream)
 
     def _handle_request(self, data: bytes, addr: Any, stream: _Stream | None) -> _Stream | None:
-        if len(data) != RDT_REQUEST.size:
-            self._count("malformed")
-            return stream
-        header, command, count = RDT_REQUEST.unpack(data)
-        if header != RDT_HEADER or command not in RdtCommand._value2member_map_:
+        request = parse_request(data)
+        if request is None:
             self._count("malformed")
             return stream
         self._count("requests")
-        cmd = RdtCommand(command)
+        cmd, count = request.command, request.sample_count
         if cmd == RdtCommand.STOP:
             return None
         if cmd == RdtCommand.SET_BIAS:
@@ -401,7 +380,7 @@ class NetFtEmulator:
             return stream
         if cmd == RdtCommand.RESET_LATCH:
             return stream
-        assert cmd in _STREAM_COMMANDS
+        assert cmd in STREAM_COMMANDS
         if not self._rdt_enabled:
             return stream  # RDT switched off in the web page: the box does not stream
         with self._lock:
@@ -428,14 +407,14 @@ class _Handler(BaseHTTPRequestHandler):
     def do_GET(self) -> None:
         url = urlsplit(self.path)
         emu = self.server.emulator
-        if url.path == "/netftapi2.xml":
+        if url.path == CONFIG_PATH:
             self._reply(200, emu.config_xml())
-        elif url.path == "/comm.cgi":
+        elif url.path == COMM_CGI_PATH:
             try:
                 for key, values in parse_qs(url.query).items():
-                    if key == "comrdtrate":
+                    if key == ConfigTag.RDT_RATE:
                         emu.set_rate(float(values[-1]))
-                    elif key == "comrdtbsiz":
+                    elif key == ConfigTag.RDT_BUFFER_SIZE:
                         emu.set_buffer_size(int(values[-1]))
             except ValueError as exc:
                 self._reply(400, f"{exc}\n", "text/plain")
@@ -464,4 +443,4 @@ def _make_http_server(emulator: NetFtEmulator, host: str, port: int) -> _NetFtHt
     return server
 
 
-__all__ = ["RDT_HEADER", "RDT_RECORD", "RDT_REQUEST", "NetFtCounters", "NetFtEmulator", "RdtCommand"]
+__all__ = ["NetFtCounters", "NetFtEmulator"]
