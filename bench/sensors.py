@@ -18,7 +18,6 @@ import multiprocessing as mp
 import os
 import socket
 import statistics
-import struct
 import time
 from collections.abc import Sequence
 from multiprocessing.connection import Connection
@@ -27,6 +26,8 @@ from typing import Any
 import serial
 
 from bench.common import report
+from shared_schema.devices import myahrs
+from shared_schema.devices.netft import RDT_RECORD, RdtCommand, pack_request
 from shared_schema.robot import load_robot
 from sim_devices.world.interfaces import BeamProfile, WorldSnapshot
 
@@ -34,10 +35,6 @@ FORCE_SLOPE_N_S = 10.0
 FORCE_SPAN_N = 20.0          # Fz sweeps −10 … +10 N (inside the Nano17's ±12 N)
 TILT_SLOPE_DEG_S = 100.0
 TILT_SPAN_DEG = 300.0        # tilt sweeps −150 … +150°
-RDT_REQUEST = struct.Struct(">HHI")
-RDT_RECORD = struct.Struct(">3I6i")
-RDT_HEADER = 0x1234
-RDT_START, RDT_STOP = 0x0002, 0x0000
 
 
 def _ramp(t_s: float, slope: float, span: float) -> float:
@@ -106,7 +103,7 @@ def _bench_netft(port: int, seconds: float, cpf: float) -> dict[str, float]:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     sock.settimeout(1.0)
-    sock.sendto(RDT_REQUEST.pack(RDT_HEADER, RDT_START, 0), ("127.0.0.1", port))
+    sock.sendto(pack_request(RdtCommand.START_REALTIME), ("127.0.0.1", port))
     arrivals: list[int] = []
     latencies: list[float] = []
     seqs: list[int] = []
@@ -121,19 +118,17 @@ def _bench_netft(port: int, seconds: float, cpf: float) -> dict[str, float]:
             t_sample = _sample_time(fz / cpf, epoch, FORCE_SLOPE_N_S, FORCE_SPAN_N)
             latencies.append((epoch - t_sample) * 1e3)
     finally:
-        sock.sendto(RDT_REQUEST.pack(RDT_HEADER, RDT_STOP, 0), ("127.0.0.1", port))
+        sock.sendto(pack_request(RdtCommand.STOP), ("127.0.0.1", port))
         sock.close()
     return _summary(arrivals, latencies, lost=sum(b - a - 1 for a, b in itertools.pairwise(seqs)))
 
 
 def _bench_ahrs(port: str, seconds: float) -> dict[str, float]:
-    from control_host.drivers.myahrs import encode_request, split_frame
-
     ser = serial.Serial(port, 115200, timeout=1.0)
     try:
         ser.reset_input_buffer()
         for cmd, arg in (("mode", "AC"), ("asc_out", "RPY"), ("divider", "1")):
-            ser.write(encode_request(cmd, arg))
+            ser.write(myahrs.request(cmd, arg))
         time.sleep(0.2)
         ser.reset_input_buffer()
         arrivals: list[int] = []
@@ -142,7 +137,7 @@ def _bench_ahrs(port: str, seconds: float) -> dict[str, float]:
         while time.monotonic() < end:
             line = ser.readline()
             mono, epoch = time.monotonic_ns(), time.time()
-            fields = split_frame(line.rstrip(b"\r\n"))
+            fields = myahrs.split_frame(line.rstrip(b"\r\n"))
             if not fields or fields[0] != "$RPY":
                 continue
             arrivals.append(mono)

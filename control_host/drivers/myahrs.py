@@ -1,11 +1,12 @@
 """myAHRS+ driver: pyserial at 115200 8N1, the vendor's ASCII protocol, a reader thread for ``$RPY``.
 
 The same code talks to the real sensor (``/dev/ttyACM0``) and to the rig's pty emulator
-(PROTOCOLS.md §2). Start-up: ``@ping`` until it answers, ``@version``, then ASCII continuous
-output of ``$RPY`` at the requested rate (``@mode,AC``, ``@asc_out,RPY``, ``@divider,N``) — mode,
-format and divider are volatile on the sensor, so they are sent at every start. A reader thread
-keeps only the newest attitude; the control loop reads it with :meth:`AhrsDriver.latest`
-without blocking, and asks :meth:`AhrsDriver.stale` whether the stream still lives.
+(docs/protocols.md §2; the framing is ``shared_schema.devices.myahrs``). Start-up: ``@ping``
+until it answers, ``@version``, then ASCII continuous output of ``$RPY`` at the requested rate
+(``@mode,AC``, ``@asc_out,RPY``, ``@divider,N``) — mode, format and divider are volatile on the
+sensor, so they are sent at every start. A reader thread keeps only the newest attitude; the
+control loop reads it with :meth:`AhrsDriver.latest` without blocking, and asks
+:meth:`AhrsDriver.stale` whether the stream still lives.
 """
 
 from __future__ import annotations
@@ -17,58 +18,30 @@ from dataclasses import dataclass
 import serial
 
 from control_host.drivers.stream import LatestSample
+from shared_schema.devices.myahrs import (
+    ATTITUDE_FORMATS,
+    DEFAULT_BAUDRATE,
+    MAX_DIVIDER,
+    MAX_RATE_HZ,
+    OK,
+    RESPONSE_START,
+    AsciiFormat,
+    Attribute,
+    Command,
+    ModeLetter,
+    attributes,
+    request,
+    split_frame,
+)
 from shared_schema.endpoints import AhrsEndpoint
 from shared_schema.errors import ConfigError, DeviceConnectionError, DeviceTimeoutError
+from shared_schema.threads import Workers
 
-DEFAULT_BAUDRATE = 115200
-DEFAULT_MAX_RATE_HZ = 100          # the sensor's output rate at divider 1 (it reports it in ~divider)
-MAX_DIVIDER = 255
-CHECKSUM_SEPARATOR = b"*"
-RESPONSE_START = "~"
-RPY_SENTENCES = ("$RPY", "$RPYIMU")  # both start with seq, roll, pitch, yaw
 READ_POLL_S = 0.05                 # serial read timeout: how soon the reader notices close()
 PING_REPLY_S = 0.3                 # wait per @ping before sending another
 LINE_LIMIT_BYTES = 1024            # a "line" longer than this is line noise; drop it
-
-
-def checksum(data: bytes) -> int:
-    """The myAHRS+ checksum: XOR of every byte of ``data`` (its start character included)."""
-    value = 0
-    for byte in data:
-        value ^= byte
-    return value
-
-
-def encode_request(command: str, *args: str) -> bytes:
-    """``@command[,arg…]*CC\\r\\n`` as bytes."""
-    body = ",".join([f"@{command}", *args]).encode("ascii")
-    return body + b"*%02X\r\n" % checksum(body)
-
-
-def split_frame(line: bytes) -> list[str] | None:
-    """The comma-separated fields of one frame (without ``*CC``), or None if the checksum is bad.
-
-    ``line`` has its ``\\r\\n`` removed. The first field keeps its start character (``$RPY``).
-    """
-    body, sep, crc = line.rpartition(CHECKSUM_SEPARATOR)
-    if not sep or len(crc) != 2:
-        return None
-    try:
-        if int(crc, 16) != checksum(body):
-            return None
-    except ValueError:
-        return None
-    return body.decode("latin-1").split(",")
-
-
-def psi_from_roll(roll_deg: float, theta_deg: float) -> float:
-    """ψ (deg) from the AHRS roll (deg) and the arc joint θ (deg): ψ = roll + 90° − θ.
-
-    The AHRS sits on the roll frame and measures that frame's tilt against gravity, which in
-    the plane of Eq. 3 is θ + ψ − 90° (DESIGN §5). Subtracting the encoder's θ leaves the true
-    roll after the cable, which the ψ encoder at the motor cannot see.
-    """
-    return roll_deg + 90.0 - theta_deg
+CLOSE_JOIN_S = 2.0                 # how long close() waits for the reader to end (s)
+_ATTITUDE_SENTENCES = frozenset(f.sentence for f in ATTITUDE_FORMATS)
 
 
 @dataclass(frozen=True)
@@ -103,7 +76,7 @@ class AhrsDriver:
     DeviceTimeoutError if the sensor does not answer within ``timeout_s`` (s).
     """
 
-    def __init__(self, port: str, baudrate: int = DEFAULT_BAUDRATE, rate_hz: float = DEFAULT_MAX_RATE_HZ,
+    def __init__(self, port: str, baudrate: int = DEFAULT_BAUDRATE, rate_hz: float = MAX_RATE_HZ,
                  timeout_s: float = 2.0) -> None:
         if not rate_hz > 0:
             raise ConfigError(f"AHRS rate must be > 0 Hz, got {rate_hz}")
@@ -114,34 +87,31 @@ class AhrsDriver:
                                          timeout=READ_POLL_S)
         except (serial.SerialException, OSError) as exc:
             raise DeviceConnectionError(f"cannot open myAHRS+ port {port}: {exc}; check the cable "
-                                        "and that you may open it (group dialout)") from None
+                                        "and that you may open it (group dialout)") from exc
         self._buf = bytearray()
         self._lock = threading.Lock()
         self._slot: LatestSample[AhrsSample] = LatestSample()
         self._counts = dict.fromkeys(AhrsStats.__dataclass_fields__, 0)
-        self._stop = threading.Event()
-        self._closed = False
-        self._thread: threading.Thread | None = None
+        self._workers = Workers("myahrs", join_timeout_s=CLOSE_JOIN_S)
         try:
             # Whatever the sensor sent before we opened is old: start clean.
             self._serial.reset_input_buffer()
             self._ping(timeout_s)
-            self.version = self._command("version", timeout_s=timeout_s)
-            self._command("mode", "AC", timeout_s=timeout_s)
-            self._command("asc_out", "RPY", timeout_s=timeout_s)
+            self.version = self._command(Command.VERSION, timeout_s=timeout_s)
+            self._command(Command.MODE, ModeLetter.ASCII + ModeLetter.CONTINUOUS, timeout_s=timeout_s)
+            self._command(Command.ASC_OUT, AsciiFormat.RPY, timeout_s=timeout_s)
             max_rate = self._max_rate(timeout_s)
             divider = min(MAX_DIVIDER, max(1, round(max_rate / rate_hz)))
-            reply = self._command("divider", str(divider), timeout_s=timeout_s)
-            self.divider = int(reply.get("divider", divider))
+            reply = self._command(Command.DIVIDER, str(divider), timeout_s=timeout_s)
+            self.divider = int(reply.get(Attribute.DIVIDER, divider))
             self.rate_hz = max_rate / self.divider
         except BaseException:
             self._serial.close()
             raise
-        self._thread = threading.Thread(target=self._read_loop, name="myahrs-rx", daemon=True)
-        self._thread.start()
+        self._workers.start(self._read_loop, "rx")
 
     @classmethod
-    def from_endpoint(cls, endpoint: AhrsEndpoint, rate_hz: float = DEFAULT_MAX_RATE_HZ,
+    def from_endpoint(cls, endpoint: AhrsEndpoint, rate_hz: float = MAX_RATE_HZ,
                       timeout_s: float = 2.0) -> AhrsDriver:
         """Open the sensor named by a rig endpoints entry."""
         return cls(endpoint.port, endpoint.baudrate, rate_hz, timeout_s)
@@ -152,19 +122,19 @@ class AhrsDriver:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                self._command("ping", timeout_s=min(PING_REPLY_S, max(0.01, deadline - time.monotonic())))
+                self._command(Command.PING, timeout_s=min(PING_REPLY_S, max(0.01, deadline - time.monotonic())))
                 return
-            except DeviceTimeoutError:
+            except DeviceTimeoutError as exc:
                 if time.monotonic() >= deadline:
                     raise DeviceTimeoutError(f"myAHRS+ on {self.port} does not answer @ping within "
-                                             f"{timeout_s} s; is it a myAHRS+ at this baud rate?") from None
+                                             f"{timeout_s} s; is it a myAHRS+ at this baud rate?") from exc
 
     def _max_rate(self, timeout_s: float) -> float:
-        reply = self._command("divider", timeout_s=timeout_s)
+        reply = self._command(Command.DIVIDER, timeout_s=timeout_s)
         try:
-            return float(reply.get("max_rate", DEFAULT_MAX_RATE_HZ))
+            return float(reply.get(Attribute.MAX_RATE, MAX_RATE_HZ))
         except ValueError:
-            return float(DEFAULT_MAX_RATE_HZ)
+            return float(MAX_RATE_HZ)
 
     def _command(self, command: str, *args: str, timeout_s: float) -> dict[str, str]:
         """Send one request and wait for its ``~command`` reply (s); returns its attributes.
@@ -172,18 +142,18 @@ class AhrsDriver:
         Data sentences that arrive meanwhile are skipped. Only used before the reader starts.
         """
         try:
-            self._serial.write(encode_request(command, *args))
+            self._serial.write(request(command, *args))
         except (serial.SerialException, OSError) as exc:
-            raise DeviceConnectionError(f"cannot write to myAHRS+ on {self.port}: {exc}") from None
+            raise DeviceConnectionError(f"cannot write to myAHRS+ on {self.port}: {exc}") from exc
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             for line in self._read_lines():
                 fields = split_frame(line)
                 if fields is None or fields[0] != f"{RESPONSE_START}{command}":
                     continue
-                if len(fields) < 2 or fields[1] != "OK":
+                if len(fields) < 2 or fields[1] != OK:
                     raise DeviceConnectionError(f"myAHRS+ on {self.port} refused @{','.join([command, *args])}")
-                return dict(f.split("=", 1) for f in fields[2:] if "=" in f)
+                return attributes(fields)
         raise DeviceTimeoutError(f"myAHRS+ on {self.port} did not answer @{command} within {timeout_s} s")
 
     def _read_lines(self) -> list[bytes]:
@@ -191,7 +161,7 @@ class AhrsDriver:
         try:
             chunk = self._serial.read(max(1, self._serial.in_waiting))
         except (serial.SerialException, OSError) as exc:
-            raise DeviceConnectionError(f"myAHRS+ on {self.port} stopped answering: {exc}") from None
+            raise DeviceConnectionError(f"myAHRS+ on {self.port} stopped answering: {exc}") from exc
         self._buf += chunk
         lines: list[bytes] = []
         while True:
@@ -208,7 +178,7 @@ class AhrsDriver:
     # ------------------------------------------------------------------ reader
 
     def _read_loop(self) -> None:
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             try:
                 lines = self._read_lines()
             except DeviceConnectionError:
@@ -225,7 +195,7 @@ class AhrsDriver:
         if fields is None:
             self._bump("bad_checksum")
             return
-        if fields[0] not in RPY_SENTENCES:
+        if fields[0] not in _ATTITUDE_SENTENCES:
             self._bump("other")
             return
         try:
@@ -264,13 +234,8 @@ class AhrsDriver:
 
     def close(self) -> None:
         """End the reader and close the port; safe to call twice."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-        self._serial.close()
+        if self._workers.stop():
+            self._serial.close()
 
     def __enter__(self) -> AhrsDriver:
         return self

@@ -1,8 +1,8 @@
 """myAHRS+ emulator: the vendor's ASCII serial protocol on a pseudo-terminal.
 
 Answers ``@cmd[,args]*CC`` requests with ``~cmd,OK[,attr=value…]*CC`` / ``~cmd,ERROR*CC`` and
-streams data sentences such as ``$RPY,seq,roll,pitch,yaw*CC`` (PROTOCOLS.md §2). The checksum
-is the XOR of every byte from the start character up to ``*``. The slave side of the pty
+streams data sentences such as ``$RPY,seq,roll,pitch,yaw*CC`` (docs/protocols.md §2; the framing
+is ``shared_schema.devices.myahrs``). The slave side of the pty
 (``.port``, e.g. ``/dev/pts/3``) is what a client opens with pyserial.
 
 Physical truth: roll = the world's ``frame_tilt_deg`` (the roll frame's tilt against gravity),
@@ -25,7 +25,6 @@ Choices where the vendor documents nothing (so a reader knows what is emulated):
 
 from __future__ import annotations
 
-import enum
 import math
 import os
 import random
@@ -37,18 +36,28 @@ import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from shared_schema.devices.myahrs import (
+    FIELD_SEPARATOR,
+    MAX_DIVIDER,
+    REQUEST_START,
+    SUPPORTED_BAUDRATES,
+    AsciiFormat,
+    BinaryItem,
+    CalibSensor,
+    Command,
+    ModeLetter,
+    checksum,
+    checksum_matches,
+    frame,
+    response,
+    split_checksum,
+)
 from shared_schema.endpoints import AhrsEndpoint
 from shared_schema.robot import Robot
+from shared_schema.threads import Workers
 from sim_devices.world.interfaces import WorldView
 
-REQUEST_START = "@"
-RESPONSE_START = "~"
-DATA_START = "$"
-CHECKSUM_SEPARATOR = "*"
-FRAME_END = "\r\n"
 SEQ_MODULUS = 100
-MAX_DIVIDER = 255
-SUPPORTED_BAUDRATES = (9600, 14400, 19200, 38400, 57600, 115200, 230400, 460800)
 ACC_RANGE_G = 16
 GYRO_RANGE_DPS = 2000
 ACC_SENSITIVITY_G = 4.882813e-04       # g/LSB (vendor @sensitivity)
@@ -70,49 +79,8 @@ FIRMWARE_VERSION = "1.6"
 FIRMWARE_BUILD = "sarcoscan emulator"
 
 
-class AsciiFormat(enum.StrEnum):
-    """``@asc_out`` data sentence formats."""
-
-    RIIMU = "RIIMU"
-    IMU = "IMU"
-    RPY = "RPY"
-    QUAT = "QUAT"
-    RPYIMU = "RPYIMU"
-    QUATIMU = "QUATIMU"
-
-
-class BinaryItem(enum.StrEnum):
-    """``@bin_out`` items (stored and echoed; binary output itself is not emulated)."""
-
-    EULER = "EULER"
-    QUATERNION = "QUATERNION"
-    IMU = "IMU"
-    RIIMU = "RIIMU"
-
-
-class CalibSensor(enum.StrEnum):
-    """``@calib`` sensor types."""
-
-    ACCEL = "A"
-    GYRO = "G"
-    MAG = "M"
-
-
 _IDENTITY_CALIB = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
 _CALIB_PARAMS = 12
-
-
-def checksum(text: str) -> int:
-    """The myAHRS+ checksum: XOR of every byte of ``text`` (start character included)."""
-    value = 0
-    for byte in text.encode("latin-1"):
-        value ^= byte
-    return value
-
-
-def encode_frame(body: str) -> bytes:
-    """``body`` (starting with ``@``, ``~`` or ``$``) framed as ``body*CC\\r\\n``."""
-    return f"{body}{CHECKSUM_SEPARATOR}{checksum(body):02X}{FRAME_END}".encode("ascii")
 
 
 class _CommandError(Exception):
@@ -149,7 +117,8 @@ class _Settings:
 
     @property
     def mode(self) -> str:
-        return ("A" if self.ascii_output else "B") + ("C" if self.continuous else "T")
+        return ((ModeLetter.ASCII if self.ascii_output else ModeLetter.BINARY)
+                + (ModeLetter.CONTINUOUS if self.continuous else ModeLetter.TRIGGER))
 
 
 def _body_rotation(roll_deg: float, pitch_deg: float, yaw_deg: float) -> list[list[float]]:
@@ -200,44 +169,39 @@ class AhrsEmulator:
         self._corrupt_pending = 0
         self._counts = dict.fromkeys(AhrsCounters.__dataclass_fields__, 0)
         self._seq = 0
-        self._stop = threading.Event()
+        self._workers = Workers("myahrs")
         self._master: int | None = None
         self._slave: int | None = None
         self._port = ""
-        self._thread: threading.Thread | None = None
-        self._stopped = False
         self._out = bytearray()
         self._commands: dict[str, Callable[[list[str]], list[str]]] = {
-            "ping": self._cmd_ping, "version": self._cmd_version, "sn": self._cmd_sn, "id": self._cmd_id,
-            "sensitivity": self._cmd_sensitivity, "mode": self._cmd_mode, "asc_out": self._cmd_asc_out,
-            "bin_out": self._cmd_bin_out, "divider": self._cmd_divider, "baudrate": self._cmd_baudrate,
-            "set_offset": self._cmd_set_offset, "clr_offset": self._cmd_clr_offset, "calib": self._cmd_calib,
-            "save": self._cmd_save, "factory": self._cmd_factory, "stat": self._cmd_stat,
+            Command.PING: self._cmd_ping, Command.VERSION: self._cmd_version, Command.SN: self._cmd_sn,
+            Command.ID: self._cmd_id, Command.SENSITIVITY: self._cmd_sensitivity, Command.MODE: self._cmd_mode,
+            Command.ASC_OUT: self._cmd_asc_out, Command.BIN_OUT: self._cmd_bin_out,
+            Command.DIVIDER: self._cmd_divider, Command.BAUDRATE: self._cmd_baudrate,
+            Command.SET_OFFSET: self._cmd_set_offset, Command.CLR_OFFSET: self._cmd_clr_offset,
+            Command.CALIB: self._cmd_calib, Command.SAVE: self._cmd_save, Command.FACTORY: self._cmd_factory,
+            Command.STAT: self._cmd_stat,
         }
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
         """Open the pseudo-terminal and start answering and streaming (returns at once)."""
-        if self._thread is not None:
-            raise RuntimeError("AhrsEmulator already started")
+        if self._workers.started or self._workers.stopping:
+            raise RuntimeError("AhrsEmulator already started or stopped")
         master, slave = os.openpty()
         # Raw: no echo, no CR/LF translation, no line buffering — a USB CDC device has none.
         tty.setraw(slave)
         os.set_blocking(master, False)
         self._master, self._slave = master, slave
         self._port = os.ttyname(slave)
-        self._thread = threading.Thread(target=self._loop, name="myahrs-emu", daemon=True)
-        self._thread.start()
+        self._workers.start(self._loop, "emu")
 
     def stop(self) -> None:
         """Stop and close both pty fds (the slave fd alone would keep the pty alive); idempotent."""
-        if self._stopped:
+        if not self._workers.stop():
             return
-        self._stopped = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
         for fd in (self._master, self._slave):
             if fd is not None:
                 os.close(fd)
@@ -299,7 +263,7 @@ class AhrsEmulator:
         master = self._master
         inbuf = bytearray()
         next_deadline = time.monotonic()
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             with self._lock:
                 streaming = self._settings.continuous and self._settings.ascii_output
             now = time.monotonic()
@@ -369,16 +333,16 @@ class AhrsEmulator:
             self._count("garbage_lines")
             return
         self._count("requests")
-        body, sep, crc = line.partition(CHECKSUM_SEPARATOR)
-        fields = body[1:].split(",")
+        body, crc = split_checksum(line)
+        fields = body[1:].split(FIELD_SEPARATOR)
         match = _COMMAND_NAME.fullmatch(fields[0])
         name = fields[0] if match else "unknown"
-        if sep and not _checksum_ok(body, crc):
+        if crc is not None and not checksum_matches(body, crc):
             self._count("bad_checksum")
             self._reply_error(name)
             return
         handler = self._commands.get(name)
-        if name == "trig":
+        if name == Command.TRIG:
             self._trigger()
             return
         if handler is None:
@@ -390,17 +354,17 @@ class AhrsEmulator:
         except _CommandError:
             self._reply_error(name)
             return
-        self._send(encode_frame(",".join([f"{RESPONSE_START}{name}", "OK", *attributes])))
+        self._send(response(name, attributes))
 
     def _reply_error(self, name: str) -> None:
         self._count("errors")
-        self._send(encode_frame(f"{RESPONSE_START}{name},ERROR"))
+        self._send(response(name, ok=False))
 
     def _trigger(self) -> None:
         with self._lock:
             allowed = self._settings.ascii_output and not self._settings.continuous
         if not allowed:
-            self._reply_error("trig")  # the user guide: an error response in continuous mode
+            self._reply_error(Command.TRIG)  # the user guide: an error response in continuous mode
             return
         self._emit_data()
 
@@ -432,7 +396,7 @@ class AhrsEmulator:
             if corrupt:
                 self._corrupt_pending -= 1
         roll, pitch, yaw = self._angles()
-        parts = [f"{DATA_START}{fmt.value}", f"{seq:02d}"]
+        parts = [fmt.sentence, f"{seq:02d}"]
         if fmt in (AsciiFormat.RPY, AsciiFormat.RPYIMU):
             parts += [f"{v:.2f}" for v in (roll, pitch, yaw)]
         if fmt in (AsciiFormat.QUAT, AsciiFormat.QUATIMU):
@@ -445,12 +409,8 @@ class AhrsEmulator:
             raw = ([v / ACC_SENSITIVITY_G for v in imu[:3]] + [v / GYRO_SENSITIVITY_DPS for v in imu[3:6]]
                    + [v / MAG_UT_PER_COUNT for v in imu[6:9]] + [imu[9] / TEMP_C_PER_COUNT])
             parts += [str(round(v)) for v in raw]
-        body = ",".join(parts)
-        frame = encode_frame(body)
-        if corrupt:
-            bad = checksum(body) ^ CORRUPT_XOR_MASK
-            frame = f"{body}{CHECKSUM_SEPARATOR}{bad:02X}{FRAME_END}".encode("ascii")
-        self._send(frame)
+        body = FIELD_SEPARATOR.join(parts)
+        self._send(frame(body, checksum(body) ^ CORRUPT_XOR_MASK if corrupt else None))
         self._count("sentences_sent")
 
     # ------------------------------------------------------------------ commands (called under the lock)
@@ -476,15 +436,15 @@ class AhrsEmulator:
 
     def _cmd_mode(self, args: list[str]) -> list[str]:
         if args:
-            mode = args[0].upper()
-            if not mode or any(c not in "ABCT" for c in mode) or "B" in mode:
+            letters = set(args[0].upper())
+            if not letters or not letters <= set(ModeLetter) or ModeLetter.BINARY in letters:
                 raise _CommandError  # binary output is not emulated
-            if "C" in mode and "T" in mode:
+            if {ModeLetter.CONTINUOUS, ModeLetter.TRIGGER} <= letters:
                 raise _CommandError
-            if "A" in mode:
+            if ModeLetter.ASCII in letters:
                 self._settings.ascii_output = True
-            if "C" in mode or "T" in mode:
-                self._settings.continuous = "C" in mode
+            if ModeLetter.CONTINUOUS in letters or ModeLetter.TRIGGER in letters:
+                self._settings.continuous = ModeLetter.CONTINUOUS in letters
         return [f"mode={self._settings.mode}"]
 
     def _cmd_asc_out(self, args: list[str]) -> list[str]:
@@ -554,13 +514,6 @@ class AhrsEmulator:
         s = self._settings
         return [f"mode={s.mode}", f"fmt={s.ascii_format.value}", f"divider={s.divider}",
                 f"max_rate={self._max_rate_hz}", f"id={s.sensor_id}", f"baudrate={s.baudrate}"]
-
-
-def _checksum_ok(body: str, crc: str) -> bool:
-    try:
-        return len(crc) == 2 and int(crc, 16) == checksum(body)
-    except ValueError:
-        return False
 
 
 def _int_in(text: str, low: int, high: int) -> int:

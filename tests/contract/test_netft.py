@@ -1,7 +1,16 @@
 """Contract tests: the Net F/T emulator on its wire protocol, and the production driver against it.
 
-A raw ``struct`` UDP client checks the bytes (PROTOCOLS.md §1); then ``NetFtDriver`` is run
-against the emulator. The world is a small in-test ``WorldView`` whose load the test sets.
+Driver and emulator share ``shared_schema.devices.netft``, so neither is checked against the other
+alone: a raw ``socket``/``struct`` UDP client sends the request bytes of ATI's manual to the
+emulator and reads its records with its own struct, and the driver's requests are caught on a raw
+UDP socket and compared with the same manual bytes (docs/protocols.md §1). Then ``NetFtDriver``
+runs against the emulator. The world is a ``SetWorld`` whose load the test sets.
+
+Request bytes: ATI, Net F/T Installation and Operation Manual 9620-05-NET FT, §10 "UDP interface
+using RDT" (RDT request: uint16 header 0x1234, uint16 command, uint32 sample count, high byte
+first; Table 10.1 commands 0x0000 stop, 0x0002 real-time, 0x0003 buffered, 0x0042 set bias).
+Record layout: same section, "RDT record": uint32 rdt_sequence, uint32 ft_sequence, uint32 status,
+int32 Fx Fy Fz Tx Ty Tz, big-endian, 36 bytes.
 """
 
 from __future__ import annotations
@@ -10,94 +19,66 @@ import itertools
 import socket
 import statistics
 import struct
-import threading
 import time
 import urllib.request
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import replace
 
 import pytest
 
 from control_host.drivers.netft import NetFtDriver, SequenceTracker, parse_config_xml
 from shared_schema.errors import DeviceConnectionError
-from shared_schema.robot import Robot, load_robot
+from shared_schema.robot import Robot
 from sim_devices.emulators.netft import NetFtEmulator
-from sim_devices.world.interfaces import BeamProfile, WorldSnapshot
+from tests.contract.conftest import SetWorld, assert_driver_sees_stall, wait_until, world_snapshot
 
-REQ = struct.Struct(">HHI")
+# The record as the manual lays it out, written here rather than imported: the test's own reading.
 REC = struct.Struct(">3I6i")
 CPF = 1_000_000
 F_RES = 1.0 / 320.0
 T_RES = 1.0 / 64000.0
 
-
-def snapshot(force_n: tuple[float, float, float] = (0.0, 0.0, 0.0),
-             torque_nm: tuple[float, float, float] = (0.0, 0.0, 0.0), tilt_deg: float = 0.0) -> WorldSnapshot:
-    """A world state with the given sensor load and frame tilt (everything else neutral)."""
-    return WorldSnapshot(t_s=time.time(), z_mm=0.0, theta_deg=90.0, r_mm=60.0, psi_deg=0.0, psi_motor_deg=0.0,
-                         contact=False, force_n=0.0, indentation_mm=None, contact_x_mm=None, contact_y_mm=None,
-                         normal_error_deg=None, muscle_thickness_mm=None, probe_x_mm=0.0, probe_y_mm=0.0,
-                         probe_axis_deg=90.0, sensor_force_n=force_n, sensor_torque_nm=torque_nm,
-                         frame_tilt_deg=tilt_deg, faults=())
-
-
-class SetWorld:
-    """A WorldView whose snapshot the test sets (a test input, not a mocked device)."""
-
-    def __init__(self, snap: WorldSnapshot) -> None:
-        self._lock = threading.Lock()
-        self._snap = snap
-
-    def set(self, snap: WorldSnapshot) -> None:
-        with self._lock:
-            self._snap = snap
-
-    def snapshot(self) -> WorldSnapshot:
-        with self._lock:
-            return self._snap
-
-    def beam_profiles(self, n_lines: int, aperture_mm: float, depth_mm: float) -> tuple[BeamProfile, ...]:
-        return ()
-
+# RDT requests, byte for byte (manual 9620-05-NET FT §10, Table 10.1).
+STOP = bytes.fromhex("12 34 00 00 00 00 00 00")
+START_REALTIME = bytes.fromhex("12 34 00 02 00 00 00 00")        # until STOP
+START_REALTIME_1 = bytes.fromhex("12 34 00 02 00 00 00 01")      # one record
+START_REALTIME_7 = bytes.fromhex("12 34 00 02 00 00 00 07")
+START_SINGLE_1 = bytes.fromhex("12 34 00 01 00 00 00 01")        # ATI's Java demo: command 1, count 1
+START_BUFFERED_12 = bytes.fromhex("12 34 00 03 00 00 00 0C")
+SET_BIAS = bytes.fromhex("12 34 00 42 00 00 00 00")
 
 LOAD_F = (0.5, -1.25, 2.5)
 LOAD_T = (0.01, -0.02, 0.003)
 
 
 @pytest.fixture
-def robot() -> Robot:
-    return load_robot()
-
-
-@pytest.fixture
 def world() -> SetWorld:
-    return SetWorld(snapshot(LOAD_F, LOAD_T))
+    return SetWorld(world_snapshot(LOAD_F, LOAD_T))
 
 
 @pytest.fixture
 def emulator(world: SetWorld, robot: Robot) -> Iterator[NetFtEmulator]:
-    emu = NetFtEmulator(world, robot, rate_hz=500, buffer_size=5, noise=False)
-    emu.start()
-    try:
+    with NetFtEmulator(world, robot, rate_hz=500, buffer_size=5, noise=False) as emu:
         yield emu
-    finally:
-        emu.stop()
+
+
+def udp_socket() -> socket.socket:
+    """A UDP socket on a free loopback port, 5 s receive timeout."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(5.0)
+    return sock
 
 
 @pytest.fixture
 def client() -> Iterator[socket.socket]:
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", 0))
-    sock.settimeout(5.0)
-    try:
+    with udp_socket() as sock:
         yield sock
-    finally:
-        sock.close()
 
 
-def send(sock: socket.socket, emu: NetFtEmulator, command: int, count: int = 0, header: int = 0x1234) -> None:
-    sock.sendto(REQ.pack(header, command, count), ("127.0.0.1", emu.endpoint().rdt_port))
+def send(sock: socket.socket, emu: NetFtEmulator, request: bytes) -> None:
+    sock.sendto(request, ("127.0.0.1", emu.endpoint().rdt_port))
 
 
 def recv_records(sock: socket.socket) -> list[tuple[int, ...]]:
@@ -113,14 +94,16 @@ def assert_silent(sock: socket.socket, for_s: float = 0.3) -> None:
     sock.settimeout(5.0)
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    """Poll ``predicate`` until it holds or ``timeout_s`` passes (generous: the box may be loaded)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
+def drain_then_silent(sock: socket.socket, settle_s: float) -> None:
+    """Wait ``settle_s`` for records already in flight, read them away, then expect silence."""
+    time.sleep(settle_s)
+    sock.settimeout(0.05)
+    try:
+        while sock.recv(65536):
+            pass
+    except TimeoutError:
+        pass
+    assert_silent(sock)
 
 
 def expected_counts(force: tuple[float, ...], torque: tuple[float, ...]) -> list[int]:
@@ -133,9 +116,14 @@ def expected_counts(force: tuple[float, ...], torque: tuple[float, ...]) -> list
 
 @pytest.mark.timeout(30)
 def test_n_records_then_stop_exact_records(emulator: NetFtEmulator, client: socket.socket) -> None:
-    send(client, emulator, 0x0002, 7)
+    send(client, emulator, START_REALTIME_7)
     datagrams = [client.recv(65536) for _ in range(7)]
     assert all(len(d) == 36 for d in datagrams)
+    # The first record on the wire: rdt_sequence 1, status 0, Fx = 0.5 N x 1e6 counts/N = 0x0007A120,
+    # Fy = -1.25 N = -1250000 = 0xFFECED30 (two's complement), Fz = 2.5 N = 0x002625A0.
+    first = datagrams[0]
+    assert first[0:4] == bytes.fromhex("00 00 00 01") and first[8:12] == bytes.fromhex("00 00 00 00")
+    assert first[12:24] == bytes.fromhex("00 07 A1 20  FF EC ED 30  00 26 25 A0")
     records = [REC.unpack(d) for d in datagrams]
     assert [r[0] for r in records] == list(range(1, 8))
     ft_seqs = [r[1] for r in records]
@@ -147,7 +135,7 @@ def test_n_records_then_stop_exact_records(emulator: NetFtEmulator, client: sock
     assert list(records[0][3:]) == expected_counts(LOAD_F, LOAD_T)
     assert_silent(client)
     # A new request restarts rdt_sequence at 1; ft_sequence keeps running.
-    send(client, emulator, 0x0001, 1)
+    send(client, emulator, START_SINGLE_1)
     again = REC.unpack(client.recv(65536))
     assert again[0] == 1 and again[1] > ft_seqs[-1]
     assert_silent(client)
@@ -155,23 +143,16 @@ def test_n_records_then_stop_exact_records(emulator: NetFtEmulator, client: sock
 
 @pytest.mark.timeout(30)
 def test_stream_and_stop(emulator: NetFtEmulator, client: socket.socket) -> None:
-    send(client, emulator, 0x0002, 0)
+    send(client, emulator, START_REALTIME)
     seqs = [REC.unpack(client.recv(65536))[0] for _ in range(50)]
     assert seqs == list(range(1, 51))
-    send(client, emulator, 0x0000, 0)
-    time.sleep(0.2)  # records already in flight before the stop
-    client.settimeout(0.05)
-    try:
-        while client.recv(65536):
-            pass
-    except TimeoutError:
-        pass
-    assert_silent(client)
+    send(client, emulator, STOP)
+    drain_then_silent(client, 0.2)  # records already in flight before the stop
 
 
 @pytest.mark.timeout(30)
 def test_buffered_mode_packs_buffer_size_records(emulator: NetFtEmulator, client: socket.socket) -> None:
-    send(client, emulator, 0x0003, 12)
+    send(client, emulator, START_BUFFERED_12)
     sizes, seqs = [], []
     for _ in range(3):
         recs = recv_records(client)
@@ -184,11 +165,11 @@ def test_buffered_mode_packs_buffer_size_records(emulator: NetFtEmulator, client
 
 @pytest.mark.timeout(30)
 def test_bias_subtracts_current_load(emulator: NetFtEmulator, client: socket.socket, world: SetWorld) -> None:
-    send(client, emulator, 0x0042, 0)
-    send(client, emulator, 0x0002, 1)
+    send(client, emulator, SET_BIAS)
+    send(client, emulator, START_REALTIME_1)
     assert list(REC.unpack(client.recv(65536))[3:]) == [0] * 6
-    world.set(snapshot((LOAD_F[0] + 1.0, LOAD_F[1], LOAD_F[2]), LOAD_T))
-    send(client, emulator, 0x0002, 1)
+    world.set(world_snapshot((LOAD_F[0] + 1.0, LOAD_F[1], LOAD_F[2]), LOAD_T))
+    send(client, emulator, START_REALTIME_1)
     assert list(REC.unpack(client.recv(65536))[3:]) == [CPF, 0, 0, 0, 0, 0]
     bias = ET.fromstring(_get(emulator, "/netftapi2.xml")).findtext("setbias")
     assert bias == ";".join(str(c) for c in expected_counts(LOAD_F, LOAD_T))
@@ -196,37 +177,24 @@ def test_bias_subtracts_current_load(emulator: NetFtEmulator, client: socket.soc
 
 @pytest.mark.timeout(30)
 def test_new_client_redirects_stream(emulator: NetFtEmulator, client: socket.socket) -> None:
-    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    other.bind(("127.0.0.1", 0))
-    other.settimeout(5.0)
-    try:
-        send(client, emulator, 0x0002, 0)
+    with udp_socket() as other:
+        send(client, emulator, START_REALTIME)
         assert REC.unpack(client.recv(65536))[0] == 1
-        send(other, emulator, 0x0002, 0)
+        send(other, emulator, START_REALTIME)
         assert REC.unpack(other.recv(65536))[0] == 1
-        time.sleep(0.1)
-        client.settimeout(0.05)
-        try:
-            while client.recv(65536):
-                pass
-        except TimeoutError:
-            pass
-        assert_silent(client)           # the stream now goes to the other client only
+        drain_then_silent(client, 0.1)  # the stream now goes to the other client only
         assert REC.unpack(other.recv(65536))[0] > 1
-        send(other, emulator, 0x0000)
-    finally:
-        other.close()
+        send(other, emulator, STOP)
 
 
 @pytest.mark.timeout(30)
 def test_malformed_datagrams_ignored_and_counted(emulator: NetFtEmulator, client: socket.socket) -> None:
-    port = emulator.endpoint().rdt_port
-    client.sendto(b"\x12\x34\x00", ("127.0.0.1", port))                  # too short
-    client.sendto(REQ.pack(0x1234, 2, 0) + b"\0", ("127.0.0.1", port))   # too long
-    send(client, emulator, 0x0002, 1, header=0x4321)                      # wrong header
-    send(client, emulator, 0x0077, 1)                                     # unknown command
+    send(client, emulator, bytes.fromhex("12 34 00"))                           # too short
+    send(client, emulator, START_REALTIME + b"\0")                              # too long
+    send(client, emulator, bytes.fromhex("43 21 00 02 00 00 00 01"))            # wrong header
+    send(client, emulator, bytes.fromhex("12 34 00 77 00 00 00 01"))            # unknown command
     assert_silent(client)
-    send(client, emulator, 0x0002, 1)                                     # still answers
+    send(client, emulator, START_REALTIME_1)                                     # still answers
     assert REC.unpack(client.recv(65536))[0] == 1
     counters = emulator.counters
     assert counters.malformed == 4 and counters.requests == 1
@@ -234,20 +202,13 @@ def test_malformed_datagrams_ignored_and_counted(emulator: NetFtEmulator, client
 
 @pytest.mark.timeout(30)
 def test_stall_stops_records_keeps_socket(emulator: NetFtEmulator, client: socket.socket) -> None:
-    send(client, emulator, 0x0002, 0)
+    send(client, emulator, START_REALTIME)
     client.recv(65536)
     emulator.stall(True)
-    time.sleep(0.1)
-    client.settimeout(0.05)
-    try:
-        while client.recv(65536):
-            pass
-    except TimeoutError:
-        pass
-    assert_silent(client)
+    drain_then_silent(client, 0.1)
     emulator.stall(False)
     assert len(client.recv(65536)) == 36
-    send(client, emulator, 0x0000)
+    send(client, emulator, STOP)
 
 
 def _get(emu: NetFtEmulator, path: str) -> str:
@@ -276,21 +237,41 @@ def test_netftapi2_xml_fields(emulator: NetFtEmulator) -> None:
 
 @pytest.fixture
 def noisy_emulator(world: SetWorld, robot: Robot) -> Iterator[NetFtEmulator]:
-    emu = NetFtEmulator(world, robot, seed=1)  # the robot's 1000 Hz, with noise
-    emu.start()
-    try:
+    with NetFtEmulator(world, robot, seed=1) as emu:  # the robot's 1000 Hz, with noise
         yield emu
-    finally:
-        emu.stop()
 
 
 @pytest.fixture
 def driver(noisy_emulator: NetFtEmulator) -> Iterator[NetFtDriver]:
-    drv = NetFtDriver.from_endpoint(noisy_emulator.endpoint())
-    try:
+    with NetFtDriver.from_endpoint(noisy_emulator.endpoint()) as drv:
         yield drv
-    finally:
-        drv.close()
+
+
+@pytest.mark.timeout(30)
+def test_driver_sends_the_manuals_request_bytes(noisy_emulator: NetFtEmulator) -> None:
+    """The driver's requests, caught on a raw UDP socket, are the manual's bytes; it decodes a literal record.
+
+    The configuration comes from the emulator's web page (1 000 000 counts per N and per N·m);
+    RDT goes to a socket this test holds, which plays the box.
+    """
+    with udp_socket() as box:
+        drv = NetFtDriver("127.0.0.1", rdt_port=box.getsockname()[1],
+                          http_port=noisy_emulator.endpoint().http_port)
+        try:
+            request, driver_addr = box.recvfrom(64)
+            assert request == START_REALTIME
+            # rdt_sequence 1, ft_sequence 0x100, status 0, Fx 0x000F4240 = 1 000 000 counts = 1 N,
+            # Fy 0, Fz 0xFFD9DA60 = -2 500 000 = -2.5 N, Tx 0, Ty 0, Tz 0x000003E8 = 1000 = 0.001 N·m.
+            box.sendto(bytes.fromhex("00000001 00000100 00000000 000F4240 00000000 FFD9DA60"
+                                     "00000000 00000000 000003E8"), driver_addr)
+            sample = drv.wait_for_sample(5.0)
+            assert sample.wrench == (1.0, 0.0, -2.5, 0.0, 0.0, 0.001)
+            assert (sample.rdt_sequence, sample.ft_sequence, sample.status) == (1, 0x100, 0)
+            drv.bias()
+            assert box.recv(64) == SET_BIAS
+        finally:
+            drv.close()
+        assert box.recv(64) == STOP
 
 
 @pytest.mark.timeout(30)
@@ -302,7 +283,7 @@ def test_driver_reads_config_and_world_force(driver: NetFtDriver, world: SetWorl
         assert abs(got - want) <= 6.5 * F_RES
     for got, want in zip(sample.wrench[3:], LOAD_T, strict=True):
         assert abs(got - want) <= 6.5 * T_RES
-    world.set(snapshot((0.0, 0.0, -3.0), (0.0, 0.0, 0.0)))
+    world.set(world_snapshot((0.0, 0.0, -3.0), (0.0, 0.0, 0.0)))
     assert wait_until(lambda: abs(driver.wait_for_sample(5.0).fz_n + 3.0) <= 6.5 * F_RES)
     latest = driver.latest()
     assert latest is not None
@@ -322,15 +303,7 @@ def test_driver_bias(driver: NetFtDriver) -> None:
 
 @pytest.mark.timeout(30)
 def test_driver_detects_stall(driver: NetFtDriver, noisy_emulator: NetFtEmulator) -> None:
-    driver.wait_for_sample(5.0)
-    assert not driver.stale(1.0)
-    noisy_emulator.stall(True)
-    time.sleep(0.6)
-    assert driver.stale(0.3)
-    assert driver.latest() is not None  # the last sample is kept, just old
-    noisy_emulator.stall(False)
-    driver.wait_for_sample(5.0)
-    assert not driver.stale(1.0)
+    assert_driver_sees_stall(driver, noisy_emulator)
 
 
 @pytest.mark.timeout(30)
@@ -386,13 +359,9 @@ def test_driver_refuses_wrong_units_or_disabled_rdt() -> None:
 def test_driver_refuses_lbf_or_disabled_box(world: SetWorld, robot: Robot) -> None:
     """A box configured in lbf, or with RDT off, is refused at open with a message saying why."""
     for kwargs, message in (({"force_unit": "lbf"}, "lbf"), ({"rdt_enabled": False}, "disabled")):
-        emu = NetFtEmulator(world, robot, **kwargs)  # type: ignore[arg-type]
-        emu.start()
-        try:
-            with pytest.raises(DeviceConnectionError, match=message):
-                NetFtDriver.from_endpoint(emu.endpoint())
-        finally:
-            emu.stop()
+        with (NetFtEmulator(world, robot, **kwargs) as emu,  # type: ignore[arg-type]
+              pytest.raises(DeviceConnectionError, match=message)):
+            NetFtDriver.from_endpoint(emu.endpoint())
 
 
 @pytest.mark.timeout(30)
