@@ -1,26 +1,38 @@
 """Contract tests: the myAHRS+ emulator on its ASCII protocol over a pty, and the production driver.
 
-pyserial opens the emulator's pty slave and the tests compare exact frames (PROTOCOLS.md §2);
-then ``AhrsDriver`` runs against it. The world is a small in-test ``WorldView`` whose frame
-tilt the test sets.
+Driver and emulator share ``shared_schema.devices.myahrs``, so each is checked against frames
+written out here: pyserial opens the emulator's pty slave and the tests compare exact frames,
+and the driver is run against a pty this test answers from a script of literal lines
+(docs/protocols.md §2). Then ``AhrsDriver`` runs against the emulator. The world is a
+``SetWorld`` whose frame tilt the test sets.
+
+Quoted frames: ``@version*3A`` from Withrobot's myAHRS+ user guide (withrobot/myAHRS_plus,
+tutorial/readme.md, "Message frame definition"); ``$RPY,04,-1.55,-1.25,96.94*50`` and
+``$QUAT,68,0.0006,0.0174,-0.7489,-0.6625*16`` from the comments of the official SDK
+(common_cpp/myahrs_plus.hpp, the ASCII data handlers). The other checksums in the literal lines
+were worked out by XOR-ing the characters from the start character up to ``*``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
+import select
 import threading
 import time
+import tty
 from collections.abc import Iterator
 
 import pytest
 import serial
 
-from control_host.drivers.myahrs import AhrsDriver, encode_request, psi_from_roll, split_frame
+from control_host.drivers.myahrs import AhrsDriver
+from shared_schema.devices.myahrs import checksum, frame, request, split_frame
 from shared_schema.errors import DeviceConnectionError, DeviceTimeoutError
-from shared_schema.robot import Robot, load_robot
-from sim_devices.emulators.myahrs import AhrsEmulator, checksum, encode_frame
-from sim_devices.world.interfaces import BeamProfile, WorldSnapshot
+from shared_schema.robot import Robot
+from sim_devices.emulators.myahrs import AhrsEmulator
+from tests.contract.conftest import SetWorld, assert_driver_sees_stall, world_snapshot
 
 RES_DEG = 0.005493
 
@@ -33,64 +45,25 @@ def xor(text: str) -> int:
     return value
 
 
-def snapshot(tilt_deg: float) -> WorldSnapshot:
-    return WorldSnapshot(t_s=time.time(), z_mm=0.0, theta_deg=90.0, r_mm=60.0, psi_deg=0.0, psi_motor_deg=0.0,
-                         contact=False, force_n=0.0, indentation_mm=None, contact_x_mm=None, contact_y_mm=None,
-                         normal_error_deg=None, muscle_thickness_mm=None, probe_x_mm=0.0, probe_y_mm=0.0,
-                         probe_axis_deg=90.0, sensor_force_n=(0.0, 0.0, 0.0), sensor_torque_nm=(0.0, 0.0, 0.0),
-                         frame_tilt_deg=tilt_deg, faults=())
-
-
-class TiltWorld:
-    """A WorldView whose frame tilt the test sets (a test input, not a mocked device)."""
-
-    def __init__(self, tilt_deg: float) -> None:
-        self._lock = threading.Lock()
-        self._snap = snapshot(tilt_deg)
-
-    def set_tilt(self, tilt_deg: float) -> None:
-        with self._lock:
-            self._snap = snapshot(tilt_deg)
-
-    def snapshot(self) -> WorldSnapshot:
-        with self._lock:
-            return self._snap
-
-    def beam_profiles(self, n_lines: int, aperture_mm: float, depth_mm: float) -> tuple[BeamProfile, ...]:
-        return ()
-
-
 TILT = 12.34
 
 
 @pytest.fixture
-def robot() -> Robot:
-    return load_robot()
+def world() -> SetWorld:
+    return SetWorld(world_snapshot(tilt_deg=TILT))
 
 
 @pytest.fixture
-def world() -> TiltWorld:
-    return TiltWorld(TILT)
-
-
-@pytest.fixture
-def emulator(world: TiltWorld, robot: Robot) -> Iterator[AhrsEmulator]:
-    emu = AhrsEmulator(world, robot, yaw_deg=96.94, seed=3)
-    emu.start()
-    try:
+def emulator(world: SetWorld, robot: Robot) -> Iterator[AhrsEmulator]:
+    with AhrsEmulator(world, robot, yaw_deg=96.94, seed=3) as emu:
         yield emu
-    finally:
-        emu.stop()
 
 
 @pytest.fixture
 def port(emulator: AhrsEmulator) -> Iterator[serial.Serial]:
-    ser = serial.Serial(emulator.port, 115200, timeout=2.0)
-    try:
+    with serial.Serial(emulator.port, 115200, timeout=2.0) as ser:
         ser.reset_input_buffer()
         yield ser
-    finally:
-        ser.close()
 
 
 def ask(ser: serial.Serial, raw: bytes) -> bytes:
@@ -118,22 +91,91 @@ def quiet(ser: serial.Serial) -> None:
 # ---------------------------------------------------------------------------------- checksum
 
 
-def test_checksum_of_known_frames() -> None:
+def test_checksum_of_the_vendors_frames() -> None:
     assert checksum("@version") == 0x3A                      # the user guide's "@version*3A"
     assert checksum("$RPY,04,-1.55,-1.25,96.94") == 0x50     # the SDK's comment
-    assert encode_frame("@version") == b"@version*3A\r\n"
-    assert encode_request("version") == b"@version*3A\r\n"
+    assert frame("@version") == b"@version*3A\r\n"
+    assert request("version") == b"@version*3A\r\n"
+    assert frame("$QUAT,68,0.0006,0.0174,-0.7489,-0.6625") == b"$QUAT,68,0.0006,0.0174,-0.7489,-0.6625*16\r\n"
     assert split_frame(b"$RPY,04,-1.55,-1.25,96.94*50") == ["$RPY", "04", "-1.55", "-1.25", "96.94"]
     assert split_frame(b"$RPY,04,-1.55,-1.25,96.94*51") is None
     assert split_frame(b"$RPY,04,-1.55,-1.25,96.94") is None
 
 
-def test_psi_from_roll() -> None:
-    # frame tilt = θ + ψ − 90  ⇒  ψ = roll + 90 − θ
-    assert psi_from_roll(roll_deg=0.0, theta_deg=90.0) == 0.0
-    assert psi_from_roll(roll_deg=-30.0, theta_deg=45.0) == pytest.approx(15.0)
-    theta, psi = 127.0, -12.5
-    assert psi_from_roll(theta + psi - 90.0, theta) == pytest.approx(psi)
+class ScriptedSensor:
+    """The sensor side of a pty, answering each literal request line with a literal response line.
+
+    Once the driver's last start-up request is answered it repeats ``data_line`` every 20 ms, as a
+    sensor in continuous mode would. Requests are recorded in the order they came.
+    """
+
+    def __init__(self, script: dict[bytes, bytes], data_line: bytes) -> None:
+        self.script = script
+        self.data_line = data_line
+        self.requests: list[bytes] = []
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)  # nobody reads once the driver closed: never block on a full pty
+        self.port = os.ttyname(self._slave)
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="scripted-ahrs", daemon=True)
+
+    def __enter__(self) -> ScriptedSensor:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join(timeout=5.0)
+        os.close(self._master)
+        os.close(self._slave)
+
+    def _run(self) -> None:
+        buf = b""
+        streaming = False
+        while not self._done.is_set():
+            readable, _, _ = select.select([self._master], [], [], 0.02)
+            if readable:
+                buf += os.read(self._master, 4096)
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                line += b"\n"
+                self.requests.append(line)
+                if line in self.script:
+                    self._write(self.script[line])
+                    streaming = streaming or line == LAST_STARTUP_REQUEST
+            if streaming and not readable:
+                self._write(self.data_line)
+
+    def _write(self, data: bytes) -> None:
+        with contextlib.suppress(BlockingIOError):
+            os.write(self._master, data)
+
+
+PING = b"@ping*50\r\n"
+LAST_STARTUP_REQUEST = b"@divider,2*3F\r\n"
+
+
+@pytest.mark.timeout(30)
+def test_driver_startup_bytes_and_a_vendor_rpy_line() -> None:
+    """The driver's start-up requests are these exact lines, and it reads the SDK's ``$RPY`` example."""
+    script = {
+        PING: b"~ping,OK*46\r\n",
+        b"@version*3A\r\n": b"~version,OK,product=myAHRS+,platform=myAHRS+m3,sn=1,ver=1.6,build=test*13\r\n",
+        b"@mode,AC*6D\r\n": b"~mode,OK,mode=AC*45\r\n",
+        b"@asc_out,RPY*77\r\n": b"~asc_out,OK,fmt=RPY*23\r\n",
+        b"@divider*21\r\n": b"~divider,OK,divider=1,max_rate=100*7F\r\n",
+        LAST_STARTUP_REQUEST: b"~divider,OK,divider=2,max_rate=100*7C\r\n",
+    }
+    with ScriptedSensor(script, b"$RPY,04,-1.55,-1.25,96.94*50\r\n") as sensor:
+        with AhrsDriver(sensor.port, rate_hz=50) as drv:
+            sample = drv.wait_for_sample(5.0)
+        # @ping is repeated until answered (0.3 s apart), the rest is sent once, in this order.
+        assert sensor.requests[0] == PING
+        assert [r for r in sensor.requests if r != PING] == list(script)[1:]
+    assert drv.version == {"product": "myAHRS+", "platform": "myAHRS+m3", "sn": "1", "ver": "1.6", "build": "test"}
+    assert (drv.divider, drv.rate_hz) == (2, 50.0)
+    assert (sample.seq, sample.roll_deg, sample.pitch_deg, sample.yaw_deg) == (4, -1.55, -1.25, 96.94)
 
 
 # ---------------------------------------------------------------------------------- transcripts
@@ -271,7 +313,7 @@ def test_stall_silences_sensor(port: serial.Serial, emulator: AhrsEmulator) -> N
 
 
 @pytest.mark.timeout(30)
-def test_stop_closes_the_pty(world: TiltWorld, robot: Robot) -> None:
+def test_stop_closes_the_pty(world: SetWorld, robot: Robot) -> None:
     emu = AhrsEmulator(world, robot)
     emu.start()
     path = emu.port
@@ -287,39 +329,28 @@ def test_stop_closes_the_pty(world: TiltWorld, robot: Robot) -> None:
 
 @pytest.fixture
 def driver(emulator: AhrsEmulator) -> Iterator[AhrsDriver]:
-    drv = AhrsDriver.from_endpoint(emulator.endpoint(), rate_hz=50)
-    try:
+    with AhrsDriver.from_endpoint(emulator.endpoint(), rate_hz=50) as drv:
         yield drv
-    finally:
-        drv.close()
 
 
 @pytest.mark.timeout(30)
-def test_driver_startup_and_roll(driver: AhrsDriver, emulator: AhrsEmulator, world: TiltWorld) -> None:
+def test_driver_startup_and_roll(driver: AhrsDriver, emulator: AhrsEmulator, world: SetWorld) -> None:
     assert driver.version["product"] == "myAHRS+" and driver.version["ver"]
     assert driver.divider == 2 and driver.rate_hz == 50
     assert emulator.mode == "AC"
     sample = driver.wait_for_sample(5.0)
     assert abs(sample.roll_deg - TILT) <= 0.005 + 6 * RES_DEG
-    world.set_tilt(-20.0)
+    world.set(world_snapshot(tilt_deg=-20.0))
     deadline = time.monotonic() + 5.0
     while abs(sample.roll_deg + 20.0) > 0.005 + 6 * RES_DEG and time.monotonic() < deadline:
         sample = driver.wait_for_sample(5.0)   # sentences sent before the change may still be queued
     assert abs(sample.roll_deg + 20.0) <= 0.005 + 6 * RES_DEG
-    assert abs(psi_from_roll(sample.roll_deg, 60.0) - 10.0) <= 0.05
     assert sample.recv_epoch_ns > 0
 
 
 @pytest.mark.timeout(30)
 def test_driver_detects_stall(driver: AhrsDriver, emulator: AhrsEmulator) -> None:
-    driver.wait_for_sample(5.0)
-    assert not driver.stale(1.0)
-    emulator.stall(True)
-    time.sleep(0.6)
-    assert driver.stale(0.3)
-    emulator.stall(False)
-    driver.wait_for_sample(5.0)
-    assert not driver.stale(1.0)
+    assert_driver_sees_stall(driver, emulator)
 
 
 @pytest.mark.timeout(30)
@@ -350,14 +381,14 @@ def test_driver_missing_port_is_connection_error() -> None:
 
 @pytest.mark.timeout(30)
 def test_sdk_resync_sequence_then_driver_takes_over(port: serial.Serial, emulator: AhrsEmulator) -> None:
-    """The vendor SDK's start-up requests (PROTOCOLS.md §2.3) all answer OK; the sensor is left in
+    """The vendor SDK's start-up requests (docs/protocols.md §2.3) all answer OK; the sensor is left in
     trigger mode, and the production driver still brings it to continuous $RPY."""
     sdk = ["@mode", "@mode,T", "@divider", "@asc_out", "@bin_out", "@set_offset", "@calib,A", "@calib,G",
            "@calib,M", "@version", "@id", "@sensitivity", "@baudrate", "@bin_out,EULER, IMU"]
-    for request in sdk:
-        name = request[1:].split(",")[0]
-        reply = ask(port, framed(request))
-        assert reply.startswith(f"~{name},OK".encode()), (request, reply)
+    for body in sdk:
+        name = body[1:].split(",")[0]
+        reply = ask(port, framed(body))
+        assert reply.startswith(f"~{name},OK".encode()), (body, reply)
         assert split_frame(reply.rstrip(b"\r\n")) is not None
     assert emulator.mode == "AT"
     port.close()
@@ -370,7 +401,7 @@ def test_sdk_resync_sequence_then_driver_takes_over(port: serial.Serial, emulato
 
 
 @pytest.mark.timeout(30)
-def test_driver_survives_sensor_unplugged(world: TiltWorld, robot: Robot) -> None:
+def test_driver_survives_sensor_unplugged(world: SetWorld, robot: Robot) -> None:
     """The pty vanishing (an unplugged USB cable) ends the reader quietly; stale() then says so."""
     emu = AhrsEmulator(world, robot)
     emu.start()
