@@ -32,6 +32,7 @@ import pyigtl
 from pyigtl.messages import CRC64
 
 from shared_schema.errors import DeviceConnectionError
+from shared_schema.threads import Workers
 
 log = logging.getLogger(__name__)
 
@@ -122,16 +123,14 @@ class IgtlProbeClient:
         self._last_error = ""
         self._last_stamp_ns: int | None = None
         self._sock: socket.socket | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._closed = False
+        self._workers = Workers("igtl-probe")
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
         """Connect (waiting up to ``connect_timeout_s``), start receiving; DeviceConnectionError if nobody listens."""
-        if self._thread is not None:
-            raise RuntimeError("IgtlProbeClient already started")
+        if self._workers.started or self._workers.stopping:
+            raise RuntimeError("IgtlProbeClient already started or closed")
         deadline = time.monotonic() + self._connect_timeout_s
         while True:
             try:
@@ -142,20 +141,14 @@ class IgtlProbeClient:
                     host, port = self._addr
                     raise DeviceConnectionError(
                         f"no OpenIGTLink server at {host}:{port} ({exc.strerror or exc}); is PlusServer or "
-                        f"the simulated rig running, and is the igtl endpoint right?") from None
+                        f"the simulated rig running, and is the igtl endpoint right?") from exc
                 time.sleep(self._retry_s)
-        self._thread = threading.Thread(target=self._run, name="igtl-probe", daemon=True)
-        self._thread.start()
+        self._workers.start(self._run, "rx")
 
     def close(self) -> None:
         """Stop receiving and close the socket; safe to call twice or before start()."""
-        if self._closed:
-            return
-        self._closed = True
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-        self._drop_socket()
+        if self._workers.stop():
+            self._drop_socket()
 
     def __enter__(self) -> IgtlProbeClient:
         self.start()
@@ -209,7 +202,7 @@ class IgtlProbeClient:
                 sock.close()
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             with self._lock:
                 sock = self._sock
             if sock is None:
@@ -217,7 +210,7 @@ class IgtlProbeClient:
                     sock = self._connect()
                 except OSError as exc:
                     self._set_error(f"reconnect failed: {exc}")
-                    self._stop.wait(self._retry_s)
+                    self._workers.stop_event.wait(self._retry_s)
                     continue
                 with self._lock:
                     self._sock = sock
@@ -228,7 +221,7 @@ class IgtlProbeClient:
                 self._set_error(f"connection lost: {exc}")
                 log.warning("IGTL connection to %s:%d lost (%s); reconnecting", *self._addr, exc)
                 self._drop_socket()
-                self._stop.wait(self._retry_s)
+                self._workers.stop_event.wait(self._retry_s)
 
     def _set_error(self, text: str) -> None:
         with self._lock:
@@ -239,7 +232,7 @@ class IgtlProbeClient:
         chunks = bytearray()
         last_progress = time.monotonic()
         while len(chunks) < n:
-            if self._stop.is_set():
+            if self._workers.stopping:
                 return None
             try:
                 chunk = sock.recv(n - len(chunks))

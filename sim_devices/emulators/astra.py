@@ -10,7 +10,7 @@ of the robot description; the depth of a pixel is the camera-frame z (mm) of the
 its ray meets. No data (0) when the surface is out of range (0.35–1.0 m) or seen at a grazing
 angle: beyond ``GRAZING_DROP_DEG`` always, between ``GRAZING_START_DEG`` and that with a
 probability rising linearly (structured light loses its pattern there). Axial noise, Nguyen,
-Izadi & Lovell 2012 (PROTOCOLS §5): σ_z(z) = 1.2 + 1.9·((z − 400)/1000)² mm, z in mm.
+Izadi & Lovell 2012 (docs/protocols.md §5): σ_z(z) = 1.2 + 1.9·((z − 400)/1000)² mm, z in mm.
 
 The scene only changes with a fault (``patient_move``), so the clean image is rendered once per
 scene (at most every ``RERENDER_MIN_S`` while it moves) and each frame adds fresh noise and
@@ -34,6 +34,7 @@ from shared_schema.codec import encode
 from shared_schema.keys import Keys
 from shared_schema.messages import CameraInfo, DepthFrame
 from shared_schema.robot import Robot
+from shared_schema.threads import Workers
 from shared_schema.transport import ENCODING
 from sim_devices.world.phantom import Phantom, line_ellipse_roots
 
@@ -199,8 +200,7 @@ class AstraEmulator:
         self.rig_id = rig_id
         self.fps = fps
         self._rng = np.random.default_rng(seed)
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._workers: Workers | None = None
         self._stalled = threading.Event()
         self._noise: DepthNoise | None = None
         self._key: tuple[float, ...] | None = None
@@ -214,20 +214,20 @@ class AstraEmulator:
         self.overruns = 0
 
     def start(self) -> None:
-        """Render the scene and start publishing (daemon thread)."""
+        """Render the scene and start publishing (daemon thread); after stop() it may start again."""
+        if self._workers is not None:
+            raise RuntimeError("AstraEmulator already started")
         self._refresh()
         self._pub_depth = self.session.declare_publisher(self.keys.sim_depth, encoding=ENCODING)
         self._pub_info = self.session.declare_publisher(self.keys.sim_info, encoding=ENCODING)
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="astra", daemon=True)
-        self._thread.start()
+        self._workers = Workers("astra")
+        self._workers.start(self._run, "frames", self._workers)
 
     def stop(self) -> None:
         """Stop publishing (safe to call twice)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+        workers, self._workers = self._workers, None
+        if workers is not None:
+            workers.stop()
         for pub in (self._pub_depth, self._pub_info):
             if pub is not None:
                 pub.undeclare()  # type: ignore[no-untyped-call]
@@ -251,16 +251,16 @@ class AstraEmulator:
             self.renders += 1
         return self._noise
 
-    def _run(self) -> None:
+    def _run(self, workers: Workers) -> None:
         period = 1.0 / self.fps
         start = time.monotonic()
         next_info = start
         k = 0
-        while not self._stop.is_set():
+        while not workers.stopping:
             k += 1
             delay = start + k * period - time.monotonic()
             if delay > 0.0:
-                if self._stop.wait(delay):
+                if workers.stop_event.wait(delay):
                     break
             elif delay < -period:
                 self.overruns += 1

@@ -1,4 +1,4 @@
-"""The ultrasound probe as PlusServer shows it: OpenIGTLink IMAGE messages over TCP (PROTOCOLS §6).
+"""The ultrasound probe as PlusServer shows it: OpenIGTLink IMAGE messages over TCP (docs/protocols.md §6).
 
 Every connected client receives one IMAGE message per frame: uint8 B-mode, 2-D (rows = axial samples
 from the probe face, columns = the 127 scan lines), device name ``Image_Reference`` as PlusServer
@@ -30,6 +30,7 @@ import pyigtl
 
 from shared_schema.endpoints import IgtlEndpoint
 from shared_schema.robot import Robot
+from shared_schema.threads import Workers
 from sim_devices.emulators.bmode import (
     DEFAULT_N_LINES,
     DEFAULT_N_SAMPLES,
@@ -76,13 +77,17 @@ class _Client:
         self.sock = sock
         self.addr = addr
         self.frames: queue.Queue[bytes] = queue.Queue(maxsize=CLIENT_QUEUE_FRAMES)
-        self.closed = threading.Event()
         self._owner = owner
-        self.thread = threading.Thread(target=self._run, name=f"igtl-client-{addr}", daemon=True)
+        self.workers = Workers(f"igtl-client-{addr}")
+        self.workers.on_stop(self._close_socket)
+
+    def start(self) -> None:
+        """Start the sender thread."""
+        self.workers.start(self._run, "tx")
 
     def _run(self) -> None:
         try:
-            while not self.closed.is_set():
+            while not self.workers.stopping:
                 # Clients may send messages (GET_/STT_ queries, STATUS); read and ignore them, and notice EOF.
                 readable, _, _ = select.select([self.sock], [], [], 0.0)
                 if readable and not self.sock.recv(_READ_CHUNK):
@@ -94,7 +99,7 @@ class _Client:
                 self.sock.sendall(data)
                 self._owner._count("messages_sent")
         except OSError as exc:
-            if not self.closed.is_set():
+            if not self.workers.stopping:
                 log.info("IGTL client %s dropped: %s", self.addr, exc)
                 self._owner._count("client_errors")
         finally:
@@ -102,12 +107,13 @@ class _Client:
             self._owner._forget(self)
 
     def close(self) -> None:
-        """Close the socket (idempotent); the sender thread ends on its next poll."""
-        if not self.closed.is_set():
-            self.closed.set()
-            with contextlib.suppress(OSError):
-                self.sock.shutdown(socket.SHUT_RDWR)
-            self.sock.close()
+        """Close the socket and end the sender thread (idempotent; from the sender itself, no wait)."""
+        self.workers.stop()
+
+    def _close_socket(self) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+        self.sock.close()
 
 
 class IgtlEmulator:
@@ -145,11 +151,8 @@ class IgtlEmulator:
         self._clients: list[_Client] = []
         self._stalled = False
         self._last_error = ""
-        self._stop = threading.Event()
+        self._workers = Workers("igtl")
         self._listener: socket.socket | None = None
-        self._threads: list[threading.Thread] = []
-        self._started = False
-        self._stopped = False
 
     # ------------------------------------------------------------------ geometry
 
@@ -177,9 +180,8 @@ class IgtlEmulator:
 
     def start(self) -> None:
         """Bind and listen, start the accept and frame threads (returns at once)."""
-        if self._started:
-            raise RuntimeError("IgtlEmulator already started")
-        self._started = True
+        if self._listener is not None or self._workers.stopping:
+            raise RuntimeError("IgtlEmulator already started or stopped")
         family = socket.AF_INET6 if ":" in self._host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -193,27 +195,19 @@ class IgtlEmulator:
         # Build the texture cache now, so the first frame is not a 100-ms gap in the stream.
         render_bmode(((),) * self._n_lines, depth_mm=self._depth_mm, n_samples=self._n_samples, rng=self._rng,
                      params=self._params, aperture_mm=self._aperture_mm)
-        self._threads = [threading.Thread(target=self._accept_loop, name="igtl-accept", daemon=True),
-                         threading.Thread(target=self._frame_loop, name="igtl-frames", daemon=True)]
-        for t in self._threads:
-            t.start()
+        self._workers.start(self._accept_loop, "accept")
+        self._workers.start(self._frame_loop, "frames")
 
     def stop(self) -> None:
         """Stop streaming, close every client and the listening socket; safe twice or before start()."""
-        if self._stopped:
+        if not self._workers.stop():
             return
-        self._stopped = True
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5.0)
         if self._listener is not None:
             self._listener.close()  # first, so clients reconnecting meanwhile are refused, not half-accepted
         with self._lock:
             clients = list(self._clients)
         for c in clients:
             c.close()
-        for c in clients:
-            c.thread.join(timeout=5.0)
 
     def __enter__(self) -> IgtlEmulator:
         self.start()
@@ -266,7 +260,7 @@ class IgtlEmulator:
 
     def _accept_loop(self) -> None:
         assert self._listener is not None
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             readable, _, _ = select.select([self._listener], [], [], IDLE_POLL_S)
             if not readable:
                 continue
@@ -281,14 +275,14 @@ class IgtlEmulator:
             with self._lock:
                 self._clients.append(client)
                 self._counts["clients_total"] += 1
-            client.thread.start()
+            client.start()
 
     def _frame_loop(self) -> None:
         next_s = time.monotonic()
-        while not self._stop.is_set():
+        while not self._workers.stopping:
             now = time.monotonic()
             if now < next_s:
-                self._stop.wait(next_s - now)
+                self._workers.stop_event.wait(next_s - now)
                 continue
             late_periods = (now - next_s) / self._period_s
             if late_periods > MAX_CATCHUP_PERIODS:
