@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import serial
 
-from control_host.drivers.stream import LatestSample
+from control_host.drivers.stream import StreamDriver
 from shared_schema.devices.myahrs import (
     ATTITUDE_FORMATS,
     DEFAULT_BAUDRATE,
@@ -35,7 +35,6 @@ from shared_schema.devices.myahrs import (
 )
 from shared_schema.endpoints import AhrsEndpoint
 from shared_schema.errors import ConfigError, DeviceConnectionError, DeviceTimeoutError
-from shared_schema.threads import Workers
 
 READ_POLL_S = 0.05                 # serial read timeout: how soon the reader notices close()
 PING_REPLY_S = 0.3                 # wait per @ping before sending another
@@ -67,7 +66,7 @@ class AhrsStats:
     read_errors: int      # the serial port failed (unplugged); the reader then stops
 
 
-class AhrsDriver:
+class AhrsDriver(StreamDriver[AhrsSample]):
     """A myAHRS+ on a serial port, streaming roll/pitch/yaw at ``rate_hz`` (Hz).
 
     The sensor can only divide its maximum rate (100 Hz) by an integer, so the rate it runs at
@@ -80,6 +79,7 @@ class AhrsDriver:
                  timeout_s: float = 2.0) -> None:
         if not rate_hz > 0:
             raise ConfigError(f"AHRS rate must be > 0 Hz, got {rate_hz}")
+        super().__init__("myahrs", f"$RPY from myAHRS+ on {port}", CLOSE_JOIN_S)
         self.port = port
         try:
             self._serial = serial.Serial(port, baudrate=baudrate, bytesize=serial.EIGHTBITS,
@@ -90,9 +90,7 @@ class AhrsDriver:
                                         "and that you may open it (group dialout)") from exc
         self._buf = bytearray()
         self._lock = threading.Lock()
-        self._slot: LatestSample[AhrsSample] = LatestSample()
         self._counts = dict.fromkeys(AhrsStats.__dataclass_fields__, 0)
-        self._workers = Workers("myahrs", join_timeout_s=CLOSE_JOIN_S)
         try:
             # Whatever the sensor sent before we opened is old: start clean.
             self._serial.reset_input_buffer()
@@ -214,31 +212,12 @@ class AhrsDriver:
 
     # ------------------------------------------------------------------ public
 
-    def latest(self) -> AhrsSample | None:
-        """The newest sample, or None before the first one; never blocks."""
-        return self._slot.latest()
-
-    def stale(self, max_age_s: float) -> bool:
-        """True if no sample arrived within the last ``max_age_s`` seconds (or none ever)."""
-        return self._slot.stale(max_age_s)
-
-    def wait_for_sample(self, timeout_s: float = 2.0) -> AhrsSample:
-        """Block until a sample newer than the call arrives (s); DeviceTimeoutError otherwise (tools only)."""
-        return self._slot.wait_newer(timeout_s, f"$RPY from myAHRS+ on {self.port}")
-
     @property
     def stats(self) -> AhrsStats:
         """Reader counters."""
         with self._lock:
             return AhrsStats(**self._counts)
 
-    def close(self) -> None:
-        """End the reader and close the port; safe to call twice."""
-        if self._workers.stop():
-            self._serial.close()
-
-    def __enter__(self) -> AhrsDriver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _release(self) -> None:
+        """Close the port (``close()`` calls it once the reader ended)."""
+        self._serial.close()

@@ -17,7 +17,7 @@ import urllib.request
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-from control_host.drivers.stream import LatestSample
+from control_host.drivers.stream import StreamDriver
 from shared_schema.devices.netft import (
     CONFIG_PATH,
     FORCE_UNIT_N,
@@ -36,7 +36,6 @@ from shared_schema.devices.netft import (
 )
 from shared_schema.endpoints import NetFtEndpoint
 from shared_schema.errors import DeviceConnectionError
-from shared_schema.threads import Workers
 
 RECV_POLL_S = 0.05          # receiver wakes this often to notice close()
 RECV_BUFFER_BYTES = 65536   # a buffered datagram of 40 records is 1440 bytes; be generous
@@ -153,7 +152,7 @@ def fetch_config(host: str, http_port: int = HTTP_PORT, timeout_s: float = 2.0) 
     return parse_config_xml(text)
 
 
-class NetFtDriver:
+class NetFtDriver(StreamDriver[FtSample]):
     """A connection to one Net F/T box: reads its configuration, then streams in real time.
 
     Raises DeviceConnectionError when the box cannot be reached, its units are not N / N-m,
@@ -162,6 +161,7 @@ class NetFtDriver:
 
     def __init__(self, host: str, rdt_port: int = RDT_PORT, http_port: int = HTTP_PORT,
                  timeout_s: float = 2.0) -> None:
+        super().__init__("netft", f"Net F/T record from {host}:{rdt_port}", CLOSE_JOIN_S)
         self.config = fetch_config(host, http_port, timeout_s)
         if self.config.force_unit != FORCE_UNIT_N or self.config.torque_unit != TORQUE_UNIT_NM:
             raise DeviceConnectionError(
@@ -172,12 +172,10 @@ class NetFtDriver:
         self.host = host
         self.rdt_port = rdt_port
         self._lock = threading.Lock()
-        self._slot: LatestSample[FtSample] = LatestSample()
         self._tracker = SequenceTracker()
         self._records = 0
         self._malformed = 0
         self._recv_errors = 0
-        self._workers = Workers("netft", join_timeout_s=CLOSE_JOIN_S)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -207,33 +205,13 @@ class NetFtDriver:
         except OSError as exc:
             raise DeviceConnectionError(f"cannot send bias to Net F/T {self.host}: {exc}") from exc
 
-    def close(self) -> None:
-        """Stop streaming, end the receiver and close the socket; safe to call twice."""
-        if not self._workers.stop():
-            return
+    def _release(self) -> None:
+        """Stop streaming and close the socket (``close()`` calls it once the receiver ended)."""
         with contextlib.suppress(OSError):  # the box is gone: nothing left to stop
             self._send(RdtCommand.STOP, 0)
         self._sock.close()
 
-    def __enter__(self) -> NetFtDriver:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # ------------------------------------------------------------------ readings
-
-    def latest(self) -> FtSample | None:
-        """The newest sample, or None before the first one; never blocks."""
-        return self._slot.latest()
-
-    def stale(self, max_age_s: float) -> bool:
-        """True if no sample arrived within the last ``max_age_s`` seconds (or none ever)."""
-        return self._slot.stale(max_age_s)
-
-    def wait_for_sample(self, timeout_s: float = 2.0) -> FtSample:
-        """Block until a sample newer than the call arrives (s); DeviceTimeoutError otherwise (tools only)."""
-        return self._slot.wait_newer(timeout_s, f"Net F/T record from {self.host}:{self.rdt_port}")
 
     @property
     def stats(self) -> NetFtStats:

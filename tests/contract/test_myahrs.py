@@ -349,11 +349,6 @@ def test_driver_startup_and_roll(driver: AhrsDriver, emulator: AhrsEmulator, wor
 
 
 @pytest.mark.timeout(30)
-def test_driver_detects_stall(driver: AhrsDriver, emulator: AhrsEmulator) -> None:
-    assert_driver_sees_stall(driver, emulator)
-
-
-@pytest.mark.timeout(30)
 def test_driver_counts_bad_checksums(driver: AhrsDriver, emulator: AhrsEmulator) -> None:
     driver.wait_for_sample(5.0)
     before = driver.stats
@@ -372,6 +367,12 @@ def test_driver_times_out_on_silent_sensor(emulator: AhrsEmulator) -> None:
     emulator.stall(True)
     with pytest.raises(DeviceTimeoutError, match="@ping"):
         AhrsDriver(emulator.port, timeout_s=0.8)
+
+
+@pytest.mark.timeout(30)
+def test_driver_detects_stall(driver: AhrsDriver, emulator: AhrsEmulator) -> None:
+    """A sensor that falls silent mid-stream: the driver goes stale and recovers (cf. the one above)."""
+    assert_driver_sees_stall(driver, emulator)
 
 
 def test_driver_missing_port_is_connection_error() -> None:
