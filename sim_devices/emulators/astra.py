@@ -233,6 +233,13 @@ class AstraEmulator:
                 pub.undeclare()  # type: ignore[no-untyped-call]
         self._pub_depth = self._pub_info = None
 
+    def __enter__(self) -> AstraEmulator:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
     def stall(self, stalled: bool) -> None:
         """Stop (True) or resume (False) publishing frames, as a hung USB camera would."""
         if stalled:

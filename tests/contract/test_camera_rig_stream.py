@@ -188,13 +188,9 @@ def test_the_rig_astra_emulator_through_the_stream_gives_the_phantom(
     a, b = pair
     robot = load_robot()
     phantom = load_phantom("ham_gelatin")
-    emulator = AstraEmulator(robot, lambda: phantom, a, "camtest-astra", fps=10.0, seed=3)
     with RigDepthStream(b, "camtest-astra") as stream:
-        emulator.start()
-        try:
+        with AstraEmulator(robot, lambda: phantom, a, "camtest-astra", fps=10.0, seed=3):
             frames = read_frames(stream, 5, timeout_s=20.0)
-        finally:
-            emulator.stop()
         assert stream.camera_info is not None                # the emulator sends it for late joiners
         assert len({f.frame_seq for f in frames}) == 5
         np.testing.assert_allclose(frames[0].camera.matrix(), np.array(robot.camera.robot_from_camera()))

@@ -70,12 +70,8 @@ def world() -> LayeredWorld:
 
 @pytest.fixture
 def emulator(world: LayeredWorld, robot: Robot) -> Iterator[IgtlEmulator]:
-    emu = IgtlEmulator(world, robot, fps=30.0, depth_mm=60.0, seed=1)
-    emu.start()
-    try:
+    with IgtlEmulator(world, robot, fps=30.0, depth_mm=60.0, seed=1) as emu:
         yield emu
-    finally:
-        emu.stop()
 
 
 @pytest.fixture
@@ -371,15 +367,11 @@ class _BrokenWorld(LayeredWorld):
 @pytest.mark.timeout(60)
 def test_render_errors_are_counted_and_the_server_keeps_serving(
         robot: Robot, make_client: Callable[..., IgtlProbeClient]) -> None:
-    emu = IgtlEmulator(_BrokenWorld(), robot)
-    emu.start()
-    try:
+    with IgtlEmulator(_BrokenWorld(), robot) as emu:
         client = make_client(emu.port)
         _wait(lambda: emu.counters().render_errors >= 3)
         assert "phantom not loaded" in emu.last_error
         assert client.connected and client.stats().frames_received == 0
-    finally:
-        emu.stop()
 
 
 @pytest.mark.timeout(60)
@@ -414,12 +406,8 @@ def test_end_to_end_with_the_simulated_world(robot: Robot, make_client: Callable
         world.step()
     snap = world.snapshot()
     assert snap.contact and snap.muscle_thickness_mm is not None
-    emu = IgtlEmulator(world, robot, seed=4)
-    emu.start()
-    try:
+    with IgtlEmulator(world, robot, seed=4) as emu:
         frames = _frames(make_client(emu.port), 3)
-    finally:
-        emu.stop()
     for f in frames:
         assert f.stamp_ns == round(snap.t_s * 1e9) or abs(f.stamp_ns - snap.t_s * 1e9) < 1_000
         est = measure_thickness(f.image, f.axial_spacing_mm, f.lateral_spacing_mm)
