@@ -137,8 +137,6 @@ class _BenchWorld:
 
 def bench_stream(rows: list[list[Any]], stream_s: float, fps: float = 30.0) -> None:
     """IGTL frame rate achieved and header-stamp → arrival latency, emulator → production client on loopback."""
-    emu = IgtlEmulator(_BenchWorld(), load_robot(), fps=fps, seed=0)
-    emu.start()
     frames: list[ProbeFrame] = []
     lock = threading.Lock()
 
@@ -146,9 +144,8 @@ def bench_stream(rows: list[list[Any]], stream_s: float, fps: float = 30.0) -> N
         with lock:
             frames.append(f)
 
-    client = IgtlProbeClient("127.0.0.1", emu.port, on_frame=keep, expected_fps=fps)
-    try:
-        client.start()
+    with (IgtlEmulator(_BenchWorld(), load_robot(), fps=fps, seed=0) as emu,
+          IgtlProbeClient("127.0.0.1", emu.port, on_frame=keep, expected_fps=fps)):
         time.sleep(0.5)  # settle
         with lock:
             frames.clear()
@@ -156,9 +153,6 @@ def bench_stream(rows: list[list[Any]], stream_s: float, fps: float = 30.0) -> N
         with lock:
             got = list(frames)
         counters = emu.counters()
-    finally:
-        client.close()
-        emu.stop()
     span_s = (got[-1].stamp_ns - got[0].stamp_ns) / 1e9 if len(got) > 1 else float("nan")
     latency_ms = np.array([(f.received_ns - f.stamp_ns) / 1e6 for f in got])
     rows.append(["igtl frame rate", f"target {fps:g} fps", (len(got) - 1) / span_s, "fps", len(got)])

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import serial
 
-from control_host.drivers.stream import StreamDriver
+from control_host.drivers.stream import Received, StreamDriver
 from shared_schema.devices.myahrs import (
     ATTITUDE_FORMATS,
     DEFAULT_BAUDRATE,
@@ -44,15 +44,13 @@ _ATTITUDE_SENTENCES = frozenset(f.sentence for f in ATTITUDE_FORMATS)
 
 
 @dataclass(frozen=True)
-class AhrsSample:
+class AhrsSample(Received):
     """One attitude sentence, with the host's receive time."""
 
     roll_deg: float
     pitch_deg: float
     yaw_deg: float
     seq: int
-    recv_monotonic_ns: int      # time.monotonic_ns() at receipt (for staleness)
-    recv_epoch_ns: int          # time.time_ns() at receipt (the clock of stamp_ns)
 
 
 @dataclass(frozen=True)
@@ -203,7 +201,7 @@ class AhrsDriver(StreamDriver[AhrsSample]):
             self._bump("malformed")
             return
         with self._lock:
-            self._slot.put(AhrsSample(roll, pitch, yaw, seq, mono_ns, epoch_ns))
+            self._slot.put(AhrsSample(roll, pitch, yaw, seq, recv_monotonic_ns=mono_ns, recv_epoch_ns=epoch_ns))
             self._counts["sentences"] += 1
 
     def _bump(self, name: str) -> None:

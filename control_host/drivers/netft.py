@@ -17,7 +17,7 @@ import urllib.request
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-from control_host.drivers.stream import StreamDriver
+from control_host.drivers.stream import Received, StreamDriver
 from shared_schema.devices.netft import (
     CONFIG_PATH,
     FORCE_UNIT_N,
@@ -56,7 +56,7 @@ class NetFtConfig:
 
 
 @dataclass(frozen=True)
-class FtSample:
+class FtSample(Received):
     """One RDT record in SI units, with the host's receive time."""
 
     fx_n: float
@@ -68,8 +68,6 @@ class FtSample:
     rdt_sequence: int
     ft_sequence: int
     status: int
-    recv_monotonic_ns: int      # time.monotonic_ns() at receipt (for staleness)
-    recv_epoch_ns: int          # time.time_ns() at receipt (the clock of stamp_ns)
 
     @property
     def wrench(self) -> tuple[float, float, float, float, float, float]:
@@ -251,6 +249,6 @@ class NetFtDriver(StreamDriver[FtSample]):
                         continue
                     self._records += 1
                     newest = FtSample(*counts_to_si(rec.counts, cpf, cpt), rec.rdt_sequence, rec.ft_sequence,
-                                      rec.status, mono_ns, epoch_ns)
+                                      rec.status, recv_monotonic_ns=mono_ns, recv_epoch_ns=epoch_ns)
                 if newest is not None:
                     self._slot.put(newest)

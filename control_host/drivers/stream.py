@@ -7,10 +7,19 @@ offer on top of it (latest, stale, wait_for_sample, close, ``with``).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Generic, Protocol, Self, TypeVar
 
 from shared_schema.errors import DeviceTimeoutError
 from shared_schema.threads import Workers
+
+
+@dataclass(frozen=True, kw_only=True)
+class Received:
+    """When a sample reached the host; sensor samples carry it after their own fields."""
+
+    recv_monotonic_ns: int      # time.monotonic_ns() at receipt (for staleness)
+    recv_epoch_ns: int          # time.time_ns() at receipt (the clock of stamp_ns)
 
 
 class Stamped(Protocol):
