@@ -61,14 +61,10 @@ class Command(enum.StrEnum):
 
 
 class Attribute(enum.StrEnum):
-    """``name=value`` attribute names of the responses the rig reads."""
+    """``name=value`` attribute names of the responses the driver reads (``~divider``)."""
 
-    MODE = "mode"
-    FORMAT = "fmt"
     DIVIDER = "divider"
     MAX_RATE = "max_rate"
-    PRODUCT = "product"
-    VERSION = "ver"
 
 
 class ModeLetter(enum.StrEnum):

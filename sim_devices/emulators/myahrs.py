@@ -42,6 +42,7 @@ from shared_schema.devices.myahrs import (
     REQUEST_START,
     SUPPORTED_BAUDRATES,
     AsciiFormat,
+    Attribute,
     BinaryItem,
     CalibSensor,
     Command,
@@ -470,7 +471,7 @@ class AhrsEmulator:
     def _cmd_divider(self, args: list[str]) -> list[str]:
         if args:
             self._settings.divider = _int_in(args[0], 1, MAX_DIVIDER)
-        return [f"divider={self._settings.divider}", f"max_rate={self._max_rate_hz}"]
+        return [f"{Attribute.DIVIDER}={self._settings.divider}", f"{Attribute.MAX_RATE}={self._max_rate_hz}"]
 
     def _cmd_baudrate(self, args: list[str]) -> list[str]:
         if args:
