@@ -9,10 +9,11 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Iterator
-from typing import Protocol
+from typing import Any, Protocol
 
 import pytest
 
+from control_host.drivers.stream import StreamDriver
 from shared_schema.robot import Robot, load_robot
 from sim_devices.emulators.epos4 import DriveBusEmulator
 from sim_devices.world.interfaces import BeamProfile, WorldSnapshot
@@ -76,23 +77,13 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
     return predicate()
 
 
-class StreamDriver(Protocol):
-    """What the Net F/T and myAHRS+ drivers offer the control loop."""
-
-    def wait_for_sample(self, timeout_s: float = ...) -> object: ...
-
-    def stale(self, max_age_s: float) -> bool: ...
-
-    def latest(self) -> object | None: ...
-
-
 class StallableDevice(Protocol):
     """An emulator with the ``*_stall`` fault."""
 
     def stall(self, on: bool) -> None: ...
 
 
-def assert_driver_sees_stall(driver: StreamDriver, device: StallableDevice) -> None:
+def assert_driver_sees_stall(driver: StreamDriver[Any], device: StallableDevice) -> None:
     """A silent sensor makes the driver stale within 0.3 s (the last sample is kept); it recovers after."""
     driver.wait_for_sample(5.0)
     assert not driver.stale(1.0)
