@@ -219,7 +219,11 @@ def test_labels_must_be_contiguous_runs_one_per_row_and_agree_with_arcs() -> Non
 
 
 def kinked_two_arcs(noise_mm: float, seed: int) -> tuple[np.ndarray, int]:
-    """Arc 1 (R 80) then arc 2 (R 45) meeting at a point with a 20° kink; returns points, first row of arc 2."""
+    """Arc 1 (R 80) then arc 2 (R 45) meeting at a point with a 20° kink; returns points, first row of arc 2.
+
+    Without noise the last row of arc 1 *is* the joint, which lies on both circles: a break
+    before or after it fits both arcs exactly, so the break is defined only to ± 1 row.
+    """
     a = arc_points(0.0, -60.0, 80.0, 150.0, 90.0, 15, noise_mm, seed)
     joint = a[-1] if noise_mm == 0 else np.array([0.0, 20.0])
     # arc 2 starts at the joint, centre chosen so its tangent there turns by 20°
@@ -229,16 +233,27 @@ def kinked_two_arcs(noise_mm: float, seed: int) -> tuple[np.ndarray, int]:
     return np.vstack((a, b)), len(a)
 
 
-@pytest.mark.parametrize(("noise_mm", "slack_rows"), [(0.0, 0), (0.2, 1)])
-def test_n_contiguous_arcs_finds_a_planted_break(noise_mm: float, slack_rows: int) -> None:
+JOINT_SLACK_ROWS = 1
+"""The joint row lies on both arcs (noise-free) or near both (noisy): either side of it is a fit."""
+
+
+def assert_two_arcs_at_the_joint(res: af.ArcFitResult, n_rows: int, joint: int, radius_tol_mm: float) -> None:
+    """Two contiguous arcs cover every row, break within ± 1 row of the joint, radii 80 and 45 mm."""
+    first, second = res.arcs
+    assert abs(second.first_index - joint) <= JOINT_SLACK_ROWS
+    assert first.first_index == 0 and second.last_index == n_rows - 1
+    assert first.last_index + 1 == second.first_index
+    assert first.radius_mm == pytest.approx(80.0, abs=radius_tol_mm)
+    assert second.radius_mm == pytest.approx(45.0, abs=radius_tol_mm)
+
+
+@pytest.mark.parametrize(("noise_mm", "radius_tol_mm"), [(0.0, 1e-6), (0.2, 2.0)])
+def test_n_contiguous_arcs_finds_a_planted_break(noise_mm: float, radius_tol_mm: float) -> None:
     pts, joint = kinked_two_arcs(noise_mm, seed=11)
     res = af.fit_arcs(pts, arcs=2)
-    first, second = res.arcs
-    assert abs(second.first_index - joint) <= slack_rows
-    assert first.first_index == 0 and second.last_index == len(pts) - 1
-    assert first.last_index + 1 == second.first_index
-    assert first.radius_mm == pytest.approx(80.0, abs=2.0)
-    assert second.radius_mm == pytest.approx(45.0, abs=2.0)
+    assert_two_arcs_at_the_joint(res, len(pts), joint, radius_tol_mm)
+    if noise_mm == 0.0:  # without noise both arcs fit exactly, whichever side takes the joint row
+        assert float(np.max(res.point_errors_mm)) < 1e-6
 
 
 def test_n_arcs_minimises_eq1_over_every_split() -> None:
@@ -261,10 +276,14 @@ def test_auto_picks_one_arc_for_a_circle_and_two_for_the_doll(seed: int) -> None
 
 
 def test_auto_on_noise_free_data() -> None:
-    assert len(af.fit_arcs(arc_points(0.0, 0.0, 60.0, 160.0, 20.0, 40), arcs="auto").arcs) == 1
+    one = af.fit_arcs(arc_points(0.0, 0.0, 60.0, 160.0, 20.0, 40), arcs="auto")
+    assert len(one.arcs) == 1
+    assert one.arcs[0].radius_mm == pytest.approx(60.0, abs=1e-6)
     pts, joint = kinked_two_arcs(0.0, seed=0)
     res = af.fit_arcs(pts, arcs="auto")
-    assert [a.first_index for a in res.arcs] == [0, joint]
+    assert len(res.arcs) == 2
+    assert_two_arcs_at_the_joint(res, len(pts), joint, radius_tol_mm=1e-6)
+    assert float(np.max(res.point_errors_mm)) < 1e-6
 
 
 def brute_force_partition(cost: np.ndarray, k: int) -> float:
