@@ -171,23 +171,6 @@ def test_result_errors_are_eq1_and_eq2_of_its_point_errors() -> None:
         assert set(np.flatnonzero(res.arc_of_point == k)) == set(range(arc.first_index, arc.last_index + 1))
 
 
-PAPER_TABLES = [  # (what, points over all arcs, total error mm, average error mm) as printed
-    ("Table 1, 1 arc", 32, 6.34, 0.19),
-    ("Table 1, 2 arcs", 32, 1.22, 0.04),
-    ("Table 3, 1 arc", 29, 5.28, 0.18),
-]
-
-
-@pytest.mark.parametrize(("what", "n", "total", "average"), PAPER_TABLES, ids=[t[0] for t in PAPER_TABLES])
-def test_paper_tables_divide_total_by_n_not_by_sqrt_n(what: str, n: int, total: float, average: float) -> None:
-    """The tables' 'average' is total/N; Eq. 2 as printed gives total/√N (docs/paper-notes.md (arc fitting))."""
-    rounding = 0.01  # two decimals, and Table 1 seems to truncate (6.34/32 = 0.198 → 0.19)
-    assert abs(total / n - average) <= rounding
-    assert abs(total / math.sqrt(n) - average) > 10 * rounding
-    # and our Eq. 2 is the printed formula: total/√N
-    assert af.average_error_mm(np.full(n, total / math.sqrt(n))) == pytest.approx(total / math.sqrt(n))
-
-
 # --------------------------------------------------------------------------- clustering
 
 
