@@ -1,21 +1,22 @@
-"""Fault injection: the names and arguments of DESIGN §6, parsed and validated, and the tissue faults.
+"""Fault injection: the names and arguments of ``sarcoscan rig-fault`` (docs/cli.md), parsed and validated.
 
 ``NAME[:ARG[:ARG]]``: ``ft_stall``, ``ahrs_stall``, ``igtl_stall``, ``can_silent:<joint>``,
 ``drive_fault:<joint>``, ``tissue_stiffen:<factor>[:<ramp_s>]``, ``patient_move:<mm>:<mm_per_s>``,
 ``clear``. Parsing never touches a device; the rig routes a parsed :class:`FaultSpec` to the
-emulator it concerns, and the world applies the two tissue faults through :class:`TissueFaults`.
+emulator it concerns, and hands the tissue faults to the world (``World.apply_tissue_fault``),
+which keeps their physics in :mod:`sim_devices.world.disturbance`. The fault layer sits above the
+world: it imports the world's tissue-fault kinds, never the other way round.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-import threading
 from dataclasses import dataclass
 
 from shared_schema.errors import InputError
 from shared_schema.robot import JOINT_NAMES
-from sim_devices.world.phantom import Phantom
+from sim_devices.world.disturbance import TissueFaultKind
 
 MAX_STIFFEN_FACTOR = 20.0
 MAX_MOVE_MM = 50.0
@@ -30,9 +31,9 @@ class FaultName(enum.StrEnum):
     IGTL_STALL = "igtl_stall"
     CAN_SILENT = "can_silent"
     DRIVE_FAULT = "drive_fault"
-    TISSUE_STIFFEN = "tissue_stiffen"
-    PATIENT_MOVE = "patient_move"
-    CLEAR = "clear"
+    TISSUE_STIFFEN = TissueFaultKind.STIFFEN.value
+    PATIENT_MOVE = TissueFaultKind.PATIENT_MOVE.value
+    CLEAR = TissueFaultKind.CLEAR.value
 
 
 _ARITY: dict[FaultName, tuple[int, int]] = {
@@ -116,92 +117,3 @@ def parse_fault(text: str) -> FaultSpec:
     """Parse ``NAME[:ARG[:ARG]]`` (the ``rig-fault`` argument) into a :class:`FaultSpec`."""
     name, *args = text.strip().split(":")
     return make_fault(name, tuple(args))
-
-
-# ---------------------------------------------------------------------- tissue faults in the world
-
-@dataclass(frozen=True)
-class Stiffening:
-    """The stiffness factor ramps linearly from ``start`` to ``target`` over ``ramp_s`` from ``t0_s``."""
-
-    start: float
-    target: float
-    ramp_s: float
-    t0_s: float
-
-    def factor_at(self, t_s: float) -> float:
-        """Stiffness multiplier at time ``t_s`` (epoch s)."""
-        if self.ramp_s <= 0.0 or t_s >= self.t0_s + self.ramp_s:
-            return self.target
-        frac = max(0.0, (t_s - self.t0_s) / self.ramp_s)
-        return self.start + (self.target - self.start) * frac
-
-
-@dataclass(frozen=True)
-class PatientMove:
-    """The body translates by ``distance_mm`` along ``direction`` at ``speed_mm_s``, from ``t0_s``."""
-
-    distance_mm: float
-    speed_mm_s: float
-    direction: tuple[float, float]
-    t0_s: float
-
-    def offset_at(self, t_s: float) -> tuple[float, float]:
-        """Translation (dx, dy) mm at time ``t_s``."""
-        travelled = min(abs(self.distance_mm), max(0.0, t_s - self.t0_s) * self.speed_mm_s)
-        signed = math.copysign(travelled, self.distance_mm)
-        return signed * self.direction[0], signed * self.direction[1]
-
-
-class TissueFaults:
-    """Thread-safe holder of the active tissue faults; turns a base phantom into the current one."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._stiffening: Stiffening | None = None
-        self._moves: list[PatientMove] = []
-        self._labels: list[str] = []
-
-    def stiffen(self, spec: FaultSpec, t_s: float) -> None:
-        """Start a stiffening ramp (from the factor in force now) to ``spec.factor``."""
-        assert spec.factor is not None
-        with self._lock:
-            start = self._stiffening.factor_at(t_s) if self._stiffening else 1.0
-            self._stiffening = Stiffening(start, spec.factor, spec.ramp_s, t_s)
-            self._labels = [x for x in self._labels if not x.startswith(FaultName.TISSUE_STIFFEN.value)]
-            self._labels.append(spec.label)
-
-    def move(self, spec: FaultSpec, t_s: float, direction: tuple[float, float]) -> None:
-        """Start moving the body along the unit ``direction`` (towards the probe), adding to earlier moves."""
-        assert spec.distance_mm is not None and spec.speed_mm_s is not None
-        with self._lock:
-            self._moves.append(PatientMove(spec.distance_mm, spec.speed_mm_s, direction, t_s))
-            self._labels.append(spec.label)
-
-    def clear(self) -> None:
-        """Back to the undisturbed phantom."""
-        with self._lock:
-            self._stiffening = None
-            self._moves.clear()
-            self._labels.clear()
-
-    def labels(self) -> tuple[str, ...]:
-        """The active tissue faults as ``name:args`` strings."""
-        with self._lock:
-            return tuple(self._labels)
-
-    def apply(self, base: Phantom, t_s: float) -> Phantom:
-        """``base`` as the faults make it at time ``t_s``: stiffened and moved."""
-        with self._lock:
-            stiffening = self._stiffening
-            moves = tuple(self._moves)
-        phantom = base
-        if stiffening is not None:
-            phantom = phantom.stiffened(stiffening.factor_at(t_s))
-        if moves:
-            dx = dy = 0.0
-            for m in moves:
-                ox, oy = m.offset_at(t_s)
-                dx, dy = dx + ox, dy + oy
-            phantom = phantom.moved(dx, dy)
-        return phantom

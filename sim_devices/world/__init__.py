@@ -1,1 +1,1 @@
-"""The physical world of the simulated rig: mechanism, phantom, contact, faults."""
+"""The physical world of the simulated rig: mechanism, phantom, contact, tissue disturbances."""

@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable
 
 from shared_schema.robot import Robot
-from sim_devices.faults import FaultName, FaultSpec, TissueFaults
+from sim_devices.world.disturbance import TissueFault, TissueFaultKind, TissueFaults
 from sim_devices.world.interfaces import BeamProfile, MotorSource, WorldSnapshot
 from sim_devices.world.mechanism import Mechanism, contact_torque_nm, gravity_torque_nm, probe_pose_mm
 from sim_devices.world.phantom import Phantom
@@ -41,7 +41,7 @@ RATE_FILTER_TAU_S = 0.02
 RESYNC_PERIODS = 5
 """A step later than this many periods restarts the schedule (no burst of catch-up steps)."""
 
-FRAME_TILT_OFFSET_DEG = 90.0  # AHRS roll = θ + ψ − 90 (DESIGN §5)
+FRAME_TILT_OFFSET_DEG = 90.0  # the AHRS on the roll frame reads θ + ψ − 90° (docs/control.md)
 
 StepListener = Callable[[WorldSnapshot], None]
 
@@ -178,14 +178,21 @@ class World:
         """The device-side faults in force (shown in the snapshot's ``faults``)."""
         self._extra_faults = tuple(labels)
 
-    def apply_tissue_fault(self, spec: FaultSpec) -> None:
-        """Apply ``tissue_stiffen``, ``patient_move`` or ``clear`` (the tissue part of it)."""
+    def apply_tissue_fault(self, spec: TissueFault) -> None:
+        """Apply ``tissue_stiffen``, ``patient_move`` or ``clear`` (the tissue part of it).
+
+        ValueError for any other fault: those belong to a device emulator, not to the world.
+        """
         t = self.clock()
-        if spec.name is FaultName.TISSUE_STIFFEN:
-            self.tissue_faults.stiffen(spec, t)
-        elif spec.name is FaultName.PATIENT_MOVE:
-            self.tissue_faults.move(spec, t, self._towards_probe())
-        elif spec.name is FaultName.CLEAR:
+        if spec.name == TissueFaultKind.STIFFEN:
+            if spec.factor is None:
+                raise ValueError(f"{spec.label}: a stiffening needs a factor")
+            self.tissue_faults.stiffen(spec.factor, spec.ramp_s, spec.label, t)
+        elif spec.name == TissueFaultKind.PATIENT_MOVE:
+            if spec.distance_mm is None or spec.speed_mm_s is None:
+                raise ValueError(f"{spec.label}: a patient move needs a distance and a speed")
+            self.tissue_faults.move(spec.distance_mm, spec.speed_mm_s, self._towards_probe(), spec.label, t)
+        elif spec.name == TissueFaultKind.CLEAR:
             self.tissue_faults.clear()
         else:
             raise ValueError(f"{spec.name} is not a tissue fault")
