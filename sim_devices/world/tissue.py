@@ -42,6 +42,11 @@ VISCOUS_N_S_PER_MM = 0.01
 GEL_GAP_MM = 1.0
 """A gap between face and skin up to this size is bridged by coupling gel (the line still images)."""
 
+FACE_ROUNDING_MM = 1e-9
+"""A gap between face and skin shorter than this is rounding, not gel: the contact test (closest
+skin point) and the scan line (boundary roots) compute the same point two ways, and near the
+skin they disagree by ~1e-14 mm — which would otherwise put a 1e-14 mm gel layer first."""
+
 MIN_LAYER_FRACTION = 0.05
 """A layer never compresses below this fraction of its length (the model's floor, far beyond 2.5 N)."""
 
@@ -122,9 +127,10 @@ def _raw_segments(t_in: list[float], t_out: list[float]) -> list[tuple[Tissue, f
 def _compress(phantom: Phantom, segs: list[tuple[Tissue, float, float]]) -> list[tuple[Tissue, float, float]]:
     """Shift/compress uncompressed segments so the face sits at 0 (see the module doc)."""
     surface = segs[0][1]
-    if surface >= 0.0:  # face above (or on) the skin: nothing compressed; the gap is gel
-        gel = [(Tissue.GEL, 0.0, surface)] if surface > 0.0 else []
-        return gel + segs
+    if 0.0 <= surface <= FACE_ROUNDING_MM:  # face on the skin: the skin starts at the face
+        return [(segs[0][0], 0.0, segs[0][2]), *segs[1:]]
+    if surface > 0.0:  # face above the skin: nothing compressed; the gap is gel
+        return [(Tissue.GEL, 0.0, surface), *segs]
     indent = -surface
     soft = [s for s in segs if s[0] is not Tissue.BONE]
     compliance = [(end - start) / phantom.modulus_rel(tissue) for tissue, start, end in soft]
