@@ -1,7 +1,7 @@
 """Time for the control loop, injected: a monotonic real clock and a manual clock for tests.
 
 The loop asks the clock for the time and sleeps until an absolute deadline, never for a
-relative interval, so a late wake does not shift every later cycle (TECH-NOTES §4).
+relative interval, so a late wake does not shift every later cycle (docs/library-notes.md §4).
 """
 
 from __future__ import annotations

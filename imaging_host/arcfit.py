@@ -90,7 +90,7 @@ class CircleFit:
 
 @dataclass(frozen=True)
 class ArcFitResult:
-    """Arcs fitted to a point sequence: the fit-arcs result (DESIGN §6)."""
+    """Arcs fitted to a point sequence: the fit-arcs result (docs/cli.md)."""
 
     method: FitMethod
     arcs: tuple[Arc, ...]
@@ -485,7 +485,7 @@ def fit_arcs(points_mm: npt.ArrayLike, *, labels: npt.ArrayLike | None = None,
         try:
             fits.append((first, last, fit_circle(seg, m)))
         except FitError as exc:
-            raise FitError(f"{what}: {exc}") from None
+            raise FitError(f"{what}: {exc}") from exc
     return _result(pts, fits, m)
 
 

@@ -3,7 +3,7 @@
 Used by ``sarcoscan demo`` and by the integration tests. A child is started as
 ``python -m sarcoscan <args>`` (so it runs the same installed code), with its stderr going to a
 log file; ``stop()`` sends SIGTERM to its process group, waits, then SIGKILLs the group —
-which also ends grandchildren such as the Rerun viewer binary (TECH-NOTES, Rerun pitfall 2).
+which also ends grandchildren such as the Rerun viewer binary (docs/library-notes.md §2, pitfall 2).
 """
 
 from __future__ import annotations

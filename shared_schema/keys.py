@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of sarcoscan, built in this one place (DESIGN §3)."""
+"""Every Zenoh key expression of sarcoscan, built in this one place (docs/architecture.md)."""
 
 from __future__ import annotations
 

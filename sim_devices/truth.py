@@ -1,4 +1,4 @@
-"""The truth log: one JSON line per world step, written off the world thread (DESIGN §6).
+"""The truth log: one JSON line per world step, written off the world thread (docs/cli.md, ``rig``).
 
 Fields: ``t_s`` (Unix epoch s, the clock of ``stamp_ns``), ``z_mm``, ``theta_deg``, ``r_mm``,
 ``psi_deg`` (true roll, after the cable), ``contact``, ``force_n`` (true normal force),
@@ -27,7 +27,8 @@ from sim_devices.world.interfaces import WorldSnapshot
 log = logging.getLogger(__name__)
 
 FLUSH_PERIOD_S = 0.25
-"""Longest time a written line waits in the file buffer (DESIGN: ≤ 0.5 s)."""
+"""Longest time a written line waits in the file buffer (s): a reader following the log sees each
+step within half a second, and a crash loses at most that much."""
 
 TRUTH_FIELDS: tuple[str, ...] = (
     "t_s", "z_mm", "theta_deg", "r_mm", "psi_deg", "contact", "force_n", "indentation_mm",
@@ -71,7 +72,7 @@ class TruthLog:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._fh = self.path.open("w", encoding="utf-8")
         except OSError as exc:
-            raise ConfigError(f"cannot write truth log {self.path}: {exc.strerror}") from None
+            raise ConfigError(f"cannot write truth log {self.path}: {exc.strerror}") from exc
         self._thread = threading.Thread(target=self._run, name="truth-log", daemon=True)
         self._thread.start()
 

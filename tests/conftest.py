@@ -27,8 +27,9 @@ from sim_devices.launch import RigProcess
 
 CLI_TIMEOUT_S = 240.0
 RIG_SPEED_SCALE = 3.0
-"""The shared rig's drives run their profile moves 3× faster (DESIGN: run the simulated drives fast where a
-test is not about speed). The sweep and approach run in CSP at the controller's own speeds, unchanged."""
+"""The shared rig's drives run their profile moves 3× faster: the tests that share the rig are not about
+the drives' speed, and slow moves would only make the suite slower. The sweep and approach run in
+CSP at the controller's own speeds, unchanged."""
 
 # Rerun's viewer/CLI must never phone home from a test run.
 os.environ.setdefault("RERUN_TELEMETRY", "0")

@@ -1,4 +1,4 @@
-"""``sarcoscan fit-arcs POINTS.csv [--arcs N|auto] [--method fast|paper] [--json]`` (DESIGN §6).
+"""``sarcoscan fit-arcs POINTS.csv [--arcs N|auto] [--method fast|paper] [--json]`` (docs/cli.md).
 
 POINTS.csv: header ``x,y`` or ``x,y,arc`` (integer arc label per row: the paper's manual
 clustering), then one point per row in mm, in order along the surface. Default: the labels if
@@ -61,7 +61,7 @@ def read_points_csv(path: Path) -> PointsFile:
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read: {exc}") from None
+        raise InputError(f"{path}: cannot read: {exc}") from exc
     rows = list(csv.reader(text.splitlines()))
     if not rows or not any(cell.strip() for cell in rows[0]):
         raise InputError(f"{path}: empty file; expected a header x,y or x,y,arc")

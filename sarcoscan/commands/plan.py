@@ -1,4 +1,4 @@
-"""``sarcoscan plan ARCS.json``: plan the probe poses of a θ sweep along fitted arcs (DESIGN §6)."""
+"""``sarcoscan plan ARCS.json``: plan the probe poses of a θ sweep along fitted arcs (docs/cli.md)."""
 
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ def arcs_from_document(doc: Any, source: str) -> list[Arc]:
         try:
             arcs.append(Arc(**values, **counts))  # type: ignore[arg-type]
         except SchemaError as exc:
-            raise InputError(f"{where}: {exc}") from None
+            raise InputError(f"{where}: {exc}") from exc
     return arcs
 
 
@@ -88,11 +88,11 @@ def load_arcs(path: str) -> list[Arc]:
     try:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        raise InputError(f"cannot read {path}: {getattr(exc, 'strerror', None) or exc}") from exc
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from exc
     return arcs_from_document(doc, path)
 
 

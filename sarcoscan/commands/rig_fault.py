@@ -1,4 +1,4 @@
-"""``sarcoscan rig-fault NAME[:ARGS]``: inject a fault into a running simulated rig (DESIGN §6).
+"""``sarcoscan rig-fault NAME[:ARGS]``: inject a fault into a running simulated rig (docs/cli.md).
 
 Exit 0 when the rig acknowledged the fault; 2 for a bad fault (refused here, or by the rig) or
 when no rig answers.
@@ -74,5 +74,5 @@ def _ask(session: zenoh.Session, key: str, payload: bytes, timeout_s: float) -> 
             try:
                 return decode(reply.ok.payload.to_bytes(), Ack)
             except SchemaError as exc:
-                raise InputError(f"rig sent an unreadable reply: {exc}") from None
+                raise InputError(f"rig sent an unreadable reply: {exc}") from exc
         time.sleep(RETRY_S)

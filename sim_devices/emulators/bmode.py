@@ -1,4 +1,4 @@
-"""A cheap B-mode renderer for layered tissue (PROTOCOLS §7): beam profiles in, 8-bit image out.
+"""A cheap B-mode renderer for layered tissue (docs/protocols.md §7): beam profiles in, 8-bit image out.
 
 The image model is a ray/convolution model per scan line:
 

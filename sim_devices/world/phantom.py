@@ -8,8 +8,8 @@ ellipse it is exact at the four vertices and a close approximation elsewhere (th
 of an ellipse is not an ellipse). Truth, contact and the ultrasound beam profiles all use this
 one definition, so they agree with each other by construction.
 
-The phantom file format is DESIGN §6 (TOML); :func:`load_phantom` reads it. Optional extras
-beyond DESIGN §6: ``table_y_mm`` (the table under it, default: touching its lowest point) and
+The phantom file format (TOML) is in docs/cli.md (phantom files); :func:`load_phantom` reads it.
+Optional extras beyond those keys: ``table_y_mm`` (the table under it, default: touching its lowest point) and
 ``skin_modulus_rel``, ``fat_modulus_rel``, ``muscle_modulus_rel`` (how a push divides between
 the layers, see ``tissue.py``).
 """
@@ -317,7 +317,7 @@ def _number(table: dict[str, Any], key: str, where: str) -> float:
 
 
 def phantom_from_mapping(table: dict[str, Any], source: str = "<mapping>") -> Phantom:
-    """Build a :class:`Phantom` from parsed TOML (DESIGN §6 keys); ConfigError names what is wrong."""
+    """Build a :class:`Phantom` from parsed TOML (the keys of docs/cli.md); ConfigError names what is wrong."""
     unknown = sorted(set(table) - set(_REQUIRED) - set(_OPTIONAL))
     if unknown:
         raise ConfigError(f"phantom {source}: unknown key(s) {', '.join(unknown)}")

@@ -23,7 +23,7 @@ from sim_devices.emulators.astra import DepthNoise, render_clean, render_depth_m
 from sim_devices.world.phantom import Phantom, load_phantom, shipped_phantoms
 
 MODEL = CameraModel.from_spec(load_robot().camera)
-SIGMA_MM = 1.3  # Astra-class axial noise at ~0.42 m (TECH-NOTES §5: 1.2 mm + 1.9·(z−0.4)² mm)
+SIGMA_MM = 1.3  # Astra-class axial noise at ~0.42 m (docs/library-notes.md §5: 1.2 mm + 1.9·(z−0.4)² mm)
 
 
 @dataclass(frozen=True)
