@@ -19,11 +19,11 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from imaging_host.record import write_json_atomic
 from sarcoscan.client import Connection, require_hosts, session_for
-from sarcoscan.commands.scan import execute_scan
 from sarcoscan.procs import Child, read_json_file, wait_for
+from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
+from shared_schema.atomic import write_json_atomic
 from shared_schema.endpoints import load_endpoints
 from shared_schema.errors import DeviceTimeoutError
 

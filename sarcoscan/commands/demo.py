@@ -7,6 +7,7 @@ from pathlib import Path
 
 from sarcoscan.demo import DemoOptions, run_demo
 from sarcoscan.output import print_json
+from sarcoscan.scanning import print_summary
 from shared_schema.errors import InputError
 
 
@@ -28,8 +29,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json(summary)
     else:
-        from sarcoscan.commands.scan import print_summary
-
         print_summary(summary)
         files = summary.get("files", {})
         for key in ("report", "rrd"):

@@ -1,0 +1,145 @@
+"""Asking the running hosts for one scan: send the request, follow it, wait for its result.
+
+The one client-side scan procedure, shared by ``sarcoscan scan`` and ``sarcoscan demo`` (which
+sits below the command modules and so must not import one): the ScanRequest goes to the control
+host's queryable, progress (ScanStatus) is shown on stderr, and the imaging host's ScanResult —
+the scan summary of docs/cli.md with the record's location — ends the wait. Ctrl-C, or a
+``watch`` callback naming a reason, sends ScanAbort and waits for the aborted result.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from sarcoscan.client import Connection
+from shared_schema import messages as m
+from shared_schema.errors import InputError, SarcoscanError
+from shared_schema.node import call, subscribe
+
+REQUEST_TIMEOUT_S = 30.0      # the control host fits and plans every slice before it answers
+RESULT_TIMEOUT_S = 900.0      # a multi-slice scan at the paper's speed takes minutes
+RESULT_AFTER_END_S = 15.0     # after the control host's final status, how long the record may take
+
+
+class _Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal; else a line per phase)."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.last_phase = ""
+
+    def show(self, st: m.ScanStatus) -> None:
+        """Show one status (a redrawn bar on a terminal, else a line when the phase changes)."""
+        if self.tty:
+            filled = int(st.progress * 30)
+            sys.stderr.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {st.progress:4.0%} {st.phase:<11} "
+                             f"slice {st.slice_index + 1} {st.message[:40]:<40}")
+            sys.stderr.flush()
+        elif st.phase != self.last_phase:
+            print(f"scan {st.scan_id}: {st.phase} ({st.progress:.0%}) {st.message}", file=sys.stderr)
+        self.last_phase = str(st.phase)
+
+    def done(self) -> None:
+        """End the bar's line (on a terminal)."""
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
+                 result_timeout_s: float = RESULT_TIMEOUT_S,
+                 watch: Callable[[], str | None] | None = None) -> m.ScanResult | None:
+    """Send ``req``, show progress on stderr, wait for the imaging host's ScanResult.
+
+    Raises InputError when the control host rejects the request. Ctrl-C — or ``watch()``
+    returning a reason (polled twice a second) — sends ScanAbort and waits for the aborted
+    result. Returns None if no result arrived.
+    """
+    results: dict[str, m.ScanResult] = {}
+    finals: dict[str, m.ScanStatus] = {}
+    got = threading.Event()
+    progress = _Progress()
+    current = {"scan_id": ""}
+
+    def on_result(r: m.ScanResult) -> None:
+        results[r.scan_id] = r
+        if r.scan_id == current["scan_id"]:
+            got.set()
+
+    def on_status(st: m.ScanStatus) -> None:
+        if st.phase in (m.ScanPhase.COMPLETE, m.ScanPhase.ABORTED):
+            finals.setdefault(st.scan_id, st)
+        if st.scan_id == current["scan_id"]:
+            progress.show(st)
+
+    subs = [subscribe(session, conn.keys.scan_result, m.ScanResult, on_result),
+            subscribe(session, conn.keys.scan_status, m.ScanStatus, on_status)]
+    try:
+        reply = call(session, conn.keys.scan, req, m.ScanReply, REQUEST_TIMEOUT_S)
+        if not reply.accepted:
+            raise InputError("scan rejected: " + "; ".join(reply.reasons))
+        scan_id = current["scan_id"] = reply.scan_id
+        if scan_id in results:
+            got.set()
+        print(f"scan {scan_id} accepted", file=sys.stderr)
+        reason = None
+        try:
+            deadline = time.monotonic() + result_timeout_s
+            while not got.wait(0.5) and time.monotonic() < deadline:
+                final = finals.get(scan_id)
+                if final is not None:  # the scan is over: the record should follow soon
+                    deadline = min(deadline, time.monotonic() + RESULT_AFTER_END_S)
+                reason = watch() if watch is not None else None
+                if reason:
+                    break
+        except KeyboardInterrupt:
+            reason = "operator abort (Ctrl-C)"
+        if reason and not got.is_set():
+            progress.done()
+            print(f"aborting scan {scan_id}: {reason}", file=sys.stderr)
+            try:
+                call(session, conn.keys.scan_abort,
+                     m.ScanAbort(rig_id=conn.rig_id, sender="cli", scan_id=scan_id, reason=reason), m.Ack, 5.0)
+            except SarcoscanError as exc:
+                print(f"abort request failed: {exc}", file=sys.stderr)
+            got.wait(60.0)
+        progress.done()
+        if scan_id not in results and scan_id in finals:
+            return _result_without_record(finals[scan_id])
+        return results.get(scan_id)
+    finally:
+        for sub in subs:
+            sub.undeclare()  # type: ignore[no-untyped-call]
+
+
+def _result_without_record(final: m.ScanStatus) -> m.ScanResult:
+    """What is known when the imaging host never closed the record: the control side of the summary."""
+    status = "complete" if final.phase is m.ScanPhase.COMPLETE else "aborted"
+    reason = (final.message + "; " if final.message else "") + "no scan record: the imaging host did not answer"
+    summary = {"scan_id": final.scan_id, "status": "aborted", "reason": reason, "control_status": status,
+               **{k: v for k, v in final.stats.items() if k in ("force", "psi_tracking_error_deg", "loop", "hosts")}}
+    return m.ScanResult(rig_id=final.rig_id, sender="cli", scan_id=final.scan_id, status="aborted", reason=reason,
+                        record_dir="", summary=summary)
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    """The scan summary for a reader: thickness (mm), radial force (N), screening, where the record is."""
+    t = s.get("thickness") or {}
+    f = s.get("force") or {}
+    print(f"scan {s.get('scan_id')}: {s.get('status')} {s.get('reason') or ''}".rstrip())
+    if t.get("mean_mm") is not None:
+        print(f"  muscle thickness {t['mean_mm']:.2f} ± {t.get('std_mm') or 0:.2f} mm "
+              f"({t.get('n_frames_measured')} frames, {t.get('n_frames_rejected')} rejected)")
+    if f.get("mean_n") is not None:
+        print(f"  radial force {f['mean_n']:.2f} ± {f.get('std_n') or 0:.2f} N (max {f.get('max_n'):.2f})")
+    sc = s.get("screening") or {}
+    if sc:
+        print(f"  screening: {sc.get('text')}")
+    files = s.get("files") or {}
+    if files.get("record"):
+        print(f"  record: {files['record']}")
