@@ -10,9 +10,18 @@ from typing import Any
 import numpy as np
 import pytest
 
+from imaging_host.screening import BELOW, load_criteria
+from sim_devices.world.phantom import load_phantom
 from tests.conftest import System, read_jsonl
 
 pytestmark = pytest.mark.timeout(600)
+
+CRITERION = load_criteria()["hida2018_tmt"]
+"""The imaging host's default screening criterion (the paper's ref. 24)."""
+
+PHANTOM_MUSCLE_MM = load_phantom("ham_gelatin").muscle_mm
+"""The scanned phantom's ham (26 mm, Table 4), uncompressed: already below both of the criterion's
+cut-offs (36 mm men, 34 mm women), so the setup determines the verdict — below the cut-off."""
 
 
 def _sweep_window(record: Path) -> tuple[float, float]:
@@ -40,7 +49,13 @@ def test_scan_completes_with_a_record(paper_scan: dict[str, Any]) -> None:
     assert len(list((record / "frames").glob("*.png"))) >= 50
     assert s["slices"][0]["arcs"], "the arcs used must be in the summary"
     assert s["slices"][0]["n_steps"] == 165           # 45 → 127 by 0.5, both ends
-    assert s["screening"]["result"] in ("below_cutoff", "above_cutoff")
+    # a man (cut-off 36 mm) with at most 26 mm of muscle under the probe: below the cut-off
+    assert CRITERION.male_cutoff_mm > PHANTOM_MUSCLE_MM
+    assert s["sex"] == "male" and s["subject_id"] == "T001"
+    assert s["screening"]["criterion"] == CRITERION.key
+    assert s["screening"]["cutoff_mm"] == CRITERION.male_cutoff_mm
+    assert s["thickness"]["mean_mm"] < PHANTOM_MUSCLE_MM
+    assert s["screening"]["result"] == BELOW
     assert len({s["hosts"][h]["pid"] for h in ("rig", "imaging", "control")}) == 3
 
 
@@ -153,4 +168,8 @@ def test_several_slices_in_one_scan(system: System) -> None:
         assert sl["thickness"]["n_frames_measured"] >= 50
     measured = sum(sl["thickness"]["n_frames_measured"] for sl in s["slices"])
     assert s["thickness"]["n_frames_measured"] == measured
-    assert s["screening"]["result"] == "below_cutoff"       # 24.8 mm of ham against the 34 mm cut-off (women)
+    # at most 26 mm of ham against the women's 34 mm cut-off
+    assert CRITERION.female_cutoff_mm > PHANTOM_MUSCLE_MM
+    assert s["sex"] == "female" and s["thickness"]["mean_mm"] < PHANTOM_MUSCLE_MM
+    assert s["screening"]["cutoff_mm"] == CRITERION.female_cutoff_mm
+    assert s["screening"]["result"] == BELOW
