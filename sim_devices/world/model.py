@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 
 from shared_schema.robot import Robot
+from shared_schema.threads import Workers
 from sim_devices.world.disturbance import TissueFault, TissueFaultKind, TissueFaults
 from sim_devices.world.interfaces import BeamProfile, MotorSource, WorldSnapshot
 from sim_devices.world.mechanism import Mechanism, contact_torque_nm, gravity_torque_nm, probe_pose_mm
@@ -63,8 +64,7 @@ class World:
         self.tissue_faults = TissueFaults()
         self.mechanism = Mechanism(robot)
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._workers = Workers("world")
         self._phantom = phantom
         self._prev_t_s: float | None = None
         self._prev_indent_mm = 0.0
@@ -122,30 +122,26 @@ class World:
         return snap
 
     def start(self) -> None:
-        """Run :meth:`step` at ``rate_hz`` on a daemon thread until :meth:`stop`."""
-        if self._thread is not None:
+        """Run :meth:`step` at ``rate_hz`` on a daemon thread until :meth:`stop` (once per world)."""
+        if self._workers.started:
             return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="world", daemon=True)
-        self._thread.start()
+        self._workers.start(self._run, "step")
 
     def stop(self) -> None:
-        """Stop the step thread (safe to call twice)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+        """Stop the step thread (safe to call twice, or before :meth:`start`)."""
+        self._workers.stop()
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
         start = time.monotonic()
         k = 0
-        while not self._stop.is_set():
+        stop = self._workers.stop_event
+        while not stop.is_set():
             k += 1
             deadline = start + k * period
             delay = deadline - time.monotonic()
             if delay > 0.0:
-                if self._stop.wait(delay):
+                if stop.wait(delay):
                     break
             elif delay < -RESYNC_PERIODS * period:
                 self.overruns += 1
