@@ -103,6 +103,10 @@ def run_demo(opts: DemoOptions) -> tuple[dict[str, Any], int]:
         _log("interrupted; stopping every process")
         _stop_all(children)
         raise
+    except BaseException as exc:  # a host that never came up, a lost scan: no child may outlive the demo
+        _log(f"{exc}; stopping every process")
+        _stop_all(children)
+        raise
     finally:
         signal.signal(signal.SIGTERM, previous)
     codes = _stop_all(children)
