@@ -19,7 +19,8 @@ import time
 from collections.abc import Callable
 
 from shared_schema.robot import Robot
-from sim_devices.faults import FaultName, FaultSpec, TissueFaults
+from shared_schema.threads import Workers
+from sim_devices.world.disturbance import TissueFault, TissueFaultKind, TissueFaults
 from sim_devices.world.interfaces import BeamProfile, MotorSource, WorldSnapshot
 from sim_devices.world.mechanism import Mechanism, contact_torque_nm, gravity_torque_nm, probe_pose_mm
 from sim_devices.world.phantom import Phantom
@@ -41,7 +42,7 @@ RATE_FILTER_TAU_S = 0.02
 RESYNC_PERIODS = 5
 """A step later than this many periods restarts the schedule (no burst of catch-up steps)."""
 
-FRAME_TILT_OFFSET_DEG = 90.0  # AHRS roll = θ + ψ − 90 (DESIGN §5)
+FRAME_TILT_OFFSET_DEG = 90.0  # the AHRS on the roll frame reads θ + ψ − 90° (docs/control.md)
 
 StepListener = Callable[[WorldSnapshot], None]
 
@@ -63,8 +64,7 @@ class World:
         self.tissue_faults = TissueFaults()
         self.mechanism = Mechanism(robot)
         self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._workers = Workers("world")
         self._phantom = phantom
         self._prev_t_s: float | None = None
         self._prev_indent_mm = 0.0
@@ -122,30 +122,26 @@ class World:
         return snap
 
     def start(self) -> None:
-        """Run :meth:`step` at ``rate_hz`` on a daemon thread until :meth:`stop`."""
-        if self._thread is not None:
+        """Run :meth:`step` at ``rate_hz`` on a daemon thread until :meth:`stop` (once per world)."""
+        if self._workers.started:
             return
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="world", daemon=True)
-        self._thread.start()
+        self._workers.start(self._run, "step")
 
     def stop(self) -> None:
-        """Stop the step thread (safe to call twice)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+        """Stop the step thread (safe to call twice, or before :meth:`start`)."""
+        self._workers.stop()
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
         start = time.monotonic()
         k = 0
-        while not self._stop.is_set():
+        stop = self._workers.stop_event
+        while not stop.is_set():
             k += 1
             deadline = start + k * period
             delay = deadline - time.monotonic()
             if delay > 0.0:
-                if self._stop.wait(delay):
+                if stop.wait(delay):
                     break
             elif delay < -RESYNC_PERIODS * period:
                 self.overruns += 1
@@ -178,14 +174,21 @@ class World:
         """The device-side faults in force (shown in the snapshot's ``faults``)."""
         self._extra_faults = tuple(labels)
 
-    def apply_tissue_fault(self, spec: FaultSpec) -> None:
-        """Apply ``tissue_stiffen``, ``patient_move`` or ``clear`` (the tissue part of it)."""
+    def apply_tissue_fault(self, spec: TissueFault) -> None:
+        """Apply ``tissue_stiffen``, ``patient_move`` or ``clear`` (the tissue part of it).
+
+        ValueError for any other fault: those belong to a device emulator, not to the world.
+        """
         t = self.clock()
-        if spec.name is FaultName.TISSUE_STIFFEN:
-            self.tissue_faults.stiffen(spec, t)
-        elif spec.name is FaultName.PATIENT_MOVE:
-            self.tissue_faults.move(spec, t, self._towards_probe())
-        elif spec.name is FaultName.CLEAR:
+        if spec.name == TissueFaultKind.STIFFEN:
+            if spec.factor is None:
+                raise ValueError(f"{spec.label}: a stiffening needs a factor")
+            self.tissue_faults.stiffen(spec.factor, spec.ramp_s, spec.label, t)
+        elif spec.name == TissueFaultKind.PATIENT_MOVE:
+            if spec.distance_mm is None or spec.speed_mm_s is None:
+                raise ValueError(f"{spec.label}: a patient move needs a distance and a speed")
+            self.tissue_faults.move(spec.distance_mm, spec.speed_mm_s, self._towards_probe(), spec.label, t)
+        elif spec.name == TissueFaultKind.CLEAR:
             self.tissue_faults.clear()
         else:
             raise ValueError(f"{spec.name} is not a tissue fault")
