@@ -2,8 +2,9 @@
 
 The control loop runs on a scan thread of its own (the sequencer); Zenoh callbacks only
 validate, hand over and set flags (``ExternalSignals``). ControlState goes through a queue to a
-publisher thread, so the loop never waits on Zenoh. The final ScanStatus of a scan carries the
-control side of the summary (force, ψ tracking, loop timing).
+publisher thread, so the loop never waits on Zenoh. Every ScanStatus carries the arcs the slice is
+planned with and the "in contact" threshold; the final one carries the control side of the summary
+(:class:`shared_schema.messages.ControlSummary`: force, ψ tracking, loop timing, per-slice ends).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from control_host.rig_io import RigIO
 from control_host.safety import ExternalSignals
 from control_host.sequencer import ScanOutcome, ScanSequencer, ScanSpec, SequencerCycle
 from control_host.stiffness import run_stiffness
+from control_host.summary import control_summary
 from shared_schema import messages as m
 from shared_schema.errors import InputError, PlanningError, SarcoscanError
 from shared_schema.keys import Keys
@@ -251,13 +253,14 @@ class ControlNode:
     # ------------------------------------------------------------------ the scan
 
     def _status(self, job: _Job, phase: m.ScanPhase, progress: float, slice_index: int, message: str,
-                stats: dict[str, Any] | None = None) -> None:
+                control: m.ControlSummary | None = None) -> None:
         z = job.request.z_mm[min(slice_index, len(job.request.z_mm) - 1)]
         self._pub_status.put(m.ScanStatus(
             rig_id=self.config.rig_id, sender=SENDER, scan_id=job.scan_id, phase=phase,
             progress=min(1.0, max(0.0, progress)), slice_index=slice_index, message=message, request=job.request,
             slice_z_mm=z, theta_range_deg=(job.request.theta_from_deg, job.request.theta_to_deg),
-            n_steps=job.n_steps.get(z, 0), stats=stats or {}))
+            n_steps=job.n_steps.get(z, 0), arcs=job.arcs.get(z, ()),
+            contact_force_n=self.config.control.force_contact_n, control=control))
 
     def _run_scan(self, job: _Job) -> None:
         try:
@@ -292,30 +295,15 @@ class ControlNode:
             if self.rig is not None:
                 self.rig.quick_stop()
             self._publish_fault("internal", f"scan failed: {exc}", job.scan_id)
-            self._status(job, m.ScanPhase.ABORTED, 1.0, 0, f"internal error: {exc}", {})
+            self._status(job, m.ScanPhase.ABORTED, 1.0, 0, f"internal error: {exc}")
         finally:
             self._job = None
             self._busy.release()
 
-    def _stats(self, o: ScanOutcome) -> dict[str, Any]:
-        f = o.force
-        return {
-            "force": {"ref_n": o.force_ref_n, "mean_n": f.mean_n if f else None, "std_n": f.std_n if f else None,
-                      "max_n": f.max_n if f else None, "n": f.n if f else 0},
-            "psi_tracking_error_deg": {"mean": o.psi_error_mean_deg, "max": o.psi_error_max_deg},
-            "loop": {"rate_hz": o.loop.rate_hz, "period_p99_ms": o.loop.period_p99_ms,
-                     "period_max_ms": o.loop.period_max_ms, "overruns": o.loop.overruns,
-                     "n_cycles": o.loop.n_cycles},
-            "control_slices": [{"z_mm": s.z_mm, "status": str(s.status), "n_steps": s.n_steps,
-                                "theta_first_deg": s.theta_first_deg, "theta_last_deg": s.theta_last_deg}
-                               for s in o.slices],
-            "end_state": o.end_state,
-            # the oldest F/T and AHRS sample any cycle of this scan saw (how close to the stale limits it ran)
-            "stream_age_max_ms": {k: v * 1000.0 for k, v in self._stream_ages.items()},
-            "fault_code": str(o.fault_code) if o.fault_code else None,
-            "hosts": {"control": {"pid": os.getpid()}, "rig": {"pid": self.config.rig_pid or None}},
-            "control_duration_s": o.duration_s,
-        }
+    def _stats(self, o: ScanOutcome) -> m.ControlSummary:
+        # stream ages: the oldest F/T and AHRS sample any cycle of this scan saw (how close to the stale limits it ran)
+        hosts = m.Hosts(control=m.HostInfo(pid=os.getpid()), rig=m.HostInfo(pid=self.config.rig_pid or None))
+        return control_summary(o, self._stream_ages, hosts)
 
     def _queue_state(self, scan_id: str, c: SequencerCycle) -> None:
         r = c.report

@@ -4,19 +4,20 @@ Threads: Zenoh callbacks only decode and hand over; a frame worker tags, publish
 records each ultrasound frame; the arc-fit service runs on its own worker (it waits for depth
 frames that arrive through Zenoh). The scan record follows the control host's ScanStatus: it
 opens on the first status of a new scan id and closes on ``complete``/``aborted`` — or as
-``aborted`` when the control host's liveliness token disappears mid-scan.
+``aborted`` when the control host's liveliness token disappears mid-scan. The summary's arcs are
+the ones the control host's statuses say it planned each slice with; its "in contact" threshold
+is the one those statuses carry (the control config's ``force_contact_n``).
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import logging
 import os
 import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,7 +29,7 @@ from imaging_host.camera.rig_stream import RigDepthStream
 from imaging_host.config import ImagingConfig
 from imaging_host.pose_tagger import PoseTagger
 from imaging_host.probe.igtl import IgtlProbeClient, ProbeFrame
-from imaging_host.record import STATUS_ABORTED, STATUS_COMPLETE, ScanRecordWriter, write_json_atomic
+from imaging_host.record import ScanRecordWriter, frame_file
 from imaging_host.scan_summary import FrameThickness, frame_outcome, thickness_stats
 from imaging_host.screening import load_criteria, screen
 from imaging_host.surface import extract_surface
@@ -47,6 +48,16 @@ TERMINAL = (m.ScanPhase.COMPLETE, m.ScanPhase.ABORTED)
 
 
 @dataclass
+class _Slice:
+    """One slice as the control host's statuses describe it (arcs it is planned with, θ range deg)."""
+
+    z_mm: float
+    theta_range_deg: tuple[float, float] | None = None
+    n_steps: int = 0
+    arcs: tuple[m.Arc, ...] = ()
+
+
+@dataclass
 class _Scan:
     """What the node knows of the running scan."""
 
@@ -54,8 +65,9 @@ class _Scan:
     request: m.ScanRequest | None
     writer: ScanRecordWriter
     started_ns: int
+    contact_force_n: float
     slice_index: int = 0
-    slices: dict[int, dict[str, Any]] = field(default_factory=dict)
+    slices: dict[int, _Slice] = field(default_factory=dict)
     frames: list[tuple[int, FrameThickness]] = field(default_factory=list)  # (slice, outcome)
 
 
@@ -77,7 +89,6 @@ class ImagingNode:
         self.tagger = PoseTagger(max_gap_s=config.frame_pose_max_gap_s)
         self._lock = threading.RLock()
         self._scan: _Scan | None = None
-        self._last_fits: dict[float, m.ArcFit] = {}
         self._frames: queue.Queue[ProbeFrame] = queue.Queue(maxsize=256)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -151,7 +162,7 @@ class ImagingNode:
         self._stop.set()
         with self._lock:
             if self._scan is not None:
-                self._finish(m.ScanPhase.ABORTED, "imaging host stopped", {})
+                self._finish(m.ScanPhase.ABORTED, "imaging host stopped", None)
         for closer in self._closers:
             closer.join(timeout=60.0)      # records being closed are written out before we go
         if self._probe is not None:
@@ -181,8 +192,6 @@ class ImagingNode:
                        arcs=result.arcs, total_error_mm=result.total_error_mm,
                        average_error_mm=result.average_error_mm, points_x_mm=surface.x_mm,
                        points_y_mm=surface.y_mm, n_frames=len(frames))
-        with self._lock:
-            self._last_fits[round(req.z_mm, 3)] = fit
         self._pub_surface.put(m.SurfaceSlice(rig_id=self.config.rig_id, sender=SENDER, z_mm=req.z_mm,
                                              x_mm=surface.x_mm, y_mm=surface.y_mm))
         return fit
@@ -211,41 +220,39 @@ class ImagingNode:
         with self._lock:
             scan = self._scan
             if scan is not None and state.scan_id == scan.scan_id:
-                scan.writer.add_control(_state_line(state))
+                scan.writer.add_control(state)
 
     def _on_status(self, status: m.ScanStatus) -> None:
         with self._lock:
             scan = self._scan
             if scan is not None and status.scan_id != scan.scan_id:
-                self._finish(m.ScanPhase.ABORTED, "a new scan started before this one ended", {})
+                self._finish(m.ScanPhase.ABORTED, "a new scan started before this one ended", None)
                 scan = None
             if scan is None:
                 if status.phase in TERMINAL or not status.scan_id:
                     return
                 scan = self._open_scan(status)
             if status.slice_z_mm is not None:
-                sl = scan.slices.setdefault(status.slice_index, {"z_mm": status.slice_z_mm})
+                sl = scan.slices.setdefault(status.slice_index, _Slice(status.slice_z_mm))
                 if status.theta_range_deg is not None:
-                    sl["theta_range_deg"] = list(status.theta_range_deg)
+                    sl.theta_range_deg = status.theta_range_deg
                 if status.n_steps:
-                    sl["n_steps"] = status.n_steps
+                    sl.n_steps = status.n_steps
+                if status.arcs:
+                    sl.arcs = status.arcs
             scan.slice_index = status.slice_index
             if status.phase in TERMINAL:
-                self._finish(status.phase, status.message, status.stats)
+                self._finish(status.phase, status.message, status.control)
 
     def _open_scan(self, status: m.ScanStatus) -> _Scan:
         req = status.request
-        header: dict[str, Any] = {
-            "scan_id": status.scan_id,
-            "started_ns": now_ns(),
-            "phantom": self.config.phantom or None,
-            "subject_id": req.subject_id if req else "",
-            "sex": str(req.sex) if req else "unknown",
-            "settings": _request_json(req) if req else {},
-            "hosts": {"imaging": {"pid": os.getpid()}},
-        }
-        writer = ScanRecordWriter(self.config.records_dir, status.scan_id, header)
-        self._scan = _Scan(status.scan_id, req, writer, header["started_ns"])
+        header = m.RecordHeader(
+            scan_id=status.scan_id, started_ns=now_ns(), phantom=self.config.phantom or None,
+            subject_id=req.subject_id if req else "", sex=req.sex if req else m.Sex.UNKNOWN,
+            settings=_settings(req) if req else None, hosts=m.Hosts(imaging=m.HostInfo(pid=os.getpid())),
+            contact_force_n=status.contact_force_n)
+        writer = ScanRecordWriter(self.config.records_dir, header)
+        self._scan = _Scan(status.scan_id, req, writer, header.started_ns, status.contact_force_n)
         log.info("scan %s: recording to %s", status.scan_id, writer.path)
         return self._scan
 
@@ -254,81 +261,66 @@ class ImagingNode:
             with self._lock:
                 if self._scan is not None:
                     log.warning("control host gone mid-scan %s", self._scan.scan_id)
-                    self._finish(m.ScanPhase.ABORTED, "control host lost (liveliness token gone)", {})
+                    self._finish(m.ScanPhase.ABORTED, "control host lost (liveliness token gone)", None)
 
-    def _finish(self, phase: m.ScanPhase, reason: str, stats: dict[str, Any]) -> None:
+    def _finish(self, phase: m.ScanPhase, reason: str, control: m.ControlSummary | None) -> None:
         """Detach the running scan (lock held) and close its record on a worker thread.
 
         Closing writes the summary and renders the report (a second or two): never on a Zenoh
-        callback's thread, never with the lock held.
+        callback's thread, never with the lock held. ``control`` is the control side of the
+        summary (None: the control host sent no final status).
         """
         scan = self._scan
         if scan is None:
             return
         self._scan = None
-        closer = threading.Thread(target=self._close_record, args=(scan, phase, reason, stats),
+        closer = threading.Thread(target=self._close_record, args=(scan, phase, reason, control),
                                   name=f"close-{scan.scan_id}", daemon=True)
         closer.start()
         self._closers.append(closer)
 
-    def _close_record(self, scan: _Scan, phase: m.ScanPhase, reason: str, stats: dict[str, Any]) -> None:
+    def _close_record(self, scan: _Scan, phase: m.ScanPhase, reason: str, control: m.ControlSummary | None) -> None:
         """Close the record with the summary, write the report, publish ScanResult."""
-        status = STATUS_COMPLETE if phase is m.ScanPhase.COMPLETE else STATUS_ABORTED
-        summary = self._summary(scan, status, reason, stats)
-        path = scan.writer.close(status, reason, summary)
-        summary["files"] = {"record": str(path), "scan_json": str(path / "scan.json"),
-                            "frames": str(path / "frames.jsonl"), "control": str(path / "control.jsonl")}
+        status = m.RecordStatus.COMPLETE if phase is m.ScanPhase.COMPLETE else m.RecordStatus.ABORTED
+        path = scan.writer.close()
+        files = m.RecordFiles(record=str(path), scan_json=str(path / "scan.json"),
+                              frames=str(path / "frames.jsonl"), control=str(path / "control.jsonl"))
+        summary = self._summary(scan, status, reason, control, files)
+        scan.writer.write_summary(summary)  # the report reads the finished record
         try:
             from imaging_host.report import write_report
 
-            summary["files"]["report"] = str(write_report(path))
+            report = write_report(path)
+            summary = dataclasses.replace(summary, files=dataclasses.replace(files, report=str(report)))
+            scan.writer.write_summary(summary)
         except Exception as exc:  # the record is complete without its report; say why
             log.error("report for %s failed: %s", scan.scan_id, exc)
-        final = {**summary, "status": status, "reason": reason}
-        write_json_atomic(path / "scan.json", {**_read_header(path), **final})
         self._pub_result.put(m.ScanResult(rig_id=self.config.rig_id, sender=SENDER, scan_id=scan.scan_id,
-                                          status=status, reason=reason, record_dir=str(path), summary=final))
+                                          status=status, reason=reason, record_dir=str(path), summary=summary))
 
-    def _summary(self, scan: _Scan, status: str, reason: str, stats: dict[str, Any]) -> dict[str, Any]:
+    def _summary(self, scan: _Scan, status: m.RecordStatus, reason: str, control: m.ControlSummary | None,
+                 files: m.RecordFiles) -> m.ScanSummary:
         sex = scan.request.sex if scan.request else m.Sex.UNKNOWN
+        control_slices = control.slices if control else ()
         slices = []
         for idx in sorted(scan.slices):
             info = scan.slices[idx]
-            fit = self._fit_near(float(info["z_mm"]))
-            slices.append({
-                "z_mm": info["z_mm"],
-                "arcs": [_arc_json(a) for a in fit.arcs] if fit else [],
-                "theta_range_deg": info.get("theta_range_deg"),
-                "n_steps": info.get("n_steps", 0),
-                "thickness": thickness_stats(f for i, f in scan.frames if i == idx),
-            })
+            slices.append(m.SliceSummary(
+                z_mm=info.z_mm, arcs=info.arcs, theta_range_deg=info.theta_range_deg, n_steps=info.n_steps,
+                thickness=thickness_stats(f for i, f in scan.frames if i == idx),
+                status=control_slices[idx].status if idx < len(control_slices) else None))
         overall = thickness_stats(f for _, f in scan.frames)
-        verdict = screen(overall["mean_mm"], sex, self.criterion)
-        hosts = dict(stats.get("hosts", {}))
-        hosts["imaging"] = {"pid": os.getpid()}
-        return {
-            "scan_id": scan.scan_id,
-            "status": status,
-            "reason": reason,
-            "phantom": self.config.phantom or None,
-            "subject_id": scan.request.subject_id if scan.request else "",
-            "sex": str(sex),
-            "slices": slices,
-            "force": stats.get("force", {}),
-            "psi_tracking_error_deg": stats.get("psi_tracking_error_deg", {}),
-            "thickness": overall,
-            "screening": verdict.to_json(),
-            "loop": {**stats.get("loop", {}), "stream_age_max_ms": stats.get("stream_age_max_ms", {})},
-            "hosts": hosts,
-            "duration_s": (now_ns() - scan.started_ns) / 1e9,
-        }
-
-    def _fit_near(self, z_mm: float) -> m.ArcFit | None:
-        fits = self._last_fits
-        if not fits:
-            return None
-        z = min(fits, key=lambda k: abs(k - z_mm))
-        return fits[z] if abs(z - z_mm) < 0.5 else None
+        control_hosts = control.hosts if control else m.Hosts()
+        hosts = dataclasses.replace(control_hosts, imaging=m.HostInfo(pid=os.getpid()))
+        return m.ScanSummary(
+            scan_id=scan.scan_id, status=status, reason=reason, phantom=self.config.phantom or None,
+            subject_id=scan.request.subject_id if scan.request else "", sex=sex, slices=tuple(slices),
+            force=control.force if control else None,
+            psi_tracking_error_deg=control.psi_tracking_error_deg if control else None,
+            thickness=overall, screening=screen(overall.mean_mm, sex, self.criterion),
+            loop=control.loop if control else None, hosts=hosts, duration_s=(now_ns() - scan.started_ns) / 1e9,
+            contact_force_n=scan.contact_force_n, end_state=control.end_state if control else None,
+            fault_code=control.fault_code if control else None, files=files)
 
     # ------------------------------------------------------------------ ultrasound
 
@@ -373,62 +365,30 @@ class ImagingNode:
             deep_depth_mm=est.deep_depth_mm, confidence=est.confidence, reason=est.reason))
         if scan is None:
             return
-        line = {
-            "stamp_ns": frame.stamp_ns,
-            "frame_seq": frame.seq,
-            "slice": slice_index,
-            "phase": str(tag.phase) if tag else None,
-            "pose": _pose_json(tag.pose) if tag else None,
-            "force_n": tag.force_n if tag else None,
-            "axial_spacing_mm": frame.axial_spacing_mm,
-            "lateral_spacing_mm": frame.lateral_spacing_mm,
-            "frames_missed": frame.frames_missed,
-            "thickness": {"accepted": est.accepted, "thickness_mm": est.thickness_mm,
-                          "superficial_depth_mm": est.superficial_depth_mm, "deep_depth_mm": est.deep_depth_mm,
-                          "confidence": est.confidence, "reason": est.reason},
-        }
-        scan.writer.add_frame(frame.seq, image, line)
+        line = m.FrameLine(
+            stamp_ns=frame.stamp_ns, frame_seq=frame.seq, slice_index=slice_index, phase=tag.phase if tag else None,
+            pose=tag.pose if tag else None, force_n=tag.force_n if tag else None,
+            axial_spacing_mm=frame.axial_spacing_mm, lateral_spacing_mm=frame.lateral_spacing_mm,
+            frames_missed=frame.frames_missed,
+            thickness=m.FrameThicknessLine(accepted=est.accepted, thickness_mm=est.thickness_mm,
+                                           superficial_depth_mm=est.superficial_depth_mm,
+                                           deep_depth_mm=est.deep_depth_mm, confidence=est.confidence,
+                                           reason=str(est.reason)),
+            file=frame_file(frame.seq))
+        scan.writer.add_frame(image, line)
         outcome = None
         if tag is not None and tag.scan_id == scan_id:
-            outcome = frame_outcome(str(tag.phase), tag.force_n, theta, z, est.accepted, est.thickness_mm)
+            outcome = frame_outcome(tag.phase, tag.force_n, theta, z, est.accepted, est.thickness_mm,
+                                    scan.contact_force_n)
         if outcome is not None:
             with self._lock:
                 if self._scan is scan:
                     scan.frames.append((slice_index, outcome))
 
-def _pose_json(p: m.JointPose) -> dict[str, float]:
-    return {"z_mm": p.z_mm, "theta_deg": p.theta_deg, "r_mm": p.r_mm, "psi_deg": p.psi_deg}
-
-
-def _arc_json(a: m.Arc) -> dict[str, Any]:
-    return {"center_x_mm": a.center_x_mm, "center_y_mm": a.center_y_mm, "radius_mm": a.radius_mm,
-            "n_points": a.n_points, "first_index": a.first_index, "last_index": a.last_index,
-            "from_deg": a.from_deg, "to_deg": a.to_deg}
-
-
-def _request_json(r: m.ScanRequest) -> dict[str, Any]:
-    return {"z_mm": list(r.z_mm), "theta_from_deg": r.theta_from_deg, "theta_to_deg": r.theta_to_deg,
-            "dtheta_deg": r.dtheta_deg, "force_ref_n": r.force_ref_n, "theta_speed_deg_s": r.theta_speed_deg_s,
-            "arcs": r.arcs, "fit_method": r.fit_method, "plan_method": r.plan_method}
-
-
-def _state_line(s: m.ControlState) -> dict[str, Any]:
-    return {
-        "stamp_ns": s.stamp_ns, "cycle": s.cycle, "phase": str(s.phase),
-        "commanded": _pose_json(s.commanded), "measured": _pose_json(s.measured),
-        "planned": _pose_json(s.planned) if s.planned else None,
-        "psi_ahrs_deg": s.psi_ahrs_deg, "force_raw_n": s.force_raw_n, "force_comp_n": s.force_comp_n,
-        "force_ref_n": s.force_ref_n, "loop_period_ms": s.loop_period_ms, "overruns": s.overruns,
-        "safety": str(s.safety), "safety_reason": s.safety_reason,
-    }
-
-
-def _read_header(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads((path / "scan.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
+def _settings(r: m.ScanRequest) -> m.ScanSettings:
+    return m.ScanSettings(z_mm=r.z_mm, theta_from_deg=r.theta_from_deg, theta_to_deg=r.theta_to_deg,
+                          dtheta_deg=r.dtheta_deg, force_ref_n=r.force_ref_n, theta_speed_deg_s=r.theta_speed_deg_s,
+                          arcs=r.arcs, fit_method=r.fit_method, plan_method=r.plan_method)
 
 
 def run_imaging_host(config: ImagingConfig, stop: threading.Event) -> None:

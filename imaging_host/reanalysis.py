@@ -1,34 +1,45 @@
 """Re-run the thickness analysis on a recorded scan's frames (for replay and audits).
 
 Each frame's PNG is measured again with the current algorithm and counted by the same rule
-as live (:func:`imaging_host.scan_summary.frame_outcome`), using the pose, force and phase it
-was tagged with when it was recorded.
+as live (:func:`imaging_host.scan_summary.frame_outcome`), using the phase, pose and force it
+was tagged with when it was recorded and the record's "in contact" threshold.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
 
 from imaging_host.record import ScanRecord
-from imaging_host.scan_summary import FrameThickness, frame_outcome, thickness_stats
+from imaging_host.scan_summary import FrameThickness, frame_outcome_of_line, thickness_stats
 from imaging_host.thickness import ThicknessParams, measure_thickness
+from shared_schema import messages as m
 
 
-def reanalyze(record: ScanRecord, params: ThicknessParams | None = None) -> dict[str, Any]:
-    """``{"thickness": …, "slices": [{"slice", "thickness"}]}`` recomputed from the frames on disk."""
+@dataclass(frozen=True)
+class SliceThickness:
+    """The re-measured statistics of one slice (``slice_index`` as recorded)."""
+
+    slice_index: int
+    thickness: m.ThicknessStats
+
+
+@dataclass(frozen=True)
+class Reanalysis:
+    """The re-measured statistics of a record: overall and per slice."""
+
+    thickness: m.ThicknessStats
+    slices: tuple[SliceThickness, ...]
+
+
+def reanalyze(record: ScanRecord, params: ThicknessParams | None = None) -> Reanalysis:
+    """The thickness statistics recomputed from the frames on disk."""
     per_slice: dict[int, list[FrameThickness]] = {}
     for line in record.frames:
-        pose = line.get("pose") or {}
-        if not line.get("file"):
-            continue
-        est = measure_thickness(record.frame_image(line), float(line["axial_spacing_mm"]),
-                                float(line["lateral_spacing_mm"]), params=params)
-        outcome = frame_outcome(line.get("phase"), line.get("force_n"), pose.get("theta_deg"), pose.get("z_mm"),
-                                est.accepted, est.thickness_mm)
+        est = measure_thickness(record.frame_image(line), line.axial_spacing_mm, line.lateral_spacing_mm,
+                                params=params)
+        outcome = frame_outcome_of_line(line, est.accepted, est.thickness_mm, record.header.contact_force_n)
         if outcome is not None:
-            per_slice.setdefault(int(line.get("slice", 0)), []).append(outcome)
+            per_slice.setdefault(line.slice_index, []).append(outcome)
     everything = [f for frames in per_slice.values() for f in frames]
-    return {
-        "thickness": thickness_stats(everything),
-        "slices": [{"slice": i, "thickness": thickness_stats(per_slice[i])} for i in sorted(per_slice)],
-    }
+    return Reanalysis(thickness=thickness_stats(everything),
+                      slices=tuple(SliceThickness(i, thickness_stats(per_slice[i])) for i in sorted(per_slice)))

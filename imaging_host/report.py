@@ -23,6 +23,8 @@ matplotlib.use("Agg")  # no display: render to PNG in memory
 import matplotlib.pyplot as plt
 
 from imaging_host.record import ScanRecord, read_record
+from shared_schema import messages as m
+from shared_schema.atomic import write_bytes_atomic
 
 # The paper's phantom results (Kim, Kim & Choi 2020, §3.2.2, Table 4): for side-by-side comparison.
 PAPER_TABLE4 = {70: 27.62, 80: 26.72, 90: 24.72, 100: 24.84, 110: 26.05, 120: 26.08}
@@ -31,9 +33,9 @@ PAPER_FORCE_N = (2.51, 0.1)       # mean radial force and its band, N
 PAPER_PSI_ERROR_DEG = 0.11        # mean |ψ_measured − ψ_calculated|
 
 STATUS_TEXT = {
-    "complete": ("Complete", "#1b7a35"),
-    "aborted": ("Aborted", "#b3261e"),
-    "running": ("Incomplete — the record was left running (the scan did not finish)", "#9a6700"),
+    m.RecordStatus.COMPLETE: ("Complete", "#1b7a35"),
+    m.RecordStatus.ABORTED: ("Aborted", "#b3261e"),
+    m.RecordStatus.RUNNING: ("Incomplete — the record was left running (the scan did not finish)", "#9a6700"),
 }
 
 
@@ -44,31 +46,31 @@ def _png(fig: Any) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
-def _sweep_rows(record: ScanRecord) -> list[dict[str, Any]]:
-    return [c for c in record.control if c.get("phase") == "sweep" and c.get("measured")]
+def _sweep_rows(record: ScanRecord) -> list[m.ControlState]:
+    return [c for c in record.control if c.phase is m.ScanPhase.SWEEP]
 
 
-def _fig17(rows: Sequence[dict[str, Any]]) -> str | None:
+def _nan(v: float | None) -> float:
+    return v if v is not None else math.nan
+
+
+def _fig17(rows: Sequence[m.ControlState]) -> str | None:
     if not rows:
         return None
-    theta = [r["measured"]["theta_deg"] for r in rows]
+    theta = [r.measured.theta_deg for r in rows]
     fig, axes = plt.subplots(3, 1, figsize=(7.5, 8.0), sharex=True)
-    force = [r.get("force_comp_n") for r in rows]
-    ref = [r.get("force_ref_n") for r in rows]
-    axes[0].plot(theta, [f if f is not None else math.nan for f in force], lw=1, label="measured (gravity-comp.)")
-    axes[0].plot(theta, [f if f is not None else math.nan for f in ref], "k--", lw=1, label="reference")
+    axes[0].plot(theta, [_nan(r.force_comp_n) for r in rows], lw=1, label="measured (gravity-comp.)")
+    axes[0].plot(theta, [_nan(r.force_ref_n) for r in rows], "k--", lw=1, label="reference")
     axes[0].set_ylabel("radial force (N)")
     axes[0].set_title("(a) radial force")
     axes[0].legend(loc="best", fontsize=8)
-    axes[1].plot(theta, [r["measured"]["r_mm"] for r in rows], lw=1, label="r measured")
-    axes[1].plot(theta, [r["planned"]["r_mm"] if r.get("planned") else math.nan for r in rows], "--", lw=1,
-                 label="r planned")
+    axes[1].plot(theta, [r.measured.r_mm for r in rows], lw=1, label="r measured")
+    axes[1].plot(theta, [r.planned.r_mm if r.planned else math.nan for r in rows], "--", lw=1, label="r planned")
     axes[1].set_ylabel("r (mm)")
     axes[1].set_title("(b) r")
     axes[1].legend(loc="best", fontsize=8)
-    axes[2].plot(theta, [r["psi_ahrs_deg"] if r.get("psi_ahrs_deg") is not None else math.nan for r in rows], lw=1,
-                 label="ψ measured (AHRS)")
-    axes[2].plot(theta, [r["planned"]["psi_deg"] if r.get("planned") else math.nan for r in rows], "--", lw=1,
+    axes[2].plot(theta, [_nan(r.psi_ahrs_deg) for r in rows], lw=1, label="ψ measured (AHRS)")
+    axes[2].plot(theta, [r.planned.psi_deg if r.planned else math.nan for r in rows], "--", lw=1,
                  label="ψ planned")
     axes[2].set_ylabel("ψ (deg)")
     axes[2].set_xlabel("θ (deg)")
@@ -80,15 +82,16 @@ def _fig17(rows: Sequence[dict[str, Any]]) -> str | None:
 
 
 def _thickness_fig(record: ScanRecord) -> str | None:
-    pts = [(f["pose"]["theta_deg"], f["thickness"]["thickness_mm"]) for f in record.frames
-           if f.get("pose") and f.get("thickness", {}).get("accepted") and f.get("phase") == "sweep"]
+    pts = [(f.pose.theta_deg, f.thickness.thickness_mm) for f in record.frames
+           if f.pose is not None and f.thickness.accepted and f.thickness.thickness_mm is not None
+           and f.phase is m.ScanPhase.SWEEP]
     if not pts:
         return None
     fig, ax = plt.subplots(figsize=(7.5, 3.2))
     ax.plot([p[0] for p in pts], [p[1] for p in pts], ".", ms=3, alpha=0.5, label="this scan, per frame")
-    per_angle = record.summary.get("thickness", {}).get("per_angle", [])
+    per_angle = record.summary.thickness.per_angle if record.summary else ()
     if per_angle:
-        ax.plot([a["theta_deg"] for a in per_angle], [a["thickness_mm"] for a in per_angle], "o-", label="this scan, "
+        ax.plot([a.theta_deg for a in per_angle], [a.thickness_mm for a in per_angle], "o-", label="this scan, "
                 "per 10° bin")
     ax.plot(list(PAPER_TABLE4), list(PAPER_TABLE4.values()), "s--", color="gray", label="paper Table 4 (phantom)")
     ax.set_xlabel("θ (deg)")
@@ -98,26 +101,26 @@ def _thickness_fig(record: ScanRecord) -> str | None:
     return _png(fig)
 
 
-def _arcs_fig(summary: dict[str, Any]) -> str | None:
-    slices = summary.get("slices") or []
-    if not any(s.get("arcs") for s in slices):
+def _arcs_fig(summary: m.ScanSummary | None) -> str | None:
+    slices = summary.slices if summary else ()
+    if not any(s.arcs for s in slices):
         return None
     fig, ax = plt.subplots(figsize=(5.0, 4.5))
     for s in slices:
-        for i, a in enumerate(s.get("arcs", [])):
-            t0, t1 = math.radians(a["from_deg"]), math.radians(a["to_deg"])
+        for i, a in enumerate(s.arcs):
+            t0, t1 = math.radians(a.from_deg), math.radians(a.to_deg)
             n = 60
             ts = [t0 + (t1 - t0) * k / (n - 1) for k in range(n)]
-            ax.plot([a["center_x_mm"] + a["radius_mm"] * math.cos(t) for t in ts],
-                    [a["center_y_mm"] + a["radius_mm"] * math.sin(t) for t in ts],
-                    label=f"z {s['z_mm']:.1f} mm, arc {i + 1}: R {a['radius_mm']:.1f}")
+            ax.plot([a.center_x_mm + a.radius_mm * math.cos(t) for t in ts],
+                    [a.center_y_mm + a.radius_mm * math.sin(t) for t in ts],
+                    label=f"z {s.z_mm:.1f} mm, arc {i + 1}: R {a.radius_mm:.1f}")
     ax.plot([0], [0], "k+", ms=10)
     ax.set_aspect("equal")
     ax.set_xlabel("X (mm)")
     ax.set_ylabel("Y (mm)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    ax.set_title("fitted surface arcs (robot X-Y; + is O)")
+    ax.set_title("surface arcs the scan was planned with (robot X-Y; + is O)")
     return _png(fig)
 
 
@@ -129,43 +132,44 @@ def _fmt(v: Any, digits: int = 2) -> str:
     return html.escape(str(v))
 
 
-def _table4(summary: dict[str, Any]) -> str:
-    per_angle = {round(a["theta_deg"]): a for a in summary.get("thickness", {}).get("per_angle", [])}
+def _table4(summary: m.ScanSummary | None) -> str:
+    t = summary.thickness if summary else None
+    per_angle = {round(a.theta_deg): a for a in (t.per_angle if t else ())}
     angles = sorted(set(per_angle) | set(PAPER_TABLE4))
     head = "".join(f"<th>{a}°</th>" for a in angles)
-    ours = "".join(f"<td>{_fmt(per_angle[a]['thickness_mm']) if a in per_angle else '—'}</td>" for a in angles)
-    counts = "".join(f"<td>{per_angle[a]['n'] if a in per_angle else '—'}</td>" for a in angles)
+    ours = "".join(f"<td>{_fmt(per_angle[a].thickness_mm) if a in per_angle else '—'}</td>" for a in angles)
+    counts = "".join(f"<td>{per_angle[a].n if a in per_angle else '—'}</td>" for a in angles)
     paper = "".join(f"<td>{_fmt(PAPER_TABLE4.get(a))}</td>" for a in angles)
-    t = summary.get("thickness", {})
     return (f"<table><tr><th>θ</th>{head}<th>mean</th><th>SD</th></tr>"
-            f"<tr><td>this scan (mm)</td>{ours}<td>{_fmt(t.get('mean_mm'))}</td><td>{_fmt(t.get('std_mm'))}</td></tr>"
-            f"<tr><td>frames</td>{counts}<td colspan=2>{t.get('n_frames_measured', 0)} measured, "
-            f"{t.get('n_frames_rejected', 0)} rejected</td></tr>"
+            f"<tr><td>this scan (mm)</td>{ours}<td>{_fmt(t.mean_mm if t else None)}</td>"
+            f"<td>{_fmt(t.std_mm if t else None)}</td></tr>"
+            f"<tr><td>frames</td>{counts}<td colspan=2>{t.n_frames_measured if t else 0} measured, "
+            f"{t.n_frames_rejected if t else 0} rejected</td></tr>"
             f"<tr><td>paper Table 4 (mm)</td>{paper}<td>{PAPER_THICKNESS[0]:.2f}</td><td>{PAPER_THICKNESS[1]:.2f}</td>"
             "</tr></table>")
 
 
 def render_report(record: ScanRecord) -> str:
     """The report of ``record`` as one HTML document (figures embedded as PNG data URIs)."""
-    s = record.summary
+    h, s = record.header, record.summary
     status = record.status
-    label, colour = STATUS_TEXT.get(status, (status, "#444"))
-    started = s.get("started_ns")
-    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(started / 1e9)) if started else "unknown"
-    screening = s.get("screening") or {}
-    force = s.get("force") or {}
-    psi = s.get("psi_tracking_error_deg") or {}
-    settings = s.get("settings") or {}
+    label, colour = STATUS_TEXT[status]
+    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(h.started_ns / 1e9)) if h.started_ns else "unknown"
+    screening = s.screening if s else None
+    force = s.force if s else None
+    psi = s.psi_tracking_error_deg if s else None
+    settings = h.settings
     figs = [("Force, r and ψ against θ (like the paper's Fig. 17)", _fig17(_sweep_rows(record))),
             ("Muscle thickness against θ", _thickness_fig(record)),
             ("Surface arcs", _arcs_fig(s))]
     fig_html = "".join(f"<h2>{html.escape(t)}</h2><img src='{src}' alt='{html.escape(t)}'>" for t, src in figs if src)
     missing = [t for t, src in figs if not src]
-    reason = f" — {html.escape(str(s.get('reason')))}" if s.get("reason") else ""
+    reason_text = s.reason if s else h.reason
+    reason = f" — {html.escape(reason_text)}" if reason_text else ""
     truncated = (f"<p class=warn>{record.truncated_lines} partly written line(s) were skipped.</p>"
                  if record.truncated_lines else "")
     return f"""<!doctype html><html lang=en><head><meta charset=utf-8>
-<title>sarcoscan report {html.escape(str(s.get('scan_id', '')))}</title>
+<title>sarcoscan report {html.escape(h.scan_id)}</title>
 <style>body{{font-family:sans-serif;max-width:900px;margin:2em auto;color:#222}}
 table{{border-collapse:collapse;margin:1em 0}}td,th{{border:1px solid #bbb;padding:3px 7px;text-align:right}}
 .status{{color:#fff;background:{colour};padding:4px 10px;border-radius:4px;display:inline-block}}
@@ -174,23 +178,27 @@ img{{max-width:100%}}</style></head><body>
 <h1>Thigh muscle ultrasound scan</h1>
 <p class=status>{html.escape(label)}{reason}</p>
 <table>
-<tr><th>scan id</th><td>{_fmt(s.get('scan_id'))}</td><th>date</th><td>{when}</td></tr>
-<tr><th>subject (pseudonym)</th><td>{_fmt(s.get('subject_id') or '—')}</td>
-<th>sex</th><td>{_fmt(s.get('sex'))}</td></tr>
-<tr><th>phantom</th><td>{_fmt(s.get('phantom') or '—')}</td><th>slices (Z, mm)</th>
-<td>{_fmt(', '.join(str(z) for z in settings.get('z_mm', [])) or '—')}</td></tr>
-<tr><th>θ range</th><td>{_fmt(settings.get('theta_from_deg'))}° → {_fmt(settings.get('theta_to_deg'))}°</td>
-<th>δθ / F_ref</th><td>{_fmt(settings.get('dtheta_deg'))}° / {_fmt(settings.get('force_ref_n'))} N</td></tr>
+<tr><th>scan id</th><td>{_fmt(h.scan_id)}</td><th>date</th><td>{when}</td></tr>
+<tr><th>subject (pseudonym)</th><td>{_fmt(h.subject_id or '—')}</td>
+<th>sex</th><td>{_fmt(h.sex.value)}</td></tr>
+<tr><th>phantom</th><td>{_fmt(h.phantom or '—')}</td><th>slices (Z, mm)</th>
+<td>{_fmt(', '.join(str(z) for z in settings.z_mm) if settings else '—')}</td></tr>
+<tr><th>θ range</th><td>{_fmt(settings.theta_from_deg if settings else None)}° → \
+{_fmt(settings.theta_to_deg if settings else None)}°</td>
+<th>δθ / F_ref</th><td>{_fmt(settings.dtheta_deg if settings else None)}° / \
+{_fmt(settings.force_ref_n if settings else None)} N</td></tr>
 </table>
 <h2>Screening</h2>
-<p class=verdict>{_fmt(screening.get('text') or 'No screening result (scan incomplete).')}</p>
-<p><small>Criterion: {_fmt(screening.get('citation') or screening.get('criterion'))}</small></p>
+<p class=verdict>{_fmt(screening.text if screening else 'No screening result (scan incomplete).')}</p>
+<p><small>Criterion: {_fmt((screening.citation or screening.criterion) if screening else None)}</small></p>
 <h2>Muscle thickness (like the paper's Table 4)</h2>{_table4(s)}
 <h2>Scan quality</h2>
 <table><tr><th></th><th>this scan</th><th>paper (phantom)</th></tr>
-<tr><td>radial force mean ± SD (N)</td><td>{_fmt(force.get('mean_n'))} ± {_fmt(force.get('std_n'))}
- (max {_fmt(force.get('max_n'))})</td><td>{PAPER_FORCE_N[0]:.2f} ± {PAPER_FORCE_N[1]:.1f}</td></tr>
-<tr><td>ψ tracking error mean / max (deg)</td><td>{_fmt(psi.get('mean'))} / {_fmt(psi.get('max'))}</td>
+<tr><td>radial force mean ± SD (N)</td><td>{_fmt(force.mean_n if force else None)} ± \
+{_fmt(force.std_n if force else None)}
+ (max {_fmt(force.max_n if force else None)})</td><td>{PAPER_FORCE_N[0]:.2f} ± {PAPER_FORCE_N[1]:.1f}</td></tr>
+<tr><td>ψ tracking error mean / max (deg)</td><td>{_fmt(psi.mean if psi else None)} / \
+{_fmt(psi.max if psi else None)}</td>
 <td>{PAPER_PSI_ERROR_DEG:.2f} (mean)</td></tr></table>
 {truncated}{fig_html}
 {"<p class=warn>Not available for this record: " + html.escape(", ".join(missing)) + ".</p>" if missing else ""}
@@ -203,7 +211,5 @@ def write_report(record_dir: str | Path) -> Path:
     """Render and write ``report.html`` into the record folder; returns its path."""
     record = read_record(record_dir)
     out = record.path / "report.html"
-    tmp = out.with_suffix(".html.tmp")
-    tmp.write_text(render_report(record), encoding="utf-8")
-    tmp.replace(out)
+    write_bytes_atomic(out, render_report(record).encode("utf-8"))
     return out

@@ -12,16 +12,11 @@ import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
 
 from shared_schema.errors import ConfigError
-from shared_schema.messages import Sex
+from shared_schema.messages import Screening, ScreeningResult, Sex
 
 DEFAULT_CRITERION = "hida2018_tmt"
-
-BELOW = "below_cutoff"
-ABOVE = "above_cutoff"
-INDETERMINATE = "indeterminate"
 
 
 @dataclass(frozen=True)
@@ -44,22 +39,6 @@ class Criterion:
         return None
 
 
-@dataclass(frozen=True)
-class Verdict:
-    """The screening line of the report."""
-
-    criterion: str
-    cutoff_mm: float | None
-    result: str  # below_cutoff | above_cutoff | indeterminate
-    text: str
-    citation: str
-
-    def to_json(self) -> dict[str, Any]:
-        """The ``screening`` object of the scan summary."""
-        return {"criterion": self.criterion, "cutoff_mm": self.cutoff_mm, "result": self.result,
-                "text": self.text, "citation": self.citation}
-
-
 def load_criteria(path: str | Path | None = None) -> dict[str, Criterion]:
     """All criteria of a TOML file (default: the shipped one), by key."""
     try:
@@ -69,7 +48,7 @@ def load_criteria(path: str | Path | None = None) -> dict[str, Criterion]:
             text = Path(path).read_text(encoding="utf-8")
         data = tomllib.loads(text)
     except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"cannot read screening criteria {path or '(shipped)'}: {exc}") from None
+        raise ConfigError(f"cannot read screening criteria {path or '(shipped)'}: {exc}") from exc
     out: dict[str, Criterion] = {}
     for key, table in data.items():
         try:
@@ -78,25 +57,29 @@ def load_criteria(path: str | Path | None = None) -> dict[str, Criterion]:
                                  female_cutoff_mm=float(table["female_cutoff_mm"]),
                                  population=str(table.get("population", "")))
         except (KeyError, TypeError, ValueError) as exc:
-            raise ConfigError(f"screening criterion [{key}] is incomplete: {exc}") from None
+            raise ConfigError(f"screening criterion [{key}] is incomplete: {exc}") from exc
     return out
 
 
-def screen(mean_thickness_mm: float | None, sex: Sex, criterion: Criterion) -> Verdict:
-    """Compare a mean thickness (mm) with the criterion's cut-off for ``sex``."""
+def screen(mean_thickness_mm: float | None, sex: Sex, criterion: Criterion) -> Screening:
+    """Compare a mean thickness (mm) with the criterion's cut-off for ``sex``: the summary's screening line."""
     cutoff = criterion.cutoff_mm(sex)
+
+    def verdict(cutoff_mm: float | None, result: ScreeningResult, text: str) -> Screening:
+        return Screening(criterion=criterion.key, cutoff_mm=cutoff_mm, result=result, text=text,
+                         citation=criterion.citation)
+
     if cutoff is None:
-        return Verdict(criterion.key, None, INDETERMINATE,
-                       "Screening indeterminate: the subject's sex is needed for a sex-specific cut-off.",
-                       criterion.citation)
+        return verdict(None, ScreeningResult.INDETERMINATE,
+                       "Screening indeterminate: the subject's sex is needed for a sex-specific cut-off.")
     if mean_thickness_mm is None or not math.isfinite(mean_thickness_mm):
-        return Verdict(criterion.key, cutoff, INDETERMINATE,
-                       "Screening indeterminate: no muscle thickness could be measured.", criterion.citation)
+        return verdict(cutoff, ScreeningResult.INDETERMINATE,
+                       "Screening indeterminate: no muscle thickness could be measured.")
     if mean_thickness_mm < cutoff:
-        return Verdict(criterion.key, cutoff, BELOW,
+        return verdict(cutoff, ScreeningResult.BELOW_CUTOFF,
                        f"Mean thickness {mean_thickness_mm:.1f} mm is below the {cutoff:.0f} mm cut-off "
                        f"({criterion.title}). Screening indication only, not a diagnosis: refer for assessment "
-                       "of muscle strength and performance.", criterion.citation)
-    return Verdict(criterion.key, cutoff, ABOVE,
+                       "of muscle strength and performance.")
+    return verdict(cutoff, ScreeningResult.ABOVE_CUTOFF,
                    f"Mean thickness {mean_thickness_mm:.1f} mm is at or above the {cutoff:.0f} mm cut-off "
-                   f"({criterion.title}). Screening indication only, not a diagnosis.", criterion.citation)
+                   f"({criterion.title}). Screening indication only, not a diagnosis.")

@@ -7,6 +7,9 @@ import math
 import sys
 from typing import Any
 
+from shared_schema.codec import to_json_object
+from shared_schema.messages import ScanSummary
+
 
 def _clean(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
@@ -22,3 +25,8 @@ def print_json(obj: Any) -> None:
     """Print ``obj`` as one JSON object on stdout (non-finite floats become null)."""
     sys.stdout.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
     sys.stdout.flush()
+
+
+def summary_json(summary: ScanSummary) -> dict[str, Any]:
+    """The ``--json`` object of a scan summary (docs/record.md: the summary's fields; enums as strings)."""
+    return to_json_object(summary)

@@ -10,7 +10,7 @@ sequence timeline so a time-series view plotted against it reads like the paper'
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 import rerun as rr
@@ -115,14 +115,14 @@ def log_surface(rec: rr.RecordingStream, s: m.SurfaceSlice) -> None:
     rec.log(SURFACE_POINTS, rr.Points3D(pts, radii=1.0, colors=[[255, 170, 0]]))
 
 
-def log_arcs(rec: rr.RecordingStream, fit_arcs: list[dict[str, Any]], z_mm: float, stamp_ns: int) -> None:
-    """Fitted arcs (fit-arcs JSON arc objects) drawn at their Z."""
+def log_arcs(rec: rr.RecordingStream, arcs: Sequence[m.Arc], z_mm: float, stamp_ns: int) -> None:
+    """The arcs a slice was planned with, drawn at its Z (mm)."""
     _stamp(rec, stamp_ns)
     strips = []
-    for a in fit_arcs:
-        t = np.radians(np.linspace(a["from_deg"], a["to_deg"], 60))
-        strips.append(np.column_stack([a["center_x_mm"] + a["radius_mm"] * np.cos(t),
-                                       a["center_y_mm"] + a["radius_mm"] * np.sin(t), np.full_like(t, z_mm)]))
+    for a in arcs:
+        t = np.radians(np.linspace(a.from_deg, a.to_deg, 60))
+        strips.append(np.column_stack([a.center_x_mm + a.radius_mm * np.cos(t),
+                                       a.center_y_mm + a.radius_mm * np.sin(t), np.full_like(t, z_mm)]))
     rec.log(SURFACE_ARCS, rr.LineStrips3D(strips, colors=[[0, 120, 255]]))
 
 

@@ -159,8 +159,8 @@ class ViewerBridge:
             tel.log_thickness(self._recording_for(scan_id), msg, self._axial_mm, self._width_px)
         elif isinstance(msg, m.ScanResult):
             rec = self._recording_for(msg.scan_id)
-            for sl in msg.summary.get("slices", []):
-                tel.log_arcs(rec, sl.get("arcs", []), float(sl.get("z_mm", 0.0)), msg.stamp_ns)
+            for sl in msg.summary.slices:
+                tel.log_arcs(rec, sl.arcs, sl.z_mm, msg.stamp_ns)
 
     def close(self) -> None:
         """Undeclare, drain the queue, flush and close the recording (safe twice)."""

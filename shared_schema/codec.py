@@ -5,6 +5,10 @@ Each payload is exactly one MessagePack map keyed by the dataclass field names, 
 ``{"dtype": "<u2", "shape": [h, w], "data": <bytes>}``; nested dataclasses as maps; enums by
 value; tuples as arrays. Any MessagePack reader can therefore read the wire without this code.
 
+The same codec gives the JSON form of the scan summary and the record's lines
+(:func:`to_json_object`, :func:`from_json_object`): the same maps, except that an optional field
+left at its default None is omitted, so a JSON object carries only what is known.
+
 Anything undecodable — garbage, truncation, a wrong type tag or version, a missing, extra or
 mistyped field, a non-finite float where a finite one is required — raises :class:`SchemaError`.
 """
@@ -26,8 +30,8 @@ import numpy.typing as npt
 
 from shared_schema.errors import SchemaError
 
-SCHEMA_VERSION = 1
-"""Version of the wire schema; a receiver rejects any other."""
+SCHEMA_VERSION = 2
+"""Version of the wire schema; a receiver rejects any other (2: typed scan summary in ScanStatus/ScanResult)."""
 
 _ALLOWED_DTYPES = frozenset({"|u1", "|i1", "<u2", "<i2", "<u4", "<i4", "<f4", "<f8", "|b1", "<i8", "<u8"})
 _MAX_ARRAY_BYTES = 64 * 1024 * 1024
@@ -76,6 +80,47 @@ def _to_wire(value: Any) -> Any:
     if isinstance(value, Mapping):
         return {str(k): _to_wire(v) for k, v in value.items()}
     return value
+
+
+def _to_json(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(value):
+            v = getattr(value, f.name)
+            if v is None and f.default is None:
+                continue  # an optional field nobody set: absent from the JSON object
+            out[f.name] = _to_json(v)
+        return out
+    if isinstance(value, np.ndarray):
+        raise TypeError("numpy arrays have no JSON form here (record images go to PNG files)")
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, tuple | list):
+        return [_to_json(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {str(k): _to_json(v) for k, v in value.items()}
+    return value
+
+
+def to_json_object(obj: Any) -> dict[str, Any]:
+    """The JSON object of a dataclass (summary, record line): field names as keys, enums by value,
+    tuples as lists, optional fields left at None omitted. Non-finite floats stay as they are:
+    ``json.dumps(..., allow_nan=False)`` refuses them, as it should."""
+    if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
+        raise TypeError(f"to_json_object takes a dataclass instance, not {type(obj).__name__}")
+    out: dict[str, Any] = _to_json(obj)
+    return out
+
+
+def from_json_object(cls: type[M], value: Any, where: str | None = None) -> M:
+    """Validate a JSON object (or any plain map) and build ``cls`` from it, like :func:`decode`.
+
+    Missing fields take their defaults; a missing required, unknown or mistyped field, or a
+    non-finite number, raises :class:`SchemaError` naming the field (``where`` prefixes it).
+    """
+    return _decode_fields(cls, value, where or cls.__name__)
 
 
 def _is_ndarray_hint(hint: Any) -> bool:
@@ -227,7 +272,7 @@ def _decode_fields(cls: type[M], value: Any, where: str, header: bool = False) -
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
-        raise SchemaError(f"{where}: {exc}") from None
+        raise SchemaError(f"{where}: {exc}") from exc
 
 
 def type_tag(cls: type[Any]) -> str:
@@ -252,7 +297,7 @@ def _unpack(data: bytes | bytearray | memoryview) -> Mapping[str, Any]:
     try:
         value = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types for bad input
-        raise SchemaError(f"not a MessagePack payload ({type(exc).__name__}: {exc})") from None
+        raise SchemaError(f"not a MessagePack payload ({type(exc).__name__}: {exc})") from exc
     if not isinstance(value, Mapping):
         raise SchemaError(f"payload is a {type(value).__name__}, not a map")
     if value.get("schema_version") != SCHEMA_VERSION:

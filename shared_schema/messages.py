@@ -1,9 +1,14 @@
-"""Every message that crosses Zenoh, as a frozen dataclass with unit-named fields.
+"""Every message that crosses Zenoh, and the scan summary and record, as frozen dataclasses.
 
 Common header (every message): ``rig_id``, ``sender``, ``seq`` (per sender and key, from 0),
 ``stamp_ns`` (Unix epoch, ns, the sender's clock at the time the data refers to). The class
-attribute ``TYPE`` is the wire tag; the schema version lives in :mod:`shared_schema.codec`.
+attribute ``TYPE`` is the wire tag; the wire schema version lives in :mod:`shared_schema.codec`.
 Lengths are mm, angles degrees, forces newtons, unless a field name says otherwise.
+
+The scan summary (what ``sarcoscan scan --json`` prints, ScanResult.summary, the final scan.json)
+and the record's lines are typed here too, with their own :data:`RECORD_SCHEMA_VERSION`
+(docs/record.md). Enum-like values are StrEnums: their string values travel on the wire, in the
+record and in ``--json``, so any MessagePack or JSON reader reads plain strings.
 """
 
 from __future__ import annotations
@@ -11,7 +16,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -103,6 +108,34 @@ class Sex(enum.StrEnum):
     MALE = "male"
     FEMALE = "female"
     UNKNOWN = "unknown"
+
+
+class RecordStatus(enum.StrEnum):
+    """How a scan ended (ScanResult.status, the summary's and scan.json's ``status``)."""
+
+    RUNNING = "running"      # scan.json while the scan runs (or after a crash left it so)
+    COMPLETE = "complete"
+    ABORTED = "aborted"
+
+
+class SliceStatus(enum.StrEnum):
+    """How one Z slice ended on the control host."""
+
+    COMPLETE = "complete"
+    ABORTED = "aborted"
+    NOT_RUN = "not_run"
+
+
+class ScreeningResult(enum.StrEnum):
+    """The screening verdict of a mean thickness against a cut-off."""
+
+    BELOW_CUTOFF = "below_cutoff"
+    ABOVE_CUTOFF = "above_cutoff"
+    INDETERMINATE = "indeterminate"
+
+
+RECORD_SCHEMA_VERSION = 1
+"""Version of the scan summary and record layout (docs/record.md: what a reader accepts)."""
 
 
 # --------------------------------------------------------------------------- imaging host
@@ -211,16 +244,282 @@ class ThicknessMeasurement(Message):
     reason: str = ""
 
 
+# --------------------------------------------------------------------------- the scan summary
+
+
+@dataclass(frozen=True, kw_only=True)
+class ForceSummary:
+    """Radial force F_r over every sweep cycle of the scan (N); ``n`` samples."""
+
+    ref_n: float
+    mean_n: float | None
+    std_n: float | None
+    max_n: float | None
+    n: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class PsiTracking:
+    """|ψ_AHRS − ψ_planned| over the sweeps, deg (the --json names ``mean`` and ``max``)."""
+
+    mean: float | None
+    max: float | None
+
+
+@dataclass(frozen=True, kw_only=True)
+class StreamAges:
+    """The oldest F/T and AHRS sample any control cycle of the scan used, ms (None: never seen)."""
+
+    ft: float | None = None
+    ahrs: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoopSummary:
+    """Control loop timing over the scan: nominal rate (Hz), period p99 and max (ms), overruns."""
+
+    rate_hz: float
+    period_p99_ms: float | None
+    period_max_ms: float | None
+    overruns: int
+    n_cycles: int
+    stream_age_max_ms: StreamAges = field(default_factory=StreamAges)
+
+
+@dataclass(frozen=True, kw_only=True)
+class HostInfo:
+    """One process of the rig: its pid (None: unknown) and, after the demo, its exit status."""
+
+    pid: int | None
+    exit_status: int | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Hosts:
+    """The processes that took part in a scan."""
+
+    control: HostInfo | None = None
+    rig: HostInfo | None = None
+    imaging: HostInfo | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlSliceSummary:
+    """One Z slice as the control host ran it: planned poses reached, measured θ at the ends (deg)."""
+
+    z_mm: float
+    status: SliceStatus
+    n_steps: int
+    theta_first_deg: float | None
+    theta_last_deg: float | None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControlSummary:
+    """The control side of the scan summary, on the final ScanStatus (complete or aborted).
+
+    ``end_state`` says where the rig was left ("home", "retracted, quick-stopped", …);
+    ``fault_code`` is the Fault code of an abort (None when complete); ``duration_s`` is the
+    control host's time from the first move to the end.
+    """
+
+    force: ForceSummary
+    psi_tracking_error_deg: PsiTracking
+    loop: LoopSummary
+    slices: tuple[ControlSliceSummary, ...]
+    end_state: str
+    fault_code: str | None
+    hosts: Hosts
+    duration_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class AngleThickness:
+    """Mean muscle thickness of the frames in one θ bin centred on ``theta_deg`` (sample SD, mm)."""
+
+    theta_deg: float
+    thickness_mm: float
+    std_mm: float
+    n: int
+
+
+@dataclass(frozen=True, kw_only=True)
+class ThicknessStats:
+    """Thickness over a set of sweep frames: per θ bin (like the paper's Table 4) and overall."""
+
+    per_angle: tuple[AngleThickness, ...]
+    mean_mm: float | None
+    std_mm: float | None
+    n_frames_measured: int
+    n_frames_rejected: int      # in contact, but no thickness found
+    n_frames_no_contact: int    # tagged force at or below the "in contact" threshold
+
+
+@dataclass(frozen=True, kw_only=True)
+class Screening:
+    """The screening line: the criterion's key, its cut-off for the subject's sex (mm), the verdict."""
+
+    criterion: str
+    cutoff_mm: float | None
+    result: ScreeningResult
+    text: str
+    citation: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class SliceSummary:
+    """One Z slice of the summary: the arcs the control host planned it with, its θ range (deg),
+    its planned step count, its thickness statistics and (when the control host said) its end."""
+
+    z_mm: float
+    arcs: tuple[Arc, ...]
+    theta_range_deg: tuple[float, float] | None
+    n_steps: int
+    thickness: ThicknessStats
+    status: SliceStatus | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordFiles:
+    """Where a scan's files are (absolute paths); the demo adds its own."""
+
+    record: str
+    scan_json: str
+    frames: str
+    control: str
+    report: str | None = None
+    rrd: str | None = None
+    truth_log: str | None = None
+    logs: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemoTiming:
+    """Wall time of the demo's stages, s."""
+
+    startup: float
+    scan: float
+    shutdown: float
+    total: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScanSummary:
+    """The scan summary: what ``sarcoscan scan --json`` prints and the final scan.json holds.
+
+    ``force``, ``psi_tracking_error_deg`` and ``loop`` are None when the control host sent no
+    final status (the imaging host stopped, or the control host was lost). ``contact_force_n``
+    is the "in contact" threshold (N) the thickness counts used: the control config's
+    ``force_contact_n``. ``control_status`` is set only when no record exists (the control
+    host's own end, the summary's status then being aborted).
+    """
+
+    schema_version: int = RECORD_SCHEMA_VERSION
+    scan_id: str
+    status: RecordStatus
+    reason: str
+    phantom: str | None
+    subject_id: str
+    sex: Sex
+    slices: tuple[SliceSummary, ...]
+    force: ForceSummary | None
+    psi_tracking_error_deg: PsiTracking | None
+    thickness: ThicknessStats
+    screening: Screening | None
+    loop: LoopSummary | None
+    hosts: Hosts
+    duration_s: float
+    contact_force_n: float
+    end_state: str | None = None
+    fault_code: str | None = None
+    control_status: RecordStatus | None = None
+    files: RecordFiles | None = None
+    demo_timing_s: DemoTiming | None = None
+
+
+# --------------------------------------------------------------------------- the scan record
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScanSettings:
+    """The request's scan settings, as the record keeps them (the ScanRequest fields of the same names)."""
+
+    z_mm: tuple[float, ...]
+    theta_from_deg: float
+    theta_to_deg: float
+    dtheta_deg: float
+    force_ref_n: float
+    theta_speed_deg_s: float
+    arcs: str
+    fit_method: str
+    plan_method: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class RecordHeader:
+    """scan.json as written when a scan starts (status ``running``); the summary's fields join it at the end.
+
+    ``started_ns`` is the imaging host's epoch time (ns) at the first status of the scan;
+    ``contact_force_n`` the control host's "in contact" threshold (N), so a replay counts frames
+    the way the live scan did.
+    """
+
+    schema_version: int = RECORD_SCHEMA_VERSION
+    scan_id: str
+    started_ns: int
+    phantom: str | None
+    subject_id: str
+    sex: Sex
+    settings: ScanSettings | None
+    hosts: Hosts
+    contact_force_n: float
+    status: RecordStatus = RecordStatus.RUNNING
+    reason: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameThicknessLine:
+    """The thickness measured in one recorded frame (depths mm from the probe face)."""
+
+    accepted: bool
+    thickness_mm: float | None
+    superficial_depth_mm: float | None
+    deep_depth_mm: float | None
+    confidence: float
+    reason: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameLine:
+    """One line of frames.jsonl: an ultrasound frame, what it was tagged with and what was measured.
+
+    ``stamp_ns`` is the acquisition time (epoch ns); ``phase``, ``pose`` and ``force_n`` the
+    control state it was tagged with (None: untagged); ``file`` the PNG, relative to the record.
+    """
+
+    stamp_ns: int
+    frame_seq: int
+    slice_index: int
+    phase: ScanPhase | None
+    pose: JointPose | None
+    force_n: float | None
+    axial_spacing_mm: float
+    lateral_spacing_mm: float
+    frames_missed: int
+    thickness: FrameThicknessLine
+    file: str
+
+
 @dataclass(frozen=True, kw_only=True)
 class ScanResult(Message):
-    """End of a scan: status and the scan summary (the JSON object of DESIGN §6)."""
+    """End of a scan: status and the scan summary."""
 
     TYPE: ClassVar[str] = "ScanResult"
     scan_id: str
-    status: str  # "complete" | "aborted"
+    status: RecordStatus  # complete | aborted
     reason: str
     record_dir: str
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: ScanSummary
 
 
 # --------------------------------------------------------------------------- control host
@@ -269,9 +568,13 @@ class ScanStatus(Message):
     slice_z_mm: float | None = None
     theta_range_deg: tuple[float, float] | None = None
     n_steps: int = 0
-    # On the final status (complete/aborted): the control side of the summary — force, ψ tracking,
-    # loop timing, per-slice steps — as a JSON-compatible object (DESIGN §6 scan summary).
-    stats: dict[str, Any] = field(default_factory=dict)
+    # The arcs the control host planned the current slice with (fitted by the imaging host or given
+    # in the request): what the record keeps.
+    arcs: tuple[Arc, ...] = ()
+    # The control config's "in contact" threshold (N): the imaging host counts frames with it.
+    contact_force_n: float
+    # On the final status (complete/aborted): the control side of the summary.
+    control: ControlSummary | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -9,7 +9,8 @@ from imaging_host.reanalysis import reanalyze
 from imaging_host.record import read_record
 from sarcoscan.client import add_connection_arguments, resolve, session_for
 from sarcoscan.output import print_json
-from sarcoscan.replay import publish_record
+from sarcoscan.replay import ReplayCounts, publish_record
+from shared_schema.codec import to_json_object
 from shared_schema.errors import InputError
 from shared_schema.keys import check_rig_id, replay_rig_id
 
@@ -33,24 +34,26 @@ def run(args: argparse.Namespace) -> int:
     check_rig_id(target)
     if target == conn.rig_id:
         raise InputError(f"refusing to replay onto the live rig id {target!r}")
-    counts = {"states": 0, "frames": 0}
+    counts = ReplayCounts(states=0, frames=0)
     if not args.no_publish:
         with session_for(conn) as session:
             counts = publish_record(session, record, target, args.speed)
     again = reanalyze(record)
-    recorded = record.summary.get("thickness") or {}
+    recorded = record.summary.thickness if record.summary else None
     out = {
-        "scan_id": record.summary.get("scan_id"), "status": record.status, "published_as": target,
-        "published": counts, "recorded_thickness": recorded, "replayed_thickness": again["thickness"],
-        "slices": again["slices"],
+        "scan_id": record.scan_id, "status": record.status.value, "published_as": target,
+        "published": {"states": counts.states, "frames": counts.frames},
+        "recorded_thickness": to_json_object(recorded) if recorded else {},
+        "replayed_thickness": to_json_object(again.thickness),
+        "slices": [{"slice": s.slice_index, "thickness": to_json_object(s.thickness)} for s in again.slices],
     }
     if args.json:
         print_json(out)
     else:
-        t = again["thickness"]
-        print(f"replayed {counts['frames']} frames, {counts['states']} states as rig {target}", file=sys.stderr)
-        print(f"thickness now {t['mean_mm']} ± {t['std_mm']} mm over {t['n_frames_measured']} frames "
-              f"(recorded: {recorded.get('mean_mm')} ± {recorded.get('std_mm')} mm)")
-        for a in t["per_angle"]:
-            print(f"  θ {a['theta_deg']:5.0f}°  {a['thickness_mm']:.2f} mm  (n={a['n']})")
+        t = again.thickness
+        print(f"replayed {counts.frames} frames, {counts.states} states as rig {target}", file=sys.stderr)
+        print(f"thickness now {t.mean_mm} ± {t.std_mm} mm over {t.n_frames_measured} frames "
+              f"(recorded: {recorded.mean_mm if recorded else None} ± {recorded.std_mm if recorded else None} mm)")
+        for a in t.per_angle:
+            print(f"  θ {a.theta_deg:5.0f}°  {a.thickness_mm:.2f} mm  (n={a.n})")
     return 0

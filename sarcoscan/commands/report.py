@@ -18,7 +18,7 @@ def run(args: argparse.Namespace) -> int:
     record = read_record(args.scan_dir)
     path = write_report(record.path)
     if args.json:
-        print_json({"report": str(path), "status": record.status, "scan_id": record.summary.get("scan_id")})
+        print_json({"report": str(path), "status": record.status.value, "scan_id": record.scan_id})
     else:
         print(f"{path}  ({record.status})")
     return 0

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
+import json
 import math
-from typing import Any
+import types
+import typing
+from typing import Any, Union
 
 import msgpack
 import numpy as np
@@ -24,6 +28,42 @@ poses = st.builds(m.JointPose, z_mm=finite, theta_deg=finite, r_mm=finite, psi_d
 arcs = st.builds(m.Arc, center_x_mm=finite, center_y_mm=finite,
                  radius_mm=st.floats(min_value=0.1, max_value=1e4), n_points=st.integers(3, 100),
                  first_index=st.integers(0, 100), last_index=st.integers(0, 200), from_deg=finite, to_deg=finite)
+
+
+def typed(cls: Any) -> st.SearchStrategy[Any]:
+    """Instances of a (summary or record) dataclass, every field drawn from its type hint: finite
+    floats, any text, enums by member, optionals as None or a value, tuples of 0–2 items."""
+    if cls is float:
+        return finite
+    if cls is int:
+        return st.integers(-(2**62), 2**62)
+    if cls is str:
+        return text
+    if cls is bool:
+        return st.booleans()
+    if cls is m.Arc:
+        return arcs
+    if cls is m.JointPose:
+        return poses
+    origin = typing.get_origin(cls)
+    if origin in (Union, types.UnionType):
+        (inner,) = [a for a in typing.get_args(cls) if a is not type(None)]
+        return st.none() | typed(inner)
+    if origin is tuple:
+        args = typing.get_args(cls)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return st.lists(typed(args[0]), max_size=2).map(tuple)
+        return st.tuples(*(typed(a) for a in args))
+    if isinstance(cls, type) and issubclass(cls, enum.Enum):
+        return st.sampled_from(list(cls))
+    if isinstance(cls, type) and dataclasses.is_dataclass(cls):
+        hints = typing.get_type_hints(cls)
+        return st.builds(cls, **{f.name: typed(hints[f.name]) for f in dataclasses.fields(cls)})
+    raise TypeError(f"no strategy for {cls!r}")
+
+
+SUMMARY_TYPES = (m.ControlSummary, m.ScanSummary, m.SliceSummary, m.ThicknessStats, m.Screening, m.RecordHeader,
+                 m.FrameLine, m.ScanSettings)
 
 
 def arrays(dtype: Any, max_side: int = 6) -> st.SearchStrategy[np.ndarray]:
@@ -57,10 +97,9 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[Any]] = {
                                       theta_deg=st.none() | finite, z_mm=st.none() | finite, accepted=st.booleans(),
                                       thickness_mm=st.none() | finite, superficial_depth_mm=st.none() | finite,
                                       deep_depth_mm=st.none() | finite, confidence=finite, reason=text),
-    m.ScanResult: st.builds(m.ScanResult, **header, scan_id=text, status=st.sampled_from(["complete", "aborted"]),
-                            reason=text, record_dir=text,
-                            summary=st.dictionaries(st.text(max_size=5), st.none() | finite | text | st.booleans(),
-                                                    max_size=5)),
+    m.ScanResult: st.builds(m.ScanResult, **header, scan_id=text,
+                            status=st.sampled_from([m.RecordStatus.COMPLETE, m.RecordStatus.ABORTED]),
+                            reason=text, record_dir=text, summary=typed(m.ScanSummary)),
     m.ScanRequest: st.builds(m.ScanRequest, **header, z_mm=st.lists(finite, min_size=1, max_size=4).map(tuple),
                              theta_from_deg=finite, theta_to_deg=finite, dtheta_deg=finite, force_ref_n=finite,
                              theta_speed_deg_s=finite, arcs=text, fit_method=text, plan_method=text,
@@ -69,7 +108,10 @@ STRATEGIES: dict[type[m.Message], st.SearchStrategy[Any]] = {
     m.ScanReply: st.builds(m.ScanReply, **header, accepted=st.booleans(), scan_id=text,
                            reasons=st.lists(text, max_size=3).map(tuple)),
     m.ScanStatus: st.builds(m.ScanStatus, **header, scan_id=text, phase=st.sampled_from(list(m.ScanPhase)),
-                            progress=finite, slice_index=st.integers(0, 10), message=text),
+                            progress=finite, slice_index=st.integers(0, 10), message=text,
+                            slice_z_mm=st.none() | finite, theta_range_deg=st.none() | st.tuples(finite, finite),
+                            n_steps=st.integers(0, 1000), arcs=st.lists(arcs, max_size=2).map(tuple),
+                            contact_force_n=finite, control=st.none() | typed(m.ControlSummary)),
     m.ScanAbort: st.builds(m.ScanAbort, **header, scan_id=text, reason=text),
     m.StiffnessRequest: st.builds(m.StiffnessRequest, **header, z_mm=st.none() | finite, push_mm=finite),
     m.StiffnessResult: st.builds(m.StiffnessResult, **header, ok=st.booleans(),
@@ -217,3 +259,72 @@ def test_big_endian_arrays_are_sent_little_endian() -> None:
     msg = m.DepthFrame(rig_id="r", sender="s", frame_seq=0, depth_mm=arr, fx_px=1, fy_px=1, cx_px=0, cy_px=0)
     out = codec.decode(codec.encode(msg), m.DepthFrame)
     assert out.depth_mm.dtype == np.dtype("<u2") and np.array_equal(out.depth_mm, arr)
+
+
+@pytest.mark.parametrize("cls", SUMMARY_TYPES, ids=lambda c: c.__name__)
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_summary_and_record_types_round_trip_through_json_text(cls: type[Any], data: st.DataObject) -> None:
+    obj = data.draw(typed(cls))
+    doc = json.loads(json.dumps(codec.to_json_object(obj), allow_nan=False))
+    assert _equal(codec.from_json_object(cls, doc), obj)
+
+
+def _plain(value: Any) -> bool:
+    """Only what a reader without this code sees: maps with str keys, lists, str, numbers, bool, None."""
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and _plain(v) for k, v in value.items())
+    if isinstance(value, list):
+        return all(_plain(v) for v in value)
+    return value is None or type(value) in (str, int, float, bool, bytes)
+
+
+@settings(max_examples=30, deadline=None)
+@given(result=STRATEGIES[m.ScanResult])
+def test_enums_travel_as_their_plain_string_values(result: m.ScanResult) -> None:
+    raw = msgpack.unpackb(codec.encode(result), raw=False)
+    assert _plain(raw)
+    assert raw["status"] == result.status.value and type(raw["status"]) is str
+    assert raw["summary"]["sex"] == result.summary.sex.value and type(raw["summary"]["sex"]) is str
+    doc = codec.to_json_object(result.summary)
+    assert _plain(doc) and doc["status"] == result.summary.status.value and type(doc["status"]) is str
+
+
+def test_json_form_omits_optional_fields_left_at_none_and_keeps_required_nones() -> None:
+    header = m.RecordHeader(scan_id="s", started_ns=1, phantom=None, subject_id="", sex=m.Sex.UNKNOWN,
+                            settings=None, hosts=m.Hosts(imaging=m.HostInfo(pid=None)), contact_force_n=0.2)
+    doc = codec.to_json_object(header)
+    assert doc["phantom"] is None and doc["settings"] is None         # declared without a default: always there
+    assert doc["hosts"] == {"imaging": {"pid": None}}                  # control/rig/exit_status: defaults, omitted
+    assert doc["status"] == "running" and doc["schema_version"] == m.RECORD_SCHEMA_VERSION
+    assert codec.from_json_object(m.RecordHeader, doc) == header
+
+
+@pytest.mark.parametrize("change, where", [
+    ({"surprise": 1}, "unknown field"),
+    ({"scan_id": KeyError}, "missing field 'scan_id'"),
+    ({"contact_force_n": "0.2"}, "contact_force_n"),
+    ({"status": "paused"}, "status"),
+    ({"hosts": {"imaging": {"pid": 1.5}}}, "hosts.imaging.pid"),
+    ({"settings": {"z_mm": [1.0]}}, "settings: missing field"),
+])
+def test_json_objects_with_bad_fields_are_refused_naming_the_field(change: dict[str, Any], where: str) -> None:
+    header = m.RecordHeader(scan_id="s", started_ns=1, phantom=None, subject_id="", sex=m.Sex.UNKNOWN,
+                            settings=None, hosts=m.Hosts(), contact_force_n=0.2)
+    doc = codec.to_json_object(header)
+    for k, v in change.items():
+        if v is KeyError:
+            doc.pop(k)
+        else:
+            doc[k] = v
+    with pytest.raises(SchemaError, match=where):
+        codec.from_json_object(m.RecordHeader, doc)
+
+
+def test_json_form_refuses_arrays_and_non_finite_numbers() -> None:
+    with pytest.raises(TypeError):
+        codec.to_json_object(m.SurfaceSlice(rig_id="r", sender="s", z_mm=1.0, x_mm=np.zeros(1), y_mm=np.zeros(1)))
+    line = codec.to_json_object(m.PsiTracking(mean=0.1, max=0.2))
+    line["max"] = math.inf
+    with pytest.raises(SchemaError, match="finite"):
+        codec.from_json_object(m.PsiTracking, line)
