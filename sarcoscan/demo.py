@@ -19,11 +19,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from imaging_host.record import write_json_atomic
 from sarcoscan.client import Connection, require_hosts, session_for
 from sarcoscan.commands.scan import execute_scan
+from sarcoscan.output import summary_json
 from sarcoscan.procs import Child, read_json_file, wait_for
 from shared_schema import messages as m
+from shared_schema.atomic import write_json_atomic
 from shared_schema.endpoints import load_endpoints
 from shared_schema.errors import DeviceTimeoutError
 
@@ -98,7 +99,7 @@ def run_demo(opts: DemoOptions) -> tuple[dict[str, Any], int]:
         if result is None:
             dead = watch()
             raise DeviceTimeoutError(f"the scan ended without a result{': ' + dead if dead else ''}")
-        summary = dict(result.summary)
+        summary = summary_json(result.summary)
     except KeyboardInterrupt:
         _log("interrupted; stopping every process")
         _stop_all(children)

@@ -16,8 +16,9 @@ from typing import Any
 
 import zenoh
 
+from imaging_host.scan_summary import summary_without_record
 from sarcoscan.client import Connection, add_connection_arguments, require_hosts, resolve, session_for
-from sarcoscan.output import print_json
+from sarcoscan.output import print_json, summary_json
 from shared_schema import messages as m
 from shared_schema.errors import InputError, SarcoscanError
 from shared_schema.node import call, subscribe
@@ -159,12 +160,9 @@ def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
 
 def _result_without_record(final: m.ScanStatus) -> m.ScanResult:
     """What is known when the imaging host never closed the record: the control side of the summary."""
-    status = "complete" if final.phase is m.ScanPhase.COMPLETE else "aborted"
     reason = (final.message + "; " if final.message else "") + "no scan record: the imaging host did not answer"
-    summary = {"scan_id": final.scan_id, "status": "aborted", "reason": reason, "control_status": status,
-               **{k: v for k, v in final.stats.items() if k in ("force", "psi_tracking_error_deg", "loop", "hosts")}}
-    return m.ScanResult(rig_id=final.rig_id, sender="cli", scan_id=final.scan_id, status="aborted", reason=reason,
-                        record_dir="", summary=summary)
+    return m.ScanResult(rig_id=final.rig_id, sender="cli", scan_id=final.scan_id, status=m.RecordStatus.ABORTED,
+                        reason=reason, record_dir="", summary=summary_without_record(final, reason))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -176,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     if result is None:
         print("sarcoscan scan: the scan ended without a result from the imaging host", file=sys.stderr)
         return 1
-    summary: dict[str, Any] = dict(result.summary)
+    summary: dict[str, Any] = summary_json(result.summary)
     if args.json:
         print_json(summary)
     else:
