@@ -1,6 +1,6 @@
 """Every Rerun entity path and how each message is drawn — the one telemetry module.
 
-Paths mirror the physical tree (STYLE §10): ``world/rig/...`` for the mechanism in robot
+Paths mirror the physical tree: ``world/rig/...`` for the mechanism in robot
 coordinates (mm, Y up), ``camera/depth`` for the depth preview, ``us/bmode`` for the ultrasound
 image with its detected boundaries, ``plots/...`` for time series. Besides the message
 timeline (``stamp``, from ``stamp_ns``), force/r/ψ/thickness are also logged on a ``theta_mdeg``
