@@ -13,6 +13,7 @@ import pytest
 
 from imaging_host.reanalysis import reanalyze
 from imaging_host.record import ScanRecordWriter, amend_summary, frame_file, read_record
+from imaging_host.report import render_report
 from imaging_host.scan_summary import thickness_stats
 from shared_schema import messages as m
 from shared_schema.errors import InputError
@@ -182,3 +183,16 @@ def test_the_demo_may_amend_the_summary_through_the_types(tmp_path: Path) -> Non
         amend_summary(path, {"timing": 1})
     with pytest.raises(InputError, match="exit_status"):
         amend_summary(path, {"hosts": {"rig": {"pid": 7, "exit_status": "ok"}}})
+
+
+def test_the_report_of_a_record_left_running_says_incomplete_and_of_a_finished_one_its_numbers(
+        tmp_path: Path) -> None:
+    running = ScanRecordWriter(tmp_path / "a", _header(), flush_interval_s=0.05)
+    running.add_control(_state(0))
+    running.close()  # a crash: no summary ever written
+    page = render_report(read_record(running.path))
+    assert "Incomplete — the record was left running" in page and "T001" in page
+    header = _header()
+    path = _write(tmp_path / "b", header, [2.5], _summary(header))
+    page = render_report(read_record(path))
+    assert ">Complete<" in page and "2.51 ± 0.01" in page and "0.14 / 0.94" in page
