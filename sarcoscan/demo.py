@@ -20,6 +20,7 @@ from types import FrameType
 from typing import Any
 
 from sarcoscan.client import Connection, require_hosts, session_for
+from sarcoscan.output import summary_json
 from sarcoscan.procs import Child, read_json_file, wait_for
 from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
@@ -98,7 +99,7 @@ def run_demo(opts: DemoOptions) -> tuple[dict[str, Any], int]:
         if result is None:
             dead = watch()
             raise DeviceTimeoutError(f"the scan ended without a result{': ' + dead if dead else ''}")
-        summary = dict(result.summary)
+        summary = summary_json(result.summary)
     except KeyboardInterrupt:
         _log("interrupted; stopping every process")
         _stop_all(children)

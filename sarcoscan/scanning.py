@@ -17,6 +17,7 @@ from typing import Any
 
 import zenoh
 
+from imaging_host.scan_summary import summary_without_record
 from sarcoscan.client import Connection
 from shared_schema import messages as m
 from shared_schema.errors import InputError, SarcoscanError
@@ -119,12 +120,9 @@ def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,
 
 def _result_without_record(final: m.ScanStatus) -> m.ScanResult:
     """What is known when the imaging host never closed the record: the control side of the summary."""
-    status = "complete" if final.phase is m.ScanPhase.COMPLETE else "aborted"
     reason = (final.message + "; " if final.message else "") + "no scan record: the imaging host did not answer"
-    summary = {"scan_id": final.scan_id, "status": "aborted", "reason": reason, "control_status": status,
-               **{k: v for k, v in final.stats.items() if k in ("force", "psi_tracking_error_deg", "loop", "hosts")}}
-    return m.ScanResult(rig_id=final.rig_id, sender="cli", scan_id=final.scan_id, status="aborted", reason=reason,
-                        record_dir="", summary=summary)
+    return m.ScanResult(rig_id=final.rig_id, sender="cli", scan_id=final.scan_id, status=m.RecordStatus.ABORTED,
+                        reason=reason, record_dir="", summary=summary_without_record(final, reason))
 
 
 def print_summary(s: dict[str, Any]) -> None:
