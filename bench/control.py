@@ -13,8 +13,8 @@ Two parts, both against real processes on loopback:
   the true normal error.
 * ``latency``: the production drivers in this process (``HardwareRig``: EPOS4 over socketcand,
   Net F/T RDT, myAHRS+) against a rig of their own, paced at 50 Hz like the loop. Each cycle
-  reads the newest measurements, derives F_r as the loop does, computes an r set-point from it
-  (r_hold − K·(F_ref − F_r), bounded to ±0.2 mm) and sends the CSP set-points. A third
+  reads the newest measurements, derives F_r as the loop does (``FeedbackModel``), computes an r
+  set-point from it (r_hold − K·(F_ref − F_r), bounded to ±0.2 mm) and sends the CSP set-points. A third
   socketcand client records the bus server's timestamp of every frame. Measured per cycle:
   F/T sample age at the read (host UDP receive → read), host read → ``command_csp`` returned,
   and F/T receive → the r drive's RPDO1 as stamped by the bus server (all on one wall clock).
@@ -47,11 +47,12 @@ from bench.common import report
 from control_host.calibration import load_gravity_model
 from control_host.clock import MonotonicClock
 from control_host.config import ControlConfig
-from control_host.gravity import derive_feedback
+from control_host.gravity import FeedbackModel
 from control_host.hardware import HardwareRig
 from control_host.host_config import ControlHostConfig
 from control_host.rig_io import pose_with
 from sarcoscan.client import Connection, require_hosts, session_for
+from sarcoscan.commands.scan import REQUEST_DEFAULTS
 from sarcoscan.procs import Child
 from shared_schema.endpoints import CanEndpoint, RigEndpoints
 from shared_schema.errors import DeviceTimeoutError
@@ -255,7 +256,7 @@ def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, fl
     """``n`` loop-like cycles at LATENCY_RATE_HZ; per cycle (F/T receive, read start, send return) in Unix s
     and the AHRS sample's age at the read, s."""
     robot = hw.robot
-    gravity = load_gravity_model(cfg, robot)
+    feedback = FeedbackModel.from_config(cfg, load_gravity_model(cfg, robot))
     clock = MonotonicClock(timer_slack_ns=cfg.timer_slack_ns)
     hw.enter_csp()
     hold = hw.read().joints
@@ -268,7 +269,7 @@ def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, fl
         clock.sleep_until(deadline)
         read_epoch_s = time.time()
         meas = hw.read()
-        fb = derive_feedback(meas, gravity, cfg.ft_axis, cfg.ft_axis_sign, cfg.ft_stale_s, cfg.ahrs_stale_s)
+        fb = feedback.derive(meas)
         force = fb.force_comp_n if fb.force_comp_n is not None else cfg.force_ref_n
         corr = max(-SETPOINT_BOUND_MM, min(SETPOINT_BOUND_MM, cfg.force_kp_mm_per_n * (cfg.force_ref_n - force)))
         hw.command_csp(pose_with(hold, r_mm=hold.r_mm - corr))
@@ -351,8 +352,9 @@ def main(argv: list[str] | None = None) -> int:
             rows, failures = bench_rates(rates, args.theta, work, stale_s, args.attempts)
             # a run with relaxed limits is a different experiment: it must not overwrite the production one
             report("control_rates_relaxed" if stale_s else "control_rates", RATE_COLUMNS, rows, extra={
-                "phantom": PHANTOM, "z_mm": SCAN_Z_MM, "theta": args.theta, "dtheta_deg": 0.5,
-                "force_ref_n": 2.5, "theta_speed_deg_s": 25.0, "load_avg": list(os.getloadavg()),
+                "phantom": PHANTOM, "z_mm": SCAN_Z_MM, "theta": args.theta,
+                "dtheta_deg": REQUEST_DEFAULTS.dtheta_deg, "force_ref_n": REQUEST_DEFAULTS.force_ref_n,
+                "theta_speed_deg_s": REQUEST_DEFAULTS.theta_speed_deg_s, "load_avg": list(os.getloadavg()),
                 "cpus": os.cpu_count(), "failed_attempts": failures,
                 "stale_limits_s": list(stale_s) if stale_s else "production (ft 0.06, ahrs 0.1)",
                 "notes": "control_cpu_pct: the control host process over the whole scan call (PPM moves "

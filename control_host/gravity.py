@@ -1,6 +1,6 @@
 """Gravity-compensated radial force: the force along the probe axis that the tissue exerts.
 
-Geometry (paper Eq. 3, DESIGN §5): the probe axis P→O' points at α = θ + ψ in the X-Y plane;
+Geometry (paper Eq. 3, docs/control.md): the probe axis P→O' points at α = θ + ψ in the X-Y plane;
 gravity is −Y. The probe (mass m beyond the sensor) hangs on the F/T sensor, so the sensor's
 axial reading is
 
@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+from control_host.config import ControlConfig
 from control_host.rig_io import Measurements
 
 STANDARD_GRAVITY_M_S2 = 9.80665
@@ -86,27 +87,50 @@ class Feedback:
     ahrs_age_s: float
 
 
-def derive_feedback(meas: Measurements, gravity: GravityModel, ft_axis: int, ft_axis_sign: float,
-                    ft_stale_s: float, ahrs_stale_s: float) -> Feedback:
-    """F_r (N) and ψ_ahrs (deg) from one cycle's measurements; stale streams give None.
+@dataclass(frozen=True)
+class FeedbackModel:
+    """Feedback derivation bound to one rig's settings: which F/T component is the probe axis and
+    its sign, the staleness limits (s) of the F/T and AHRS streams, and the gravity model.
 
-    The probe-axis angle for gravity is the AHRS's (the true frame tilt, after the ψ cable)
-    when it is fresh, else the encoders' θ + ψ.
+    Build it once from the control config (:meth:`from_config`); every cycle, every check in air
+    and every tare derives its feedback through it, so no call site repeats the four settings.
     """
-    theta_deg = meas.joints.theta_deg if meas.joints is not None else None
-    psi_ahrs: float | None = None
-    axis: float | None = None
-    if meas.ahrs_roll_deg is not None and meas.ahrs_age_s <= ahrs_stale_s:
-        axis = meas.ahrs_roll_deg + AHRS_LEVEL_OFFSET_DEG
-        if theta_deg is not None:
-            psi_ahrs = axis - theta_deg
-    if axis is None and meas.joints is not None:
-        axis = probe_axis_deg(meas.joints.theta_deg, meas.joints.psi_deg)
-    axial: float | None = None
-    comp: float | None = None
-    if meas.ft is not None and meas.ft_age_s <= ft_stale_s:
-        axial = axial_reading_n(meas.ft, ft_axis, ft_axis_sign)
-        if axis is not None:
-            comp = gravity.compensate(axial, axis)
-    return Feedback(force_axial_n=axial, force_comp_n=comp, psi_ahrs_deg=psi_ahrs, axis_deg=axis,
-                    ft_age_s=meas.ft_age_s, ahrs_age_s=meas.ahrs_age_s)
+
+    gravity: GravityModel
+    ft_axis: int
+    ft_axis_sign: float
+    ft_stale_s: float
+    ahrs_stale_s: float
+
+    @staticmethod
+    def from_config(config: ControlConfig, gravity: GravityModel) -> FeedbackModel:
+        """The model of ``config``'s F/T axis, sign and staleness limits with ``gravity``."""
+        return FeedbackModel(gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s, config.ahrs_stale_s)
+
+    def tared_at(self, axis_deg: float) -> FeedbackModel:
+        """The model after the sensor was tared in air with the probe axis at α (deg)."""
+        return replace(self, gravity=self.gravity.tared_at(axis_deg))
+
+    def derive(self, meas: Measurements) -> Feedback:
+        """F_r (N) and ψ_ahrs (deg) from one cycle's measurements; stale streams give None.
+
+        The probe-axis angle for gravity is the AHRS's (the true frame tilt, after the ψ cable)
+        when it is fresh, else the encoders' θ + ψ.
+        """
+        theta_deg = meas.joints.theta_deg if meas.joints is not None else None
+        psi_ahrs: float | None = None
+        axis: float | None = None
+        if meas.ahrs_roll_deg is not None and meas.ahrs_age_s <= self.ahrs_stale_s:
+            axis = meas.ahrs_roll_deg + AHRS_LEVEL_OFFSET_DEG
+            if theta_deg is not None:
+                psi_ahrs = axis - theta_deg
+        if axis is None and meas.joints is not None:
+            axis = probe_axis_deg(meas.joints.theta_deg, meas.joints.psi_deg)
+        axial: float | None = None
+        comp: float | None = None
+        if meas.ft is not None and meas.ft_age_s <= self.ft_stale_s:
+            axial = axial_reading_n(meas.ft, self.ft_axis, self.ft_axis_sign)
+            if axis is not None:
+                comp = self.gravity.compensate(axial, axis)
+        return Feedback(force_axial_n=axial, force_comp_n=comp, psi_ahrs_deg=psi_ahrs, axis_deg=axis,
+                        ft_age_s=meas.ft_age_s, ahrs_age_s=meas.ahrs_age_s)

@@ -23,15 +23,17 @@ import zenoh
 
 from control_host.calibration import load_gravity_model
 from control_host.clock import Clock, MonotonicClock
+from control_host.gravity import FeedbackModel
 from control_host.host_config import ControlHostConfig
-from control_host.loop import PlanLike
+from control_host.plan_track import PlanLike
 from control_host.planner import PlanMethod, plan_sweep
 from control_host.rig_io import RigIO
 from control_host.safety import ExternalSignals
-from control_host.sequencer import ScanOutcome, ScanSequencer, ScanSpec, SequencerCycle
+from control_host.scan_job import PlannedScan, Planner, RequestRejected, plan_scan, resolve_scan
+from control_host.sequencer import ScanOutcome, ScanSequencer, SequencerCycle
 from control_host.stiffness import run_stiffness
 from shared_schema import messages as m
-from shared_schema.errors import InputError, PlanningError, SarcoscanError
+from shared_schema.errors import InputError, SarcoscanError
 from shared_schema.keys import Keys
 from shared_schema.node import DecodeCounter, ServiceError, TypedPublisher, call, serve, serve_in_thread, subscribe
 from shared_schema.robot import Robot
@@ -40,8 +42,6 @@ from shared_schema.transport import close_session
 log = logging.getLogger(__name__)
 
 SENDER = "control"
-MAX_DTHETA_DEG = 5.0
-MAX_THETA_SPEED_DEG_S = 60.0
 ARCFIT_TIMEOUT_S = 10.0
 IDLE_STATE_PERIOD_S = 0.1
 
@@ -58,10 +58,21 @@ class ClosableRig(RigIO, Protocol):
 
 @dataclass
 class _Job:
+    """An accepted scan: its id, the request and the plans the sequencer runs."""
+
     scan_id: str
     request: m.ScanRequest
-    arcs: dict[float, tuple[m.Arc, ...]]
-    n_steps: dict[float, int]
+    scan: PlannedScan
+
+    @property
+    def arcs(self) -> dict[float, tuple[m.Arc, ...]]:
+        """The arcs each slice was planned on, by Z (mm)."""
+        return {s.z_mm: s.arcs for s in self.scan.slices}
+
+    @property
+    def n_steps(self) -> dict[float, int]:
+        """Planned poses per slice, by Z (mm)."""
+        return {s.z_mm: s.n_poses for s in self.scan.slices}
 
 
 class ControlNode:
@@ -142,36 +153,6 @@ class ControlNode:
         return m.ScanReply(rig_id=self.config.rig_id, sender=SENDER, accepted=False, scan_id="",
                            reasons=tuple(reasons))
 
-    def validate(self, req: m.ScanRequest) -> list[str]:
-        """Reasons to reject ``req`` before anything moves (empty: acceptable so far)."""
-        reasons: list[str] = []
-        cfg = self.config.control
-        z, th = self.robot.joint("z"), self.robot.joint("theta")
-        if not req.z_mm:
-            reasons.append("no Z slice requested")
-        for zv in req.z_mm:
-            if not z.contains(zv):
-                reasons.append(f"Z {zv:g} mm is outside the stroke [{z.min:g}, {z.max:g}] mm")
-        for name, value in (("θ from", req.theta_from_deg), ("θ to", req.theta_to_deg)):
-            if not th.contains(value):
-                reasons.append(f"{name} {value:g}° is outside the θ limits [{th.min:g}, {th.max:g}]°")
-        if req.theta_from_deg == req.theta_to_deg:
-            reasons.append("the θ range is empty")
-        if not 0 < req.dtheta_deg <= MAX_DTHETA_DEG:
-            reasons.append(f"δθ {req.dtheta_deg:g}° must be in (0, {MAX_DTHETA_DEG:g}]°")
-        if not cfg.force_contact_n < req.force_ref_n < cfg.force_limit_n:
-            reasons.append(f"F_ref {req.force_ref_n:g} N must lie in ({cfg.force_contact_n:g}, "
-                           f"{cfg.force_limit_n:g}) N (the force limit)")
-        if not 0 < req.theta_speed_deg_s <= MAX_THETA_SPEED_DEG_S:
-            reasons.append(f"θ speed {req.theta_speed_deg_s:g}°/s must be in (0, {MAX_THETA_SPEED_DEG_S:g}]°/s")
-        if req.plan_method not in [p.value for p in PlanMethod]:
-            reasons.append(f"unknown plan method {req.plan_method!r}")
-        if req.fit_method not in ("fast", "paper"):
-            reasons.append(f"unknown fit method {req.fit_method!r}")
-        if req.arcs != "auto" and not (req.arcs.isdigit() and int(req.arcs) >= 1):
-            reasons.append(f"arcs must be a count >= 1 or 'auto', got {req.arcs!r}")
-        return reasons
-
     def _arcs_for(self, req: m.ScanRequest, z_mm: float) -> tuple[m.Arc, ...]:
         if req.given_arcs:
             return req.given_arcs
@@ -182,38 +163,37 @@ class ControlNode:
                                    method=req.fit_method), m.ArcFit, ARCFIT_TIMEOUT_S)
         return fit.arcs
 
-    def _plan(self, req: m.ScanRequest) -> Callable[[tuple[m.Arc, ...], float, float, float], PlanLike]:
-        method = req.plan_method
-
+    def _planner(self, method: PlanMethod) -> Planner:
         def planner(arcs: tuple[m.Arc, ...], a: float, b: float, d: float) -> PlanLike:
             return plan_sweep(arcs, a, b, d, method=method, robot=self.robot)
 
         return planner
 
+    def _feedback(self) -> FeedbackModel:
+        return FeedbackModel.from_config(self.config.control, self.gravity)
+
     def _on_scan(self, req: m.ScanRequest) -> m.ScanReply:
-        reasons = self.validate(req)
-        if reasons:
-            return self._reject(reasons)
+        """Resolve, validate and plan every slice before answering: the accepted job carries the plans."""
+        cfg = self.config.control
+        try:
+            spec = resolve_scan(req, cfg, self.robot)
+        except RequestRejected as exc:
+            return self._reject(list(exc.reasons))
         if not self._busy.acquire(blocking=False):
             return self._reject(["a scan or the stiffness routine is already running"])
         try:
             if not self.signals.snapshot().imaging_alive and not req.given_arcs:
                 raise ServiceError("the imaging host is not running (no liveliness token)")
-            arcs: dict[float, tuple[m.Arc, ...]] = {}
-            steps: dict[float, int] = {}
-            planner = self._plan(req)
-            for zv in req.z_mm:
-                arcs[zv] = self._arcs_for(req, zv)
-                plan = planner(arcs[zv], req.theta_from_deg, req.theta_to_deg, req.dtheta_deg)
-                steps[zv] = len(plan.poses)
-        except (PlanningError, SarcoscanError) as exc:
+            planned = plan_scan(spec, lambda z: self._arcs_for(req, z), self._planner(spec.plan_method), cfg,
+                                self.robot)
+        except SarcoscanError as exc:
             self._busy.release()
             return self._reject([str(exc)])
         except BaseException:
             self._busy.release()
             raise
         scan_id = _new_scan_id()
-        self._job = _Job(scan_id, req, arcs, steps)
+        self._job = _Job(scan_id, req, planned)
         self.signals.clear_requests()
         self._start_thread(lambda: self._run_scan(self._job_or_fail()), f"scan-{scan_id}")
         return m.ScanReply(rig_id=self.config.rig_id, sender=SENDER, accepted=True, scan_id=scan_id)
@@ -276,13 +256,9 @@ class ControlNode:
             self._stream_ages.clear()
             self._status(job, m.ScanPhase.HOMING, 0.0, 0, "scan accepted")
             rig.recover()  # a fault of an earlier scan (or an EStop) must not carry over silently
-            sequencer = ScanSequencer(rig, self.clock, self.config.control, self.robot, self.gravity,
-                                      arc_source=lambda z: job.arcs[z], planner=self._plan(req),
+            sequencer = ScanSequencer(rig, self.clock, self.config.control, self.robot, self._feedback(),
                                       signals=self.signals, on_status=on_status, on_cycle=on_cycle)
-            spec = ScanSpec(z_mm=req.z_mm, theta_from_deg=req.theta_from_deg, theta_to_deg=req.theta_to_deg,
-                            dtheta_deg=req.dtheta_deg, force_ref_n=req.force_ref_n,
-                            theta_speed_deg_s=req.theta_speed_deg_s)
-            outcome = sequencer.run(spec)
+            outcome = sequencer.run(job.scan)
             phase = m.ScanPhase.COMPLETE if outcome.status == "complete" else m.ScanPhase.ABORTED
             if phase is m.ScanPhase.ABORTED:
                 self._publish_fault(str(outcome.fault_code or "aborted"), outcome.reason, job.scan_id)
@@ -379,8 +355,8 @@ class ControlNode:
             if self.rig is None:
                 raise ServiceError("no rig")
             self.signals.clear_requests()
-            out = run_stiffness(self.rig, self.clock, self.config.control, self.robot, self.gravity,
-                                signals=self.signals, z_mm=req.z_mm, push_mm=req.push_mm)
+            out = run_stiffness(self.rig, self.clock, self.config.control, self.robot, self._feedback(),
+                                req.push_mm, signals=self.signals, z_mm=req.z_mm)
             return m.StiffnessResult(rig_id=self.config.rig_id, sender=SENDER, ok=out.ok,
                                      stiffness_n_per_mm=_finite_or_none(out.stiffness_n_per_mm),
                                      force_initial_n=_finite_or_none(out.force_initial_n),

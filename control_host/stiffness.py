@@ -5,7 +5,9 @@ approaches until the radial force reaches ``force_contact_n``, backs off slowly 
 zero-force position (F_r below a quarter of that), pushes ``push_mm`` further along −r
 (10 mm in the paper) — stopping earlier if F_r reaches ``stiffness_limit_fraction`` of the
 force limit — holds, and lifts off. Δr is the measured push; F_i, F_f are force means over
-the holds at either end. All motion in CSP under the safety supervisor.
+the holds at either end. The probe is brought to the start in air as for a scan slice
+(:class:`control_host.in_air.InAir`); approach, push, hold and lift-off run in CSP under the safety
+supervisor, and a safety trip switches the cycle runner to its retract.
 """
 
 from __future__ import annotations
@@ -16,20 +18,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from control_host.clock import Clock
-from control_host.config import ControlConfig, HomingMode
-from control_host.gravity import Feedback, GravityModel, derive_feedback
-from control_host.loop import (
-    ARRIVE_TOL_MM,
-    Command,
-    ControlPhase,
-    CycleReport,
-    Failure,
-    LoopTimer,
-    Retractor,
-    run_cycles,
-)
-from control_host.rig_io import JointSpeeds, Measurements, RigIO, pose_with
-from control_host.safety import ExternalSignals, FaultCode, SafetyAction, SafetySupervisor
+from control_host.config import ControlConfig
+from control_host.cycle import ARRIVE_TOL_MM, MAX_STEP_DT_S, Command, ControlPhase, Failure, RetractFrom, clamp
+from control_host.gravity import Feedback, FeedbackModel
+from control_host.in_air import Abort, InAir
+from control_host.loop_timer import LoopTimer
+from control_host.rig_io import Measurements, RigIO
+from control_host.runner import CycleReport, run_cycles
+from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from shared_schema.errors import DeviceError, InputError
 from shared_schema.messages import JointPose
 from shared_schema.robot import Robot
@@ -67,7 +63,6 @@ class StiffnessController:
         self._r_cmd: float | None = None
         self._last_t: float | None = None
         self._phase_t = 0.0
-        self._retractor: Retractor | None = None
         self._failure: Failure | None = None
         self.r_zero_mm: float | None = None
         self._push_target = 0.0
@@ -92,15 +87,13 @@ class StiffnessController:
             return None
         return statistics.fmean(self._f_i), statistics.fmean(self._f_f), self.r_zero_mm - statistics.fmean(self._r_f)
 
-    def begin_retract(self, t_s: float, open_loop: bool) -> None:
-        """Safety retract (idempotent)."""
-        if self._retractor is not None:
-            self._retractor.open_loop = self._retractor.open_loop or open_loop
-            return
-        r = self._r_cmd if self._r_cmd is not None else self._robot.joint("r").max
-        goal = (self.r_zero_mm + self._cfg.standoff_mm) if self.r_zero_mm is not None else self._robot.joint("r").max
-        self._retractor = Retractor(self._cfg, self._robot, t_s, self._pose(r), goal, open_loop)
-        self._phase = ControlPhase.RETRACT
+    def retract_from(self) -> RetractFrom:
+        """A safety retract holds θ = 90°, ψ = 0 and goes back to the stand-off above the zero-force
+        position (r max before it is known)."""
+        r_max = self._robot.joint("r").max
+        r = self._r_cmd if self._r_cmd is not None else r_max
+        goal = (self.r_zero_mm + self._cfg.standoff_mm) if self.r_zero_mm is not None else r_max
+        return RetractFrom(hold=self._pose(r), r_goal_mm=goal)
 
     def _pose(self, r_mm: float) -> JointPose:
         return JointPose(z_mm=self._z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_mm, psi_deg=STIFFNESS_PSI_DEG)
@@ -112,16 +105,11 @@ class StiffnessController:
     def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
         """One cycle at ``t_s`` (s)."""
         cfg = self._cfg
-        dt = cfg.period_s if self._last_t is None else min(max(t_s - self._last_t, 0.0), 0.1)
+        dt = cfg.period_s if self._last_t is None else clamp(t_s - self._last_t, 0.0, MAX_STEP_DT_S)
         self._last_t = t_s
         if self._r_cmd is None:
             self._r_cmd = meas.joints.r_mm if meas.joints is not None else self._robot.joint("r").max
             self._phase_t = t_s
-        if self._retractor is not None:
-            pose, finished, timed_out = self._retractor.step(t_s, dt, meas, feedback)
-            if finished:
-                self._phase = ControlPhase.DONE
-            return Command(pose, None, ControlPhase.RETRACT, done=finished, quick_stop=timed_out)
         f = feedback.force_comp_n
         r_meas = meas.joints.r_mm if meas.joints is not None else None
         r_min = self._robot.joint("r").min
@@ -178,52 +166,40 @@ class StiffnessController:
                 self._phase = ControlPhase.DONE
 
 
-def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot, gravity: GravityModel,
-                  signals: ExternalSignals | None = None, z_mm: float | None = None, push_mm: float = 10.0,
+def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot, feedback: FeedbackModel,
+                  push_mm: float, signals: ExternalSignals | None = None, z_mm: float | None = None,
                   on_cycle: Callable[[CycleReport], None] | None = None) -> StiffnessOutcome:
-    """Run the §3.1 routine at ``z_mm`` (None: where Z is) pushing ``push_mm`` (mm); never raises for rig trouble."""
-    if not (math.isfinite(push_mm) and 0 < push_mm <= robot.joint("r").max - robot.joint("r").min):
+    """Run the §3.1 routine at ``z_mm`` (mm; None: where Z is) pushing ``push_mm`` (mm).
+
+    Raises InputError for a push outside the r stroke; never raises for rig trouble (the outcome
+    says what happened). Prepared in air like a scan slice (:meth:`InAir.prepare`, always tared);
+    any trip ends it with a quick stop.
+    """
+    r_spec = robot.joint("r")
+    if not (math.isfinite(push_mm) and 0 < push_mm <= r_spec.max - r_spec.min):
         raise InputError(f"push must be between 0 and the r stroke, got {push_mm} mm")
     signals = signals if signals is not None else ExternalSignals()
     supervisor = SafetySupervisor(config, robot)
-    speeds = JointSpeeds(config.move_z_speed_mm_s, config.move_theta_speed_deg_s, config.move_r_speed_mm_s,
-                         config.move_psi_speed_deg_s)
-    r_max = robot.joint("r").max
+    in_air = InAir(rig, clock, config, robot, supervisor, signals, feedback, require_imaging=False,
+                   go_home_after=frozenset())
 
     def fail(code: FaultCode, reason: str) -> StiffnessOutcome:
         return StiffnessOutcome(False, None, None, None, None, reason, code)
 
     try:
-        meas = rig.read()
-        fb = derive_feedback(meas, gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s,
-                             config.ahrs_stale_s)
-        verdict = supervisor.check(clock.now_s(), meas, fb, signals.snapshot(), require_enabled=False,
-                                   require_imaging=False)
-        if verdict.tripped:
-            if verdict.action is SafetyAction.QUICK_STOP:
-                rig.quick_stop()
-            return fail(verdict.code or FaultCode.DEVICE_ERROR, verdict.reason)
-        if config.homing is HomingMode.ALWAYS or (config.homing is HomingMode.IF_INVALID and not meas.positions_valid):
-            rig.home(config.homing_timeout_s)
-        m = rig.read().joints
-        if m is None:
-            return fail(FaultCode.NO_POSITIONS, "no joint positions from the drives")
-        z = m.z_mm if z_mm is None else z_mm
+        in_air.preflight()
+        in_air.home_if_needed()
+        z = in_air.measured().z_mm if z_mm is None else z_mm
         if not robot.joint("z").contains(z):
             return fail(FaultCode.COMMAND_LIMIT, f"Z {z} mm outside the Z stroke")
-        if m.r_mm < r_max - ARRIVE_TOL_MM:
-            m = rig.move_to(pose_with(m, r_mm=r_max), speeds, config.move_timeout_s)
-        start = JointPose(z_mm=z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_max, psi_deg=STIFFNESS_PSI_DEG)
-        rig.move_to(start, speeds, config.move_timeout_s)
-        rig.bias_force()
-        clock.sleep_until(clock.now_s() + config.bias_settle_s)
-        fb = derive_feedback(rig.read(), gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s,
-                             config.ahrs_stale_s)
-        tared = gravity.tared_at(fb.axis_deg) if fb.axis_deg is not None else gravity
+        start = JointPose(z_mm=z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_spec.max, psi_deg=STIFFNESS_PSI_DEG)
+        tared = in_air.prepare(start, tare=True)
         controller = StiffnessController(z, config, robot, push_mm)
         rig.enter_csp()
-        end = run_cycles(rig, clock, config, supervisor, signals, tared, controller, LoopTimer(config.period_s),
-                         on_cycle=on_cycle, require_imaging=False)
+        end = run_cycles(rig, clock, config, robot, supervisor, signals, tared, controller,
+                         LoopTimer(config.period_s), on_cycle=on_cycle, require_imaging=False)
+    except Abort as ab:
+        return fail(ab.verdict.code or FaultCode.DEVICE_ERROR, ab.verdict.reason)
     except DeviceError as exc:
         rig.quick_stop()
         return fail(FaultCode.DEVICE_ERROR, f"device error: {exc}")
@@ -241,7 +217,9 @@ def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
     if dr <= 0:
         return fail(FaultCode.NO_CONTACT, f"no measurable push ({dr:.2f} mm)")
     try:
-        rig.move_to(pose_with(rig.read().joints or start, r_mm=r_max), speeds, config.move_timeout_s)
+        in_air.retract_r()
+    except Abort as ab:
+        return fail(ab.verdict.code or FaultCode.DEVICE_ERROR, ab.verdict.reason)
     except DeviceError as exc:
         rig.quick_stop()
         return fail(FaultCode.DEVICE_ERROR, f"device error lifting off: {exc}")

@@ -16,6 +16,8 @@ from typing import Any
 
 import zenoh
 
+from control_host.planner import PlanMethod
+from control_host.scan_job import FIT_METHODS, request_problems
 from sarcoscan.client import Connection, add_connection_arguments, require_hosts, resolve, session_for
 from sarcoscan.output import print_json
 from shared_schema import messages as m
@@ -45,16 +47,25 @@ def _theta_range(text: str) -> tuple[float, float]:
     return a, b
 
 
+REQUEST_DEFAULTS = m.ScanRequest(rig_id="", sender="", z_mm=())
+"""A request of the ScanRequest's own defaults: an option left out leaves its field at these (one place)."""
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = REQUEST_DEFAULTS
     add_connection_arguments(p)
     p.add_argument("--z", default="105.4", metavar="MM[,MM…]", help="Z of each slice (default 105.4)")
-    p.add_argument("--theta", default="45:127", metavar="A:B", help="θ range, degrees (default 45:127)")
-    p.add_argument("--dtheta", type=float, default=0.5, metavar="D", help="δθ, degrees (default 0.5)")
-    p.add_argument("--force", type=float, default=2.5, metavar="N", help="F_ref, newtons (default 2.5)")
-    p.add_argument("--speed", type=float, default=25.0, metavar="DEG_S", help="θ speed, °/s (default 25)")
-    p.add_argument("--arcs", default="1", metavar="N|auto")
-    p.add_argument("--fit-method", default="fast", choices=["fast", "paper"])
-    p.add_argument("--method", default="exact", choices=["exact", "paper"], help="planner")
+    p.add_argument("--theta", default=None, metavar="A:B",
+                   help=f"θ range, degrees (default {d.theta_from_deg:g}:{d.theta_to_deg:g})")
+    p.add_argument("--dtheta", type=float, default=None, metavar="D", help=f"δθ, degrees (default {d.dtheta_deg:g})")
+    p.add_argument("--force", type=float, default=None, metavar="N",
+                   help=f"F_ref, newtons (default {d.force_ref_n:g})")
+    p.add_argument("--speed", type=float, default=None, metavar="DEG_S",
+                   help=f"θ speed, °/s (default {d.theta_speed_deg_s:g})")
+    p.add_argument("--arcs", default=None, metavar="N|auto", help=f"arcs per slice (default {d.arcs})")
+    p.add_argument("--fit-method", default=None, choices=list(FIT_METHODS), help=f"default {d.fit_method}")
+    p.add_argument("--method", default=None, choices=[p.value for p in PlanMethod],
+                   help=f"planner (default {d.plan_method})")
     p.add_argument("--subject", default="", metavar="ID", help="pseudonymous subject id (no names)")
     p.add_argument("--sex", default="unknown", choices=["male", "female", "unknown"])
     p.add_argument("--json", action="store_true", help="print the scan summary as JSON")
@@ -83,12 +94,25 @@ class _Progress:
 
 
 def build_request(args: argparse.Namespace, rig_id: str) -> m.ScanRequest:
-    """The ScanRequest the arguments describe (InputError for malformed values)."""
-    a, b = _theta_range(args.theta)
-    return m.ScanRequest(rig_id=rig_id, sender="cli", z_mm=_floats(args.z, "--z"), theta_from_deg=a,
-                         theta_to_deg=b, dtheta_deg=args.dtheta, force_ref_n=args.force,
-                         theta_speed_deg_s=args.speed, arcs=args.arcs, fit_method=args.fit_method,
-                         plan_method=args.method, subject_id=args.subject, sex=m.Sex(args.sex))
+    """The ScanRequest the arguments describe; options left out keep the request's defaults.
+
+    Raises InputError for malformed values and for a request no rig would run (the control host
+    checks it again against its own strokes and force limits).
+    """
+    given: dict[str, Any] = {}
+    if args.theta is not None:
+        given["theta_from_deg"], given["theta_to_deg"] = _theta_range(args.theta)
+    for option, name in (("dtheta", "dtheta_deg"), ("force", "force_ref_n"), ("speed", "theta_speed_deg_s"),
+                         ("arcs", "arcs"), ("fit_method", "fit_method"), ("method", "plan_method")):
+        value = getattr(args, option)
+        if value is not None:
+            given[name] = value
+    req = m.ScanRequest(rig_id=rig_id, sender="cli", z_mm=_floats(args.z, "--z"), subject_id=args.subject,
+                        sex=m.Sex(args.sex), **given)
+    problems = request_problems(req)
+    if problems:
+        raise InputError("scan rejected: " + "; ".join(problems))
+    return req
 
 
 def execute_scan(session: zenoh.Session, conn: Connection, req: m.ScanRequest,

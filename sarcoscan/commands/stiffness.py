@@ -11,12 +11,14 @@ from shared_schema import messages as m
 from shared_schema.node import call
 
 TIMEOUT_S = 120.0
+_PUSH_DEFAULT_MM = m.StiffnessRequest(rig_id="", sender="").push_mm   # the request's own default, mm
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_connection_arguments(p)
     p.add_argument("--z", type=float, default=None, metavar="MM", help="Z of the push (default: where Z is)")
-    p.add_argument("--push", type=float, default=10.0, metavar="MM", help="push depth (paper: 10 mm)")
+    p.add_argument("--push", type=float, default=None, metavar="MM",
+                   help=f"push depth (default {_PUSH_DEFAULT_MM:g} mm, the paper's)")
     p.add_argument("--json", action="store_true")
 
 
@@ -25,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     with session_for(conn) as session:
         require_hosts(session, conn, ("control",))
         res = call(session, conn.keys.stiffness,
-                   m.StiffnessRequest(rig_id=conn.rig_id, sender="cli", z_mm=args.z, push_mm=args.push),
+                   m.StiffnessRequest(rig_id=conn.rig_id, sender="cli", z_mm=args.z,
+                                      **({} if args.push is None else {"push_mm": args.push})),
                    m.StiffnessResult, TIMEOUT_S)
     out = {"stiffness_n_per_mm": res.stiffness_n_per_mm, "force_initial_n": res.force_initial_n,
            "force_final_n": res.force_final_n, "push_mm": res.push_mm, "ok": res.ok, "reason": res.reason}

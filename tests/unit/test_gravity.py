@@ -21,7 +21,7 @@ from control_host.calibration import (
 )
 from control_host.clock import ManualClock
 from control_host.config import ControlConfig, HomingMode, load_control_config
-from control_host.gravity import STANDARD_GRAVITY_M_S2, GravityModel, derive_feedback
+from control_host.gravity import STANDARD_GRAVITY_M_S2, FeedbackModel, GravityModel
 from control_host.rig_io import Measurements
 from shared_schema.errors import ConfigError, InputError
 from shared_schema.messages import JointPose
@@ -127,15 +127,18 @@ def _meas(ft_age_s: float, ahrs_age_s: float, roll_deg: float = -5.0) -> Measure
 
 def test_feedback_takes_psi_from_the_ahrs_and_drops_stale_streams() -> None:
     model = GravityModel(0.15)
-    fb = derive_feedback(_meas(0.001, 0.005), model, 2, 1.0, 0.060, 0.100)
+    feedback = FeedbackModel.from_config(ControlConfig(), model)     # F/T z, +1, stale at 60 ms / 100 ms
+    fb = feedback.derive(_meas(0.001, 0.005))
     assert fb.psi_ahrs_deg == pytest.approx(-5.0 + 90.0 - 80.0)   # roll + 90 − θ
     assert fb.axis_deg == pytest.approx(85.0)                     # the AHRS's tilt, not the encoders' 84°
     assert fb.force_comp_n == pytest.approx(model.compensate(1.0, 85.0))
-    stale = derive_feedback(_meas(0.061, 0.101), model, 2, 1.0, 0.060, 0.100)
+    stale = feedback.derive(_meas(0.061, 0.101))
     assert stale.force_comp_n is None and stale.force_axial_n is None and stale.psi_ahrs_deg is None
     assert stale.axis_deg == pytest.approx(84.0)                  # falls back to θ + ψ of the encoders
-    flipped = derive_feedback(_meas(0.001, 0.005), model, 2, -1.0, 0.060, 0.100)
+    flipped = FeedbackModel.from_config(ControlConfig(ft_axis_sign=-1.0), model).derive(_meas(0.001, 0.005))
     assert flipped.force_axial_n == -1.0
+    tared = feedback.tared_at(85.0)
+    assert tared.gravity == model.tared_at(85.0) and tared.ft_stale_s == feedback.ft_stale_s
 
 
 def test_control_config_loads_a_control_table_and_validates(tmp_path: Path) -> None:

@@ -1,0 +1,174 @@
+"""Preparing in air, shared by the scan sequencer and the stiffness routine.
+
+With the probe off the skin the rig moves in profile position, and the safety supervisor is
+consulted before anything moves and between moves: refuse before anything moved, then home if
+the drives ask for it, retract r, move Z, carry θ and ψ with r retracted, lower to the stand-off
+last, tare the F/T sensor there and derive the tared feedback model the approach starts with.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NoReturn
+
+from control_host.clock import Clock
+from control_host.config import ControlConfig, HomingMode
+from control_host.gravity import FeedbackModel
+from control_host.rig_io import JointSpeeds, Measurements, RigIO, pose_with
+from control_host.safety import (
+    GO_HOME_AFTER,
+    ExternalSignals,
+    FaultCode,
+    SafetyAction,
+    SafetySupervisor,
+    Verdict,
+    outside_limits,
+)
+from shared_schema.messages import JointPose, ScanPhase
+from shared_schema.robot import Robot
+
+RETRACTED_TOL_MM = 0.5            # r this close to its maximum counts as retracted
+
+
+class Abort(Exception):
+    """End the routine now with ``verdict``; the rig has been handled and is in ``end_state``
+    ("not moved", "home", "quick-stopped", "retracted, quick-stopped")."""
+
+    def __init__(self, verdict: Verdict, end_state: str) -> None:
+        super().__init__(verdict.reason)
+        self.verdict = verdict
+        self.end_state = end_state
+
+
+class InAir:
+    """Profile-position moves with the probe in air, each target limit-checked, the supervisor
+    consulted between them.
+
+    A trip in air ends the routine (raises :class:`Abort`): after a trip in ``go_home_after``
+    the rig goes home (the rig is whole), after any other it is quick-stopped where it is.
+    ``on_homing`` runs before the rig goes home (the scan's HOMING status).
+    """
+
+    def __init__(self, rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
+                 supervisor: SafetySupervisor, signals: ExternalSignals, feedback: FeedbackModel, *,
+                 require_imaging: bool = True, go_home_after: frozenset[FaultCode] = GO_HOME_AFTER,
+                 on_homing: Callable[[], None] | None = None) -> None:
+        self._rig = rig
+        self._clock = clock
+        self._cfg = config
+        self._robot = robot
+        self._supervisor = supervisor
+        self._signals = signals
+        self.feedback = feedback
+        self._require_imaging = require_imaging
+        self._go_home_after = go_home_after
+        self._on_homing = on_homing
+        self._speeds = JointSpeeds(config.move_z_speed_mm_s, config.move_theta_speed_deg_s,
+                                   config.move_r_speed_mm_s, config.move_psi_speed_deg_s)
+
+    def _verdict(self) -> tuple[Measurements, Verdict]:
+        meas = self._rig.read()
+        verdict = self._supervisor.check(self._clock.now_s(), meas, self.feedback.derive(meas),
+                                         self._signals.snapshot(), require_enabled=False,
+                                         require_imaging=self._require_imaging)
+        return meas, verdict
+
+    def preflight(self) -> Measurements:
+        """Before anything moves: refuse on a trip (only a quick-stop verdict stops the drives) or
+        without joint positions; returns the measurements."""
+        meas, verdict = self._verdict()
+        if verdict.tripped:
+            if verdict.action is SafetyAction.QUICK_STOP:
+                self._rig.quick_stop()
+            raise Abort(verdict, "not moved")
+        if meas.joints is None:
+            raise Abort(Verdict(SafetyAction.NONE, FaultCode.NO_POSITIONS, "no joint positions from the drives",
+                                self._clock.now_s()), "not moved")
+        return meas
+
+    def check(self) -> None:
+        """Between moves: on a trip, go home or quick-stop (see the class) and raise :class:`Abort`."""
+        _, verdict = self._verdict()
+        if verdict.tripped:
+            self.end(verdict)
+
+    def end(self, verdict: Verdict) -> NoReturn:
+        """End in air after ``verdict``: home if the rig is whole, else a quick stop; raises :class:`Abort`."""
+        if verdict.action is SafetyAction.QUICK_STOP or verdict.code not in self._go_home_after:
+            self._rig.quick_stop()
+            raise Abort(verdict, "quick-stopped")
+        self.go_home()
+        raise Abort(verdict, "home")
+
+    def measured(self) -> JointPose:
+        """The measured joints; without them nothing can move safely (quick-stop verdict, :class:`Abort`)."""
+        joints = self._rig.read().joints
+        if joints is None:
+            raise Abort(Verdict(SafetyAction.QUICK_STOP, FaultCode.NO_POSITIONS, "no joint positions from the drives",
+                                self._clock.now_s()), "not moved")
+        return joints
+
+    def move(self, pose: JointPose) -> JointPose:
+        """Profile-position move to ``pose``; a target outside the limits is never sent (quick stop,
+        :class:`Abort`). Returns the measured pose on arrival."""
+        problems = outside_limits(pose, self._robot)
+        if problems:
+            verdict = self._supervisor.trip(self._clock.now_s(), SafetyAction.QUICK_STOP, FaultCode.COMMAND_LIMIT,
+                                            "move target outside limits: " + "; ".join(problems))
+            self._rig.quick_stop()
+            raise Abort(verdict, "quick-stopped")
+        return self._rig.move_to(pose, self._speeds, self._cfg.move_timeout_s)
+
+    def retract_r(self) -> JointPose:
+        """r fully retracted (moved there unless it already is); returns the measured pose."""
+        m = self.measured()
+        r_max = self._robot.joint("r").max
+        if m.r_mm < r_max - RETRACTED_TOL_MM:
+            m = self.move(pose_with(m, r_mm=r_max))
+        return m
+
+    def go_home(self) -> None:
+        """r retracted first, then every joint to its home position."""
+        if self._on_homing is not None:
+            self._on_homing()
+        self.retract_r()
+        home = JointPose(z_mm=self._robot.joint("z").home, theta_deg=self._robot.joint("theta").home,
+                         r_mm=self._robot.joint("r").home, psi_deg=self._robot.joint("psi").home)
+        self.move(home)
+
+    def home_if_needed(self) -> None:
+        """Reference the drives as the config's ``homing`` says, retract r and check."""
+        mode = self._cfg.homing
+        if mode is HomingMode.ALWAYS or (mode is HomingMode.IF_INVALID and not self._rig.read().positions_valid):
+            self._rig.home(self._cfg.homing_timeout_s)
+        self.retract_r()
+        self.check()
+
+    def prepare(self, standoff: JointPose, tare: bool,
+                on_phase: Callable[[ScanPhase], None] | None = None) -> FeedbackModel:
+        """Bring the probe to ``standoff`` in air: r retracted, Z, then θ and ψ with r retracted,
+        then r lowered to the stand-off; tare there (if ``tare``), check. Returns the feedback
+        model to start CSP with (tared at the probe axis angle measured after the tare).
+
+        ``on_phase`` hears MOVING_Z and POSITIONING as each begins.
+        """
+        if on_phase is not None:
+            on_phase(ScanPhase.MOVING_Z)
+        m = self.retract_r()
+        self.move(pose_with(m, z_mm=standoff.z_mm))
+        self.check()
+        if on_phase is not None:
+            on_phase(ScanPhase.POSITIONING)
+        r_max = self._robot.joint("r").max
+        self.move(pose_with(standoff, r_mm=r_max))   # θ and ψ first, in air
+        if standoff.r_mm < r_max:
+            self.move(standoff)
+        feedback = self.feedback
+        if tare:
+            self._rig.bias_force()
+            self._clock.sleep_until(self._clock.now_s() + self._cfg.bias_settle_s)
+            axis_deg = feedback.derive(self._rig.read()).axis_deg
+            if axis_deg is not None:
+                feedback = feedback.tared_at(axis_deg)
+        self.check()
+        return feedback

@@ -1,0 +1,92 @@
+"""Loop timing: absolute deadlines t₀ + k·T, with period, lateness and overrun statistics.
+
+Absolute deadlines keep the mean rate exact whatever each cycle costs; after an overrun the
+missed slots are skipped, not caught up (docs/library-notes.md §4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LoopStats:
+    """Loop timing summary (periods between wakes; overruns = woke after the next deadline)."""
+
+    rate_hz: float
+    n_cycles: int
+    period_mean_ms: float
+    period_p99_ms: float
+    period_max_ms: float
+    late_p99_ms: float
+    overruns: int
+
+
+class LoopTimer:
+    """Absolute deadlines t0 + k·T; measures period, lateness and overruns (skipping missed slots)."""
+
+    def __init__(self, period_s: float) -> None:
+        self._period_s = period_s
+        self._t0 = 0.0
+        self._k = 0
+        self._last_wake: float | None = None
+        self._periods: list[float] = []
+        self._late: list[float] = []
+        self._overruns = 0
+        self._cycles = 0
+
+    @property
+    def period_s(self) -> float:
+        """Nominal period, s."""
+        return self._period_s
+
+    @property
+    def overruns(self) -> int:
+        """Cycles that woke after the following deadline."""
+        return self._overruns
+
+    @property
+    def last_period_s(self) -> float:
+        """The most recent measured period, s (nominal before the second cycle)."""
+        return self._periods[-1] if self._periods else self._period_s
+
+    def start(self, t_s: float) -> None:
+        """Begin a run of cycles at ``t_s`` (s); statistics carry over between runs."""
+        self._t0 = t_s
+        self._k = 0
+        self._last_wake = None
+
+    @property
+    def deadline_s(self) -> float:
+        """The current cycle's deadline, s."""
+        return self._t0 + self._k * self._period_s
+
+    def wake(self, t_s: float) -> None:
+        """Record a wake at ``t_s`` (s) for the current deadline."""
+        late = t_s - self.deadline_s
+        self._late.append(late)
+        if late > self._period_s:
+            self._overruns += 1
+            self._k = math.floor((t_s - self._t0) / self._period_s)  # skip missed slots
+        if self._last_wake is not None:
+            self._periods.append(t_s - self._last_wake)
+        self._last_wake = t_s
+        self._cycles += 1
+
+    def advance(self) -> float:
+        """Move to the next deadline and return it, s."""
+        self._k += 1
+        return self.deadline_s
+
+    def stats(self) -> LoopStats:
+        """The summary so far."""
+        periods = np.array(self._periods) if self._periods else np.array([self._period_s])
+        late = np.array(self._late) if self._late else np.array([0.0])
+        return LoopStats(rate_hz=1.0 / self._period_s, n_cycles=self._cycles,
+                         period_mean_ms=float(np.mean(periods) * 1e3),
+                         period_p99_ms=float(np.percentile(periods, 99) * 1e3),
+                         period_max_ms=float(np.max(periods) * 1e3),
+                         late_p99_ms=float(np.percentile(late, 99) * 1e3), overruns=self._overruns)

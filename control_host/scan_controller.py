@@ -1,0 +1,261 @@
+"""The scan controller of Fig. 11: approach, settle, sweep and lift off along one plan at one Z.
+
+Per cycle (docs/control.md): θ advances along the plan at the sweep speed (linear interpolation
+between planned poses, so any loop rate works); r = planned r − correction, the correction a PI on
+(F_ref − F_r) with anti-windup, bounded and rate-limited (a positive correction pushes into the
+tissue: pushing is decreasing r); ψ = planned ψ − the cable offset seen by the AHRS (ψ_ahrs −
+ψ_encoder, low-pass filtered and bounded), which makes the true roll follow the plan. Before the
+sweep the probe approaches from the stand-off at a limited speed until F_r ≥ F_ref and settles;
+after it, it lifts off. A safety trip is the runner's business: it retracts from
+:meth:`ScanController.retract_from`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from control_host.config import ControlConfig
+from control_host.cycle import (
+    ARRIVE_TOL_MM,
+    MAX_STEP_DT_S,
+    MAX_STEP_PERIODS,
+    Command,
+    ControlPhase,
+    Failure,
+    RetractFrom,
+    clamp,
+)
+from control_host.gravity import Feedback
+from control_host.plan_track import PlanTrack
+from control_host.rig_io import Measurements
+from control_host.safety import FaultCode
+from shared_schema.messages import JointPose
+from shared_schema.robot import Robot
+
+THETA_ARRIVE_TOL_DEG = 0.3        # measured θ this close to the sweep end ends the sweep
+SWEEP_END_WAIT_S = 0.5            # … or this long after the command reached the end
+
+
+@dataclass
+class SweepStats:
+    """Samples over the sweep: F_r (N), ψ tracking error ψ_ahrs − ψ_plan(θ measured) (deg), θ (deg).
+
+    ``n_steps``: planned poses the commanded θ has reached (all of them for a full sweep);
+    ``n_cycles``: control cycles spent sweeping.
+    """
+
+    force_n: list[float] = field(default_factory=list)
+    psi_error_deg: list[float] = field(default_factory=list)
+    theta_first_deg: float | None = None
+    theta_last_deg: float | None = None
+    n_steps: int = 0
+    n_cycles: int = 0
+
+
+class ScanController:
+    """Approach, settle, sweep and lift off along ``track`` at ``z_mm`` (mm), holding ``force_ref_n``
+    (N), sweeping at ``theta_speed_deg_s`` (deg/s), starting ``standoff_mm`` (mm) above the first pose."""
+
+    def __init__(self, track: PlanTrack, z_mm: float, config: ControlConfig, robot: Robot, force_ref_n: float,
+                 theta_speed_deg_s: float, standoff_mm: float) -> None:
+        self._cfg = config
+        self._robot = robot
+        self._track = track
+        self._z_mm = z_mm
+        self._force_ref_n = force_ref_n
+        self._speed = theta_speed_deg_s
+        self._theta_accel = robot.joint("theta").max_accel
+        self._standoff = standoff_mm
+        self._phase = ControlPhase.APPROACH
+        self._theta = self._track.theta_start_deg
+        self._theta_v = 0.0
+        self._corr: float | None = None
+        self._corr_start = 0.0
+        self._integ = 0.0
+        self._psi_off = 0.0
+        self._last_t: float | None = None
+        self._phase_t = 0.0
+        self._in_band_since: float | None = None
+        self._end_reached_t: float | None = None
+        self._failure: Failure | None = None
+        self._last_pose: JointPose | None = None
+        self.stats = SweepStats()
+
+    # -- state
+    @property
+    def phase(self) -> ControlPhase:
+        """The current phase."""
+        return self._phase
+
+    @property
+    def failure(self) -> Failure | None:
+        """Why the controller gave up (no contact, no settle), if it did."""
+        return self._failure
+
+    @property
+    def force_ref_n(self) -> float:
+        """F_ref, N."""
+        return self._force_ref_n
+
+    def planned_at(self, theta_deg: float) -> JointPose:
+        """The planned pose at ``theta_deg`` (deg; no corrections)."""
+        r, psi = self._track.at(theta_deg)
+        return JointPose(z_mm=self._z_mm, theta_deg=theta_deg, r_mm=r, psi_deg=psi)
+
+    def standoff_pose(self) -> JointPose:
+        """The first planned pose lifted by the stand-off along r (where the approach starts)."""
+        p = self.planned_at(self._track.theta_start_deg)
+        return JointPose(z_mm=p.z_mm, theta_deg=p.theta_deg, r_mm=p.r_mm + self._standoff, psi_deg=p.psi_deg)
+
+    def progress(self) -> float:
+        """Fraction of the θ range swept, 0..1."""
+        span = abs(self._track.theta_end_deg - self._track.theta_start_deg)
+        return 1.0 if span == 0 else clamp(abs(self._theta - self._track.theta_start_deg) / span, 0.0, 1.0)
+
+    def retract_from(self) -> RetractFrom:
+        """A safety retract holds θ where the sweep is and goes back to the stand-off above its plan."""
+        planned = self.planned_at(self._theta)
+        return RetractFrom(hold=self._last_pose or self.standoff_pose(), r_goal_mm=planned.r_mm + self._standoff,
+                           planned=planned, progress=self.progress())
+
+    # -- control
+    def _fail(self, t_s: float, code: FaultCode, reason: str) -> None:
+        self._failure = Failure(code, reason)
+        self._enter(ControlPhase.LIFT_OFF, t_s)
+
+    def _enter(self, phase: ControlPhase, t_s: float) -> None:
+        self._phase = phase
+        self._phase_t = t_s
+
+    def _update_psi_offset(self, dt_s: float, meas: Measurements, fb: Feedback) -> None:
+        # The AHRS sees the roll frame; the encoder sees the motor. Their difference is the cable
+        # offset; comparing AHRS to encoder (not to the plan) keeps servo lag out of the estimate.
+        if fb.psi_ahrs_deg is None or meas.joints is None:
+            return
+        err = fb.psi_ahrs_deg - meas.joints.psi_deg
+        gain = min(1.0, dt_s / self._cfg.psi_correction_time_constant_s)
+        lim = self._cfg.psi_correction_limit_deg
+        self._psi_off = clamp(self._psi_off + gain * (err - self._psi_off), -lim, lim)
+
+    def _force_pi(self, dt_s: float, force_n: float | None) -> None:
+        assert self._corr is not None
+        if force_n is None:
+            return  # hold: the supervisor retracts on a stale F/T stream
+        cfg = self._cfg
+        err = self._force_ref_n - force_n
+        u = cfg.force_kp_mm_per_n * err + self._integ + cfg.force_ki_mm_per_n_s * err * dt_s
+        lim = cfg.force_correction_limit_mm
+        step_max = cfg.force_correction_rate_mm_s * dt_s
+        new = self._corr + clamp(clamp(u, -lim, lim) - self._corr, -step_max, step_max)
+        if new == u:
+            self._integ += cfg.force_ki_mm_per_n_s * err * dt_s
+        else:
+            self._integ = new - cfg.force_kp_mm_per_n * err  # back-calculation anti-windup
+        self._corr = new
+
+    def _advance_theta(self, dt_s: float) -> None:
+        remaining = abs(self._track.theta_end_deg - self._theta)
+        v_brake = math.sqrt(2.0 * self._theta_accel * remaining)
+        self._theta_v = min(self._speed, self._theta_v + self._theta_accel * dt_s, v_brake)
+        step = min(remaining, self._theta_v * dt_s)
+        self._theta += self._track.direction * step
+        if remaining - step <= 1e-9:
+            self._theta = self._track.theta_end_deg
+
+    def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
+        """One control cycle at loop time ``t_s`` (s) → the set-point to send."""
+        cfg = self._cfg
+        dt = cfg.period_s if self._last_t is None else clamp(t_s - self._last_t, 0.0, MAX_STEP_DT_S)
+        first = self._last_t is None
+        self._last_t = t_s
+        planned = self.planned_at(self._theta)
+        if self._corr is None:
+            r_now = meas.joints.r_mm if meas.joints is not None else planned.r_mm + self._standoff
+            self._corr = self._corr_start = planned.r_mm - r_now
+        if first:
+            self._phase_t = t_s
+        self._update_psi_offset(dt, meas, feedback)
+        force = feedback.force_comp_n
+        # toward the skin or along it: after a stall, do not jump (a CSP step is a jerk to the drive)
+        dt = min(dt, MAX_STEP_PERIODS * cfg.period_s)
+
+        if self._phase is ControlPhase.APPROACH:
+            self._approach(t_s, dt, force)
+        elif self._phase is ControlPhase.SETTLE:
+            self._force_pi(dt, force)
+            self._settle(t_s, force)
+        elif self._phase is ControlPhase.SWEEP:
+            self._advance_theta(dt)
+            planned = self.planned_at(self._theta)
+            self._force_pi(dt, force)
+            self._record(meas, feedback)
+            self._check_sweep_end(t_s, meas)
+        elif self._phase is ControlPhase.LIFT_OFF:
+            self._corr -= cfg.retract_speed_mm_s * dt
+            r_goal = min(self._robot.joint("r").max, planned.r_mm + self._standoff)
+            if planned.r_mm - self._corr >= r_goal:
+                self._corr = planned.r_mm - r_goal
+                if meas.joints is not None and meas.joints.r_mm >= r_goal - ARRIVE_TOL_MM:
+                    self._phase = ControlPhase.DONE
+        pose = JointPose(z_mm=self._z_mm, theta_deg=self._theta, r_mm=planned.r_mm - self._corr,
+                         psi_deg=planned.psi_deg - self._psi_off)
+        self._last_pose = pose
+        return Command(pose, planned, self._phase, self._corr, self._psi_off, self.progress(),
+                       done=self._phase is ControlPhase.DONE)
+
+    def _approach(self, t_s: float, dt_s: float, force: float | None) -> None:
+        assert self._corr is not None
+        cfg = self._cfg
+        if force is None:
+            return
+        if force >= self._force_ref_n:
+            # bumpless hand-over to the PI: the integrator takes the correction reached
+            self._integ = self._corr - cfg.force_kp_mm_per_n * (self._force_ref_n - force)
+            self._enter(ControlPhase.SETTLE, t_s)
+            self._in_band_since = None
+            return
+        speed = cfg.approach_speed_mm_s if force < cfg.force_contact_n else cfg.approach_contact_speed_mm_s
+        self._corr += speed * dt_s
+        travelled = self._corr - self._corr_start
+        if travelled > self._standoff + cfg.approach_max_travel_mm or self._corr > cfg.force_correction_limit_mm:
+            self._fail(t_s, FaultCode.NO_CONTACT,
+                       f"no contact after {travelled:.1f} mm of approach (F_r {force:.2f} N): "
+                       "is the thigh where the arcs say?")
+
+    def _settle(self, t_s: float, force: float | None) -> None:
+        cfg = self._cfg
+        if force is not None and abs(force - self._force_ref_n) <= cfg.settle_tolerance_n:
+            if self._in_band_since is None:
+                self._in_band_since = t_s
+            if t_s - self._in_band_since >= cfg.settle_s:
+                self._enter(ControlPhase.SWEEP, t_s)
+                return
+        else:
+            self._in_band_since = None
+        if t_s - self._phase_t > cfg.settle_timeout_s:
+            self._fail(t_s, FaultCode.SETTLE_TIMEOUT,
+                       f"force did not settle within {cfg.settle_tolerance_n} N of F_ref in {cfg.settle_timeout_s} s")
+
+    def _record(self, meas: Measurements, fb: Feedback) -> None:
+        st = self.stats
+        st.n_cycles += 1
+        st.n_steps = self._track.poses_reached(self._theta)
+        if fb.force_comp_n is not None:
+            st.force_n.append(fb.force_comp_n)
+        if meas.joints is not None:
+            if st.theta_first_deg is None:
+                st.theta_first_deg = meas.joints.theta_deg
+            st.theta_last_deg = meas.joints.theta_deg
+            if fb.psi_ahrs_deg is not None:
+                _, psi_plan = self._track.at(meas.joints.theta_deg)
+                st.psi_error_deg.append(fb.psi_ahrs_deg - psi_plan)
+
+    def _check_sweep_end(self, t_s: float, meas: Measurements) -> None:
+        if self._theta != self._track.theta_end_deg:
+            return
+        if self._end_reached_t is None:
+            self._end_reached_t = t_s
+        arrived = meas.joints is not None and abs(meas.joints.theta_deg - self._theta) <= THETA_ARRIVE_TOL_DEG
+        if arrived or t_s - self._end_reached_t >= SWEEP_END_WAIT_S:
+            self._enter(ControlPhase.LIFT_OFF, t_s)

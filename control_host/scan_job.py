@@ -1,0 +1,169 @@
+"""A scan request resolved, validated and planned — once, before anything moves.
+
+:func:`request_problems` holds the rules a request must meet whatever the rig (the CLI checks
+them before it sends); :func:`resolve_scan` adds the rig's (strokes, force limits) and gives the
+:class:`ScanSpec` the control host runs; :func:`plan_scan` obtains the arcs and the plan of
+every slice, checks each planned pose and the room for the stand-off, and gives the
+:class:`PlannedScan` the sequencer runs. A slice whose arcs or plan fail rejects the whole
+scan while the rig is still.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from control_host.config import ControlConfig
+from control_host.plan_track import PlanLike, PlanTrack
+from control_host.planner import PlanMethod
+from control_host.safety import FaultCode, outside_limits
+from shared_schema.errors import InputError, SarcoscanError
+from shared_schema.messages import Arc, JointPose, ScanRequest
+from shared_schema.robot import Robot
+
+MAX_DTHETA_DEG = 5.0
+MAX_THETA_SPEED_DEG_S = 60.0
+MIN_STANDOFF_MM = 1.0             # less room than this above the first pose: reject the plan
+FIT_METHODS = ("fast", "paper")
+
+ArcSource = Callable[[float], tuple[Arc, ...]]
+"""z (mm) → the fitted arcs of the thigh surface at that Z (the imaging host's arcfit, or given)."""
+
+Planner = Callable[[tuple[Arc, ...], float, float, float], PlanLike]
+"""(arcs, θ from deg, θ to deg, δθ deg) → a plan (``plan_sweep`` with method and robot bound)."""
+
+
+class RequestRejected(InputError):
+    """A scan request the control host will not run; ``reasons`` says why, one line each."""
+
+    def __init__(self, reasons: list[str]) -> None:
+        super().__init__("; ".join(reasons))
+        self.reasons = tuple(reasons)
+
+
+class PlanRejected(SarcoscanError):
+    """A slice's arcs or plan failed (``code``: ARCS_UNAVAILABLE or PLAN_REJECTED)."""
+
+    def __init__(self, code: FaultCode, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class ScanSpec:
+    """A validated scan: slices at ``z_mm`` (mm) in order, θ range and step (deg), F_ref (N), θ speed
+    (deg/s), and how to fit and plan."""
+
+    z_mm: tuple[float, ...]
+    theta_from_deg: float
+    theta_to_deg: float
+    dtheta_deg: float
+    force_ref_n: float
+    theta_speed_deg_s: float
+    plan_method: PlanMethod
+    fit_method: str
+    arcs: str
+
+
+@dataclass(frozen=True)
+class SlicePlan:
+    """One slice, planned: its index, Z (mm), the arcs it was planned on, the plan as the loop
+    follows it and the stand-off (mm) the approach starts from."""
+
+    index: int
+    z_mm: float
+    arcs: tuple[Arc, ...]
+    track: PlanTrack
+    standoff_mm: float
+
+    @property
+    def n_poses(self) -> int:
+        """Planned poses in the sweep."""
+        return self.track.n_poses
+
+
+@dataclass(frozen=True)
+class PlannedScan:
+    """A scan ready to run: the spec and one plan per slice, in order."""
+
+    spec: ScanSpec
+    slices: tuple[SlicePlan, ...]
+
+
+def request_problems(req: ScanRequest) -> list[str]:
+    """What is wrong with ``req`` whatever the rig (empty: nothing)."""
+    reasons: list[str] = []
+    if not req.z_mm:
+        reasons.append("no Z slice requested")
+    values = (*req.z_mm, req.theta_from_deg, req.theta_to_deg, req.dtheta_deg, req.force_ref_n,
+              req.theta_speed_deg_s)
+    if not all(math.isfinite(v) for v in values):
+        reasons.append("scan values must be finite numbers")
+    if req.theta_from_deg == req.theta_to_deg:
+        reasons.append("the θ range is empty")
+    if not 0 < req.dtheta_deg <= MAX_DTHETA_DEG:
+        reasons.append(f"δθ {req.dtheta_deg:g}° must be in (0, {MAX_DTHETA_DEG:g}]°")
+    if not 0 < req.theta_speed_deg_s <= MAX_THETA_SPEED_DEG_S:
+        reasons.append(f"θ speed {req.theta_speed_deg_s:g}°/s must be in (0, {MAX_THETA_SPEED_DEG_S:g}]°/s")
+    if req.plan_method not in [p.value for p in PlanMethod]:
+        reasons.append(f"unknown plan method {req.plan_method!r}")
+    if req.fit_method not in FIT_METHODS:
+        reasons.append(f"unknown fit method {req.fit_method!r}")
+    if req.arcs != "auto" and not (req.arcs.isdigit() and int(req.arcs) >= 1):
+        reasons.append(f"arcs must be a count >= 1 or 'auto', got {req.arcs!r}")
+    return reasons
+
+
+def resolve_scan(req: ScanRequest, config: ControlConfig, robot: Robot) -> ScanSpec:
+    """The spec of ``req`` on this rig; raises :class:`RequestRejected` with every reason."""
+    reasons = request_problems(req)
+    z, th = robot.joint("z"), robot.joint("theta")
+    for zv in req.z_mm:
+        if not z.contains(zv):
+            reasons.append(f"Z {zv:g} mm is outside the stroke [{z.min:g}, {z.max:g}] mm")
+    for name, value in (("θ from", req.theta_from_deg), ("θ to", req.theta_to_deg)):
+        if not th.contains(value):
+            reasons.append(f"{name} {value:g}° is outside the θ limits [{th.min:g}, {th.max:g}]°")
+    if not config.force_contact_n < req.force_ref_n < config.force_limit_n:
+        reasons.append(f"F_ref {req.force_ref_n:g} N must lie in ({config.force_contact_n:g}, "
+                       f"{config.force_limit_n:g}) N (the force limit)")
+    if reasons:
+        raise RequestRejected(reasons)
+    return ScanSpec(z_mm=req.z_mm, theta_from_deg=req.theta_from_deg, theta_to_deg=req.theta_to_deg,
+                    dtheta_deg=req.dtheta_deg, force_ref_n=req.force_ref_n,
+                    theta_speed_deg_s=req.theta_speed_deg_s, plan_method=PlanMethod(req.plan_method),
+                    fit_method=req.fit_method, arcs=req.arcs)
+
+
+def plan_scan(spec: ScanSpec, arc_source: ArcSource, planner: Planner, config: ControlConfig,
+              robot: Robot) -> PlannedScan:
+    """Arcs and a checked plan for every slice of ``spec``; raises :class:`PlanRejected` for the first
+    slice that fails (its index and Z in the reason)."""
+    return PlannedScan(spec, tuple(_plan_slice(i, z, spec, arc_source, planner, config, robot)
+                                   for i, z in enumerate(spec.z_mm)))
+
+
+def _plan_slice(i: int, z: float, spec: ScanSpec, arc_source: ArcSource, planner: Planner, config: ControlConfig,
+                robot: Robot) -> SlicePlan:
+    try:
+        arcs = arc_source(z)
+    except SarcoscanError as exc:
+        raise PlanRejected(FaultCode.ARCS_UNAVAILABLE, f"slice {i} (Z {z:g} mm): no arcs: {exc}") from exc
+    r_max = robot.joint("r").max
+    try:
+        plan = planner(arcs, spec.theta_from_deg, spec.theta_to_deg, spec.dtheta_deg)
+        track = PlanTrack.from_plan(plan)
+        first_r_mm = float(track.r_mm[0])
+        standoff = min(config.standoff_mm, r_max - first_r_mm)
+        if standoff < MIN_STANDOFF_MM:
+            raise InputError(f"first pose r {first_r_mm:.1f} mm leaves no stand-off below r max {r_max:g} mm")
+        for pose in plan.poses:
+            problems = outside_limits(JointPose(z_mm=z, theta_deg=pose.theta_deg, r_mm=pose.r_mm,
+                                                psi_deg=pose.psi_deg), robot)
+            if problems:
+                raise InputError("planned pose outside limits: " + "; ".join(problems))
+    except SarcoscanError as exc:
+        raise PlanRejected(FaultCode.PLAN_REJECTED, f"slice {i} (Z {z:g} mm): plan rejected: {exc}") from exc
+    return SlicePlan(i, z, arcs, track, standoff)
