@@ -2,31 +2,31 @@
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import itertools
 import statistics
+import sys
 from dataclasses import dataclass, field
 
 import pytest
 
 from control_host.clock import ManualClock, MonotonicClock, set_timer_slack_ns
 from control_host.config import ControlConfig
-from control_host.gravity import GravityModel
-from control_host.loop import (
-    ControlPhase,
-    CycleEnd,
-    CycleReport,
-    LoopTimer,
-    PlanTrack,
-    ScanController,
-    run_cycles,
-)
+from control_host.cycle import ControlPhase
+from control_host.gravity import FeedbackModel, GravityModel
+from control_host.loop_timer import LoopTimer
+from control_host.plan_track import PlanTrack
 from control_host.rig_io import JointSpeeds, pose_with
+from control_host.runner import CycleEnd, CycleReport, run_cycles
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
+from control_host.scan_controller import ScanController
 from shared_schema.errors import PlanningError
 from shared_schema.robot import load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_plan
 
 ROBOT = load_robot()
+PR_GET_TIMERSLACK = 30        # linux/prctl.h
 SPEEDS = JointSpeeds(10.0, 10.0, 10.0, 10.0)
 # a plant a little unlike the controller's model: heavier probe, noisier sensor, slower joints
 REALISTIC = PlantParams(probe_mass_kg=0.16, ft_noise_n=0.01, lag_s=0.03, cable_offset_deg=1.0)
@@ -55,12 +55,13 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
     clock = ManualClock()
     plant = Plant(clock, ROBOT, params)
     plan = plan or phantom_plan()
-    ctl = ScanController(plan, 105.4, config, ROBOT)
+    ctl = ScanController(PlanTrack.from_plan(plan), 105.4, config, ROBOT, config.force_ref_n,
+                         config.theta_speed_deg_s, config.standoff_mm)
     start = ctl.standoff_pose()
     plant.move_to(pose_with(start, r_mm=ROBOT.joint("r").max), SPEEDS, 30.0)
     plant.move_to(start, SPEEDS, 30.0)
     plant.bias_force()
-    gravity = GravityModel(0.15).tared_at(plant.probe_point()[2])
+    feedback = FeedbackModel.from_config(config, GravityModel(0.15)).tared_at(plant.probe_point()[2])
     plant.enter_csp()
     if stiffen is not None:
         plant.stiffen(clock.now_s() + stiffen[0], stiffen[1], stiffen[2])
@@ -72,14 +73,14 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
         n_sweep = sum(r.command.phase is ControlPhase.SWEEP for r in run.reports)
         if stall_at_sweep_cycle is not None and n_sweep == stall_at_sweep_cycle[0] \
                 and report.command.phase is ControlPhase.SWEEP:
-            clock.advance(stall_at_sweep_cycle[1])   # the machine stalls (TECH-NOTES §4)
+            clock.advance(stall_at_sweep_cycle[1])   # the machine stalls (docs/library-notes.md §4)
         run.true_force_n.append((report.command.phase, plant.contact_force_n()))
         if report.command.phase is ControlPhase.SWEEP:
             _, psi_plan = track.at(plant.pos["theta"])
             run.psi_true_error_deg.append(plant.true_psi_deg - psi_plan)
 
-    run.end = run_cycles(plant, clock, config, SafetySupervisor(config, ROBOT), ExternalSignals(), gravity, ctl,
-                         LoopTimer(config.period_s), on_cycle=on_cycle)
+    run.end = run_cycles(plant, clock, config, ROBOT, SafetySupervisor(config, ROBOT), ExternalSignals(), feedback,
+                         ctl, LoopTimer(config.period_s), on_cycle=on_cycle)
     return run
 
 
@@ -231,4 +232,16 @@ def test_clocks() -> None:
     deadline = real.now_s() + 0.01
     real.sleep_until(deadline)
     assert real.now_s() >= deadline                 # absolute deadline, never early
-    assert isinstance(set_timer_slack_ns(1), bool)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timer slack is a Linux prctl")
+def test_timer_slack_is_set_on_this_thread() -> None:
+    libc = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True)
+    before = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    try:
+        assert set_timer_slack_ns(1) is True
+        assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 1           # the kernel's own reading
+        assert set_timer_slack_ns(0) is False                             # 0 is refused, the slack stays
+        assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 1
+    finally:
+        assert set_timer_slack_ns(before) is True

@@ -15,7 +15,7 @@ import pytest
 
 from control_host.clock import ManualClock
 from control_host.config import ControlConfig
-from control_host.gravity import Feedback, GravityModel
+from control_host.gravity import Feedback, FeedbackModel, GravityModel
 from control_host.rig_io import DriveHealth, Measurements
 from control_host.safety import (
     ExternalSignals,
@@ -25,8 +25,9 @@ from control_host.safety import (
     SignalsSnapshot,
     outside_limits,
 )
-from control_host.sequencer import ScanOutcome, ScanSequencer, ScanSpec, ScanStatusCode, SequencerCycle
-from shared_schema.messages import JointPose, SafetyState, ScanPhase
+from control_host.scan_job import PlannedScan, plan_scan, resolve_scan
+from control_host.sequencer import ScanOutcome, ScanSequencer, ScanStatusCode, SequencerCycle
+from shared_schema.messages import JointPose, SafetyState, ScanPhase, ScanRequest
 from shared_schema.robot import JOINT_NAMES, load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_planner
 
@@ -51,6 +52,11 @@ class Faulted:
         return [p for t, p in self.plant.sent if t > t_s + EPS]
 
 
+def _planned(req: ScanRequest, config: ControlConfig, planner: Callable[..., RefPlan]) -> PlannedScan:
+    """The node's resolution and planning of ``req`` (arcs: the phantom's)."""
+    return plan_scan(resolve_scan(req, config, ROBOT), lambda z: (PHANTOM_ARC,), planner, config, ROBOT)
+
+
 def scan_with_fault(inject: Callable[[Plant, ExternalSignals, float], None], at_sweep_cycle: int = 40,
                     config: ControlConfig = CFG, params: PlantParams | None = None,
                     planner: Callable[..., RefPlan] | None = None) -> Faulted:
@@ -67,9 +73,10 @@ def scan_with_fault(inject: Callable[[Plant, ExternalSignals, float], None], at_
             holder["t"] = c.report.t_s
             inject(plant, signals, c.report.t_s)
 
-    seq = ScanSequencer(plant, clock, config, ROBOT, GravityModel(0.15), lambda z: (PHANTOM_ARC,),
-                        planner or exact_planner(ROBOT), signals=signals, on_cycle=on_cycle)
-    outcome = seq.run(ScanSpec(z_mm=(105.4,)))
+    seq = ScanSequencer(plant, clock, config, ROBOT, FeedbackModel.from_config(config, GravityModel(0.15)),
+                        signals=signals, on_cycle=on_cycle)
+    outcome = seq.run(_planned(ScanRequest(rig_id="rig0", sender="test", z_mm=(105.4,)), config,
+                               planner or exact_planner(ROBOT)))
     return Faulted(outcome, plant, seq, holder.get("t", math.nan), cycles)
 
 
@@ -115,10 +122,12 @@ def test_stale_ahrs_retracts_until_the_force_is_released() -> None:
 
 @pytest.mark.timeout(60)
 def test_stiffening_over_half_a_second_keeps_the_true_force_below_limit_plus_half_a_newton() -> None:
-    # a ramp the DESIGN's invariant is owed for: 4x stiffer over 0.5 s mid-sweep
+    # a ramp the safety invariant is owed for (docs/safety.md): 4x stiffer over 0.5 s mid-sweep
     f = scan_with_fault(lambda p, s, t: p.stiffen(t, 0.5, 4.0))
     assert f.plant.max_true_force_n <= CFG.force_limit_n + 0.5
-    assert f.outcome.status is ScanStatusCode.COMPLETE or f.outcome.fault_code is FaultCode.FORCE_LIMIT
+    # the PI follows a ramp this slow: the force stays under the limit and the scan completes
+    assert f.outcome.status is ScanStatusCode.COMPLETE and f.outcome.fault_code is None, f.outcome.reason
+    assert f.plant.max_true_force_n < CFG.force_limit_n
 
 
 @pytest.mark.timeout(60)
@@ -198,8 +207,9 @@ def test_a_command_outside_the_joint_limits_is_never_sent() -> None:
     params = PlantParams(center_x_mm=0.0, center_y_mm=-34.75, radius_mm=58.75)  # surface at r = 24 mm (θ 90)
     clock = ManualClock()
     plant = Plant(clock, ROBOT, params, stiffness_scale=0.05)
-    seq = ScanSequencer(plant, clock, CFG, ROBOT, GravityModel(0.15), lambda z: (PHANTOM_ARC,), low_plan)
-    outcome = seq.run(ScanSpec(z_mm=(105.4,), theta_from_deg=85.0, theta_to_deg=95.0, dtheta_deg=5.0))
+    seq = ScanSequencer(plant, clock, CFG, ROBOT, FeedbackModel.from_config(CFG, GravityModel(0.15)))
+    outcome = seq.run(_planned(ScanRequest(rig_id="rig0", sender="test", z_mm=(105.4,), theta_from_deg=85.0,
+                                           theta_to_deg=95.0, dtheta_deg=5.0), CFG, low_plan))
     assert outcome.fault_code is FaultCode.COMMAND_LIMIT
     assert plant.sent, "the approach ran in CSP"
     assert all(not outside_limits(p, ROBOT) for _, p in plant.sent)
