@@ -1,6 +1,6 @@
 """The θ-sweep planner: joint poses that keep the probe on the fitted arcs and along their normals.
 
-Two methods (DESIGN §5):
+Two methods (docs/control.md):
 
 * ``exact`` — for each joint θ the closed-form pose of :func:`kinematics.pose_on_arc`: the
   contact point lies on the arc and the probe axis along its outward normal, to rounding.

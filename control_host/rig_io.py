@@ -16,9 +16,6 @@ from typing import Protocol
 from shared_schema.messages import JointPose
 from shared_schema.robot import JOINT_NAMES
 
-FT_AXES: tuple[str, ...] = ("fx", "fy", "fz", "tx", "ty", "tz")
-"""Order of the six F/T components in :attr:`Measurements.ft`."""
-
 NEVER_S = math.inf
 """The age of a stream that never delivered anything, seconds."""
 
@@ -120,7 +117,9 @@ def pose_with(pose: JointPose, **changes: float) -> JointPose:
     return JointPose(**values)
 
 
+_POSE_FIELD_OF: dict[str, str] = dict(zip(JOINT_NAMES, ("z_mm", "theta_deg", "r_mm", "psi_deg"), strict=True))
+
+
 def joint_value(pose: JointPose, joint: str) -> float:
     """The value of ``joint`` (one of JOINT_NAMES) in ``pose`` (mm or deg)."""
-    fields = dict(zip(JOINT_NAMES, ("z_mm", "theta_deg", "r_mm", "psi_deg"), strict=True))
-    return float(getattr(pose, fields[joint]))
+    return float(getattr(pose, _POSE_FIELD_OF[joint]))

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from control_host.config import ControlConfig
 from control_host.gravity import Feedback
-from control_host.rig_io import Measurements
+from control_host.rig_io import Measurements, joint_value
 from shared_schema.messages import JointPose, SafetyState
 from shared_schema.robot import JOINT_NAMES, Robot
 
@@ -134,16 +134,12 @@ class ExternalSignals:
             return SignalsSnapshot(self._abort, self._estop, self._imaging_alive)
 
 
-_POSE_FIELDS: tuple[tuple[str, str], ...] = (
-    ("z", "z_mm"), ("theta", "theta_deg"), ("r", "r_mm"), ("psi", "psi_deg"))
-
-
 def outside_limits(pose: JointPose, robot: Robot) -> list[str]:
     """Descriptions of each joint of ``pose`` outside the robot's limits ([] if none)."""
     out: list[str] = []
-    for joint, attr in _POSE_FIELDS:
+    for joint in JOINT_NAMES:
         spec = robot.joint(joint)
-        value = float(getattr(pose, attr))
+        value = joint_value(pose, joint)
         if not spec.contains(value, tol=1e-6):
             out.append(f"{joint} {value:.3f} {spec.unit} outside [{spec.min:g}, {spec.max:g}]")
     return out

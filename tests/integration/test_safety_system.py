@@ -14,12 +14,14 @@ from typing import Any
 
 import pytest
 
+from control_host.config import ControlConfig
 from tests.conftest import System, read_jsonl, run_cli, wait_until
 
 pytestmark = pytest.mark.timeout(900)
 
-FORCE_LIMIT_N = 6.0          # the control host's default force_limit_n
-FORCE_MARGIN_N = 0.5         # DESIGN §6: "true force never above the limit + 0.5 N"
+FORCE_LIMIT_N = ControlConfig().force_limit_n       # the hosts run the default control config
+RELEASED_N = ControlConfig().force_contact_n         # "in contact" / "released" threshold
+FORCE_MARGIN_N = 0.5         # docs/safety.md: "true force never above the limit + 0.5 N"
 
 
 class RunningScan:
@@ -82,14 +84,15 @@ def _fault(system: System, name: str) -> float:
 
 
 def _assert_safe_end(system: System, t_fault: float, *, released: bool = True, settle_s: float = 10.0) -> None:
-    """After the fault: the true force never above limit + margin, and (if ``released``) back below 0.2 N."""
+    """After the fault: the true force never above limit + margin, and (if ``released``) back below the
+    release threshold."""
 
     def let_go() -> bool:
         last = system.truth(time.time() - 0.5, time.time())
-        return bool(last) and all(r["force_n"] < 0.2 for r in last)
+        return bool(last) and all(r["force_n"] < RELEASED_N for r in last)
 
     if released:
-        wait_until(let_go, settle_s, "the probe to be released (true force < 0.2 N)")
+        wait_until(let_go, settle_s, f"the probe to be released (true force < {RELEASED_N} N)")
     rows = system.truth(t_fault - 0.1, time.time())
     assert rows, "no truth rows after the fault"
     peak = max(r["force_n"] for r in rows)
@@ -192,8 +195,8 @@ def test_imaging_host_killed_mid_scan(clean_rig: System) -> None:
         t = time.time()
         os.kill(imaging.pid, signal.SIGKILL)
         imaging.proc.wait(timeout=10)
-        code, _ = scan.finish()
-        assert code != 0
+        code, summary = scan.finish()
+        assert code == 1 and summary["status"] == "aborted", summary.get("_stderr")
         _assert_safe_end(clean_rig, t)
         # the record a crash leaves: scan.json still says running, every older frame readable
         on_disk = json.loads((scan.record / "scan.json").read_text())

@@ -20,12 +20,11 @@ import numpy as np
 
 from control_host.clock import ManualClock
 from control_host.gravity import STANDARD_GRAVITY_M_S2
-from control_host.rig_io import DriveHealth, JointSpeeds, Measurements
+from control_host.rig_io import DriveHealth, JointSpeeds, Measurements, joint_value
 from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError
 from shared_schema.messages import Arc, JointPose
 from shared_schema.robot import JOINT_NAMES, Robot
 
-FIELDS = ("z_mm", "theta_deg", "r_mm", "psi_deg")
 FT_PERIOD_S = 0.001       # Net F/T RDT at 1 kHz
 AHRS_PERIOD_S = 0.01      # myAHRS+ at 100 Hz
 HEARTBEAT_PERIOD_S = 0.05
@@ -151,6 +150,10 @@ class Plant:
         weight = self.params.probe_mass_kg * STANDARD_GRAVITY_M_S2
         return self.contact_force_n() - weight * math.sin(math.radians(ax)) + self.params.ft_offset_n
 
+    def pose(self) -> JointPose:
+        """Where the joints are now (the encoders' truth)."""
+        return JointPose(z_mm=self.pos["z"], theta_deg=self.pos["theta"], r_mm=self.pos["r"], psi_deg=self.pos["psi"])
+
     # ---- RigIO
     def read(self) -> Measurements:
         """Newest measurements at the clock's time."""
@@ -175,15 +178,14 @@ class Plant:
             hb_age = t - self.heartbeat_lost[j] if j in self.heartbeat_lost else math.fmod(t, HEARTBEAT_PERIOD_S)
             drives[j] = DriveHealth(joint=j, enabled=self.enabled and j not in self.drive_faults,
                                     fault_code=self.drive_faults.get(j), heartbeat_age_s=hb_age)
-        joints = JointPose(z_mm=self.pos["z"], theta_deg=self.pos["theta"], r_mm=self.pos["r"],
-                           psi_deg=self.pos["psi"])
+        joints = self.pose()
         return Measurements(joints=joints, positions_valid=self.positions_valid,
                             ft=(0.0, 0.0, fz, 0.0, 0.0, 0.0), ft_age_s=ft_age,
                             ahrs_roll_deg=roll, ahrs_age_s=ahrs_age, drives=drives)
 
     def _set_targets(self, pose: JointPose) -> None:
-        for j, f in zip(JOINT_NAMES, FIELDS, strict=True):
-            self.target[j] = float(getattr(pose, f))
+        for j in JOINT_NAMES:
+            self.target[j] = joint_value(pose, j)
 
     def command_csp(self, pose: JointPose) -> JointPose:
         """Take a CSP set-point (requires enter_csp)."""
@@ -211,8 +213,7 @@ class Plant:
             raise DriveFaultError(f"plant: {j} drive in fault", code=self.drive_faults[j], joint=j)
         self.csp = False
         self.moves.append((self.t_s, pose))
-        self.move_starts.append(JointPose(z_mm=self.pos["z"], theta_deg=self.pos["theta"], r_mm=self.pos["r"],
-                                          psi_deg=self.pos["psi"]))
+        self.move_starts.append(self.pose())
         self._set_targets(pose)
         t_end = self.t_s + timeout_s
         while any(abs(self.pos[j] - self.target[j]) > MOVE_TOL for j in JOINT_NAMES):
