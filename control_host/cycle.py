@@ -79,6 +79,34 @@ class RetractFrom:
     progress: float = 0.0
 
 
+class PhasedController:
+    """What every controller keeps: its phase, when it entered it (loop time, s), and why it gave
+    up, if it did (it then lifts off by itself)."""
+
+    def __init__(self) -> None:
+        self._phase = ControlPhase.APPROACH
+        self._phase_t = 0.0
+        self._failure: Failure | None = None
+
+    @property
+    def phase(self) -> ControlPhase:
+        """The current phase."""
+        return self._phase
+
+    @property
+    def failure(self) -> Failure | None:
+        """Why the controller gave up, if it did."""
+        return self._failure
+
+    def _enter(self, phase: ControlPhase, t_s: float) -> None:
+        self._phase = phase
+        self._phase_t = t_s
+
+    def _fail(self, t_s: float, code: FaultCode, reason: str) -> None:
+        self._failure = Failure(code, reason)
+        self._enter(ControlPhase.LIFT_OFF, t_s)
+
+
 class CycleController(Protocol):
     """What :func:`control_host.runner.run_cycles` drives."""
 

@@ -73,30 +73,27 @@ def jacobian_inverse(r_mm: float, theta_rad: float, psi_rad: float, probe_offset
     paper's printed Eq. 5 in one entry: (3,3) is (r + H) − H cos ψ, not (r + H) − H sin(ψ + 2θ)
     (see :func:`jacobian_inverse_paper` and docs/paper-notes.md (kinematics)).
     """
-    h = probe_offset_mm
-    d = r_mm + h
-    s, c = math.sin(theta_rad), math.cos(theta_rad)
-    adj = np.array([
-        [-d * c, -d * s, -d * h * math.sin(psi_rad)],
-        [s, -c, h * math.cos(psi_rad)],
-        [-s, c, d - h * math.cos(psi_rad)],
-    ])
-    return -adj / d
+    return _eq5(r_mm, theta_rad, psi_rad, probe_offset_mm, math.cos(psi_rad))
 
 
 def jacobian_inverse_paper(r_mm: float, theta_rad: float, psi_rad: float,
                            probe_offset_mm: float) -> FloatArray:
     """The paper's Eq. 5 exactly as printed (3×3). NOT the inverse of Eq. 4 in general: kept to
     reproduce the paper's stepping and to document the misprint."""
+    return _eq5(r_mm, theta_rad, psi_rad, probe_offset_mm, math.sin(psi_rad + 2.0 * theta_rad))
+
+
+def _eq5(r_mm: float, theta_rad: float, psi_rad: float, probe_offset_mm: float, last_factor: float) -> FloatArray:
+    # −adj(J)/(r + H); the two forms differ only in the factor of H in the (3,3) entry
     h = probe_offset_mm
     d = r_mm + h
     s, c = math.sin(theta_rad), math.cos(theta_rad)
-    printed = np.array([
+    adj = np.array([
         [-d * c, -d * s, -d * h * math.sin(psi_rad)],
         [s, -c, h * math.cos(psi_rad)],
-        [-s, c, d - h * math.sin(psi_rad + 2.0 * theta_rad)],
+        [-s, c, d - h * last_factor],
     ])
-    return -printed / d
+    return -adj / d
 
 
 def inverse_exact(x_mm: Real, y_mm: Real, normal_rad: Real,

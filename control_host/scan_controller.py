@@ -22,7 +22,7 @@ from control_host.cycle import (
     MAX_STEP_PERIODS,
     Command,
     ControlPhase,
-    Failure,
+    PhasedController,
     RetractFrom,
     clamp,
 )
@@ -53,12 +53,13 @@ class SweepStats:
     n_cycles: int = 0
 
 
-class ScanController:
+class ScanController(PhasedController):
     """Approach, settle, sweep and lift off along ``track`` at ``z_mm`` (mm), holding ``force_ref_n``
     (N), sweeping at ``theta_speed_deg_s`` (deg/s), starting ``standoff_mm`` (mm) above the first pose."""
 
     def __init__(self, track: PlanTrack, z_mm: float, config: ControlConfig, robot: Robot, force_ref_n: float,
                  theta_speed_deg_s: float, standoff_mm: float) -> None:
+        super().__init__()
         self._cfg = config
         self._robot = robot
         self._track = track
@@ -67,7 +68,6 @@ class ScanController:
         self._speed = theta_speed_deg_s
         self._theta_accel = robot.joint("theta").max_accel
         self._standoff = standoff_mm
-        self._phase = ControlPhase.APPROACH
         self._theta = self._track.theta_start_deg
         self._theta_v = 0.0
         self._corr: float | None = None
@@ -75,24 +75,12 @@ class ScanController:
         self._integ = 0.0
         self._psi_off = 0.0
         self._last_t: float | None = None
-        self._phase_t = 0.0
         self._in_band_since: float | None = None
         self._end_reached_t: float | None = None
-        self._failure: Failure | None = None
         self._last_pose: JointPose | None = None
         self.stats = SweepStats()
 
     # -- state
-    @property
-    def phase(self) -> ControlPhase:
-        """The current phase."""
-        return self._phase
-
-    @property
-    def failure(self) -> Failure | None:
-        """Why the controller gave up (no contact, no settle), if it did."""
-        return self._failure
-
     @property
     def force_ref_n(self) -> float:
         """F_ref, N."""
@@ -120,14 +108,6 @@ class ScanController:
                            planned=planned, progress=self.progress())
 
     # -- control
-    def _fail(self, t_s: float, code: FaultCode, reason: str) -> None:
-        self._failure = Failure(code, reason)
-        self._enter(ControlPhase.LIFT_OFF, t_s)
-
-    def _enter(self, phase: ControlPhase, t_s: float) -> None:
-        self._phase = phase
-        self._phase_t = t_s
-
     def _update_psi_offset(self, dt_s: float, meas: Measurements, fb: Feedback) -> None:
         # The AHRS sees the roll frame; the encoder sees the motor. Their difference is the cable
         # offset; comparing AHRS to encoder (not to the plan) keeps servo lag out of the estimate.

@@ -19,7 +19,15 @@ from dataclasses import dataclass
 
 from control_host.clock import Clock
 from control_host.config import ControlConfig
-from control_host.cycle import ARRIVE_TOL_MM, MAX_STEP_DT_S, Command, ControlPhase, Failure, RetractFrom, clamp
+from control_host.cycle import (
+    ARRIVE_TOL_MM,
+    MAX_STEP_DT_S,
+    Command,
+    ControlPhase,
+    PhasedController,
+    RetractFrom,
+    clamp,
+)
 from control_host.gravity import Feedback, FeedbackModel
 from control_host.in_air import Abort, InAir
 from control_host.loop_timer import LoopTimer
@@ -50,36 +58,24 @@ class StiffnessOutcome:
     limited_by_force: bool = False
 
 
-class StiffnessController:
+class StiffnessController(PhasedController):
     """Approach → find zero force → push → hold → lift off, at fixed Z, θ = 90°, ψ = 0 (CSP)."""
 
     def __init__(self, z_mm: float, config: ControlConfig, robot: Robot, push_mm: float) -> None:
+        super().__init__()
         self._cfg = config
         self._robot = robot
         self._z = z_mm
         self._push_mm = push_mm
-        self._phase = ControlPhase.APPROACH
         self._zero_found = False
         self._r_cmd: float | None = None
         self._last_t: float | None = None
-        self._phase_t = 0.0
-        self._failure: Failure | None = None
         self.r_zero_mm: float | None = None
         self._push_target = 0.0
         self._f_i: list[float] = []
         self._f_f: list[float] = []
         self._r_f: list[float] = []
         self.limited_by_force = False
-
-    @property
-    def phase(self) -> ControlPhase:
-        """The current phase."""
-        return self._phase
-
-    @property
-    def failure(self) -> Failure | None:
-        """Why the routine gave up, if it did."""
-        return self._failure
 
     def result(self) -> tuple[float, float, float] | None:
         """(F_i N, F_f N, measured push mm) once the hold at the end of the push is complete."""
@@ -97,10 +93,6 @@ class StiffnessController:
 
     def _pose(self, r_mm: float) -> JointPose:
         return JointPose(z_mm=self._z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_mm, psi_deg=STIFFNESS_PSI_DEG)
-
-    def _enter(self, phase: ControlPhase, t_s: float) -> None:
-        self._phase = phase
-        self._phase_t = t_s
 
     def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
         """One cycle at ``t_s`` (s)."""
@@ -128,8 +120,7 @@ class StiffnessController:
                 else:
                     self._r_cmd -= cfg.approach_speed_mm_s * dt
                     if self._r_cmd <= r_min:
-                        self._failure = Failure(FaultCode.NO_CONTACT, "no contact over the whole r stroke")
-                        self._enter(ControlPhase.LIFT_OFF, t_s)
+                        self._fail(t_s, FaultCode.NO_CONTACT, "no contact over the whole r stroke")
             elif f > zero_n:
                 self._r_cmd += cfg.approach_contact_speed_mm_s * dt
             else:
@@ -148,8 +139,7 @@ class StiffnessController:
             else:
                 self._r_cmd = max(self._push_target, self._r_cmd - cfg.stiffness_push_speed_mm_s * dt)
                 if self._r_cmd <= r_min:
-                    self._failure = Failure(FaultCode.COMMAND_LIMIT, "push would leave the r stroke")
-                    self._enter(ControlPhase.LIFT_OFF, t_s)
+                    self._fail(t_s, FaultCode.COMMAND_LIMIT, "push would leave the r stroke")
                 elif self._r_cmd == self._push_target and abs(r_meas - self._push_target) <= ARRIVE_TOL_MM / 5:
                     self._enter(ControlPhase.HOLD, t_s)
         elif self._phase is ControlPhase.HOLD:

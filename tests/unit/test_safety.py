@@ -255,8 +255,7 @@ def test_each_condition_trips_just_past_its_threshold(meas: Measurements, fb: Fe
     assert v.action is action
     assert v.t_s == 1.0
     # the first condition recorded for the worst action carries the code we injected
-    assert v.code is code or (action is SafetyAction.QUICK_STOP and v.code in (FaultCode.HEARTBEAT_LOST,
-                                                                                FaultCode.DRIVE_FAULT))
+    assert v.code is code
 
 
 def test_just_inside_every_threshold_is_ok() -> None:
