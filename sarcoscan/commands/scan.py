@@ -63,8 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=None, metavar="DEG_S",
                    help=f"θ speed, °/s (default {d.theta_speed_deg_s:g})")
     p.add_argument("--arcs", default=None, metavar="N|auto", help=f"arcs per slice (default {d.arcs})")
-    p.add_argument("--fit-method", default=None, choices=list(FIT_METHODS), help=f"default {d.fit_method}")
-    p.add_argument("--method", default=None, choices=[p.value for p in PlanMethod],
+    p.add_argument("--fit-method", default=None, choices=list(FIT_METHODS),
+                   help=f"arc fitting method (default {d.fit_method})")
+    p.add_argument("--method", default=None, choices=[method.value for method in PlanMethod],
                    help=f"planner (default {d.plan_method})")
     p.add_argument("--subject", default="", metavar="ID", help="pseudonymous subject id (no names)")
     p.add_argument("--sex", default="unknown", choices=["male", "female", "unknown"])

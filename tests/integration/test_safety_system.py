@@ -113,28 +113,20 @@ def test_stale_sensor_retracts(clean_rig: System, fault: str, reason: str) -> No
         scan.kill()
 
 
-def test_drive_fault_retracts_and_stops(clean_rig: System) -> None:
+@pytest.mark.parametrize("fault, words", [
+    ("drive_fault:theta", ("theta",)),
+    # Z did not move during the sweep, so r can still retract: the probe is released
+    ("can_silent:z", ("z", "heartbeat")),
+])
+def test_a_failing_drive_other_than_r_retracts_then_stops(clean_rig: System, fault: str,
+                                                           words: tuple[str, ...]) -> None:
     scan = RunningScan(clean_rig)
     try:
         scan.wait_for_phase("sweep")
-        t = _fault(clean_rig, "drive_fault:theta")
+        t = _fault(clean_rig, fault)
         code, summary = scan.finish()
         assert code == 1 and summary["status"] == "aborted"
-        assert "theta" in summary["reason"]
-        _assert_safe_end(clean_rig, t)
-    finally:
-        scan.kill()
-
-
-def test_silent_drive_stops_motion(clean_rig: System) -> None:
-    scan = RunningScan(clean_rig)
-    try:
-        scan.wait_for_phase("sweep")
-        t = _fault(clean_rig, "can_silent:z")
-        code, summary = scan.finish()
-        assert code == 1 and summary["status"] == "aborted"
-        assert "z" in summary["reason"] and "heartbeat" in summary["reason"].lower()
-        # Z did not move during the sweep, so r can still retract: the probe is released
+        assert all(w in summary["reason"].lower() for w in words), summary["reason"]
         _assert_safe_end(clean_rig, t)
     finally:
         scan.kill()
@@ -147,6 +139,7 @@ def test_force_disturbances_stay_below_the_limit(clean_rig: System, fault: str) 
         scan.wait_for_phase("sweep")
         t = _fault(clean_rig, fault)
         code, summary = scan.finish()
+        print("DISTURBANCE", fault, code, summary.get("status"), summary.get("reason"), flush=True)
         assert code in (0, 1), summary.get("_stderr")
         _assert_safe_end(clean_rig, t)
     finally:

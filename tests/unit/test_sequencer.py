@@ -194,7 +194,7 @@ def test_abort_from_another_thread_is_honoured() -> None:
 
 
 @pytest.mark.parametrize("bad_slice", [0, 1])
-def test_a_failing_plan_rejects_the_scan_before_it_is_accepted(bad_slice: int) -> None:
+def test_a_failing_plan_rejects_the_scan_before_anything_moves(bad_slice: int) -> None:
     good = exact_planner(ROBOT)
     calls: list[int] = []
 
@@ -227,7 +227,7 @@ def test_a_plan_with_a_pose_outside_the_limits_or_no_room_for_the_standoff_is_re
     assert tight.slices[0].standoff_mm == pytest.approx(3.0) and tight.slices[0].n_poses == 2
 
 
-def test_no_arcs_rejects_the_scan_and_stale_sensors_refuse_it_before_anything_moves() -> None:
+def test_no_arcs_and_stale_sensors_refuse_the_scan_before_anything_moves() -> None:
     def no_arcs(z: float) -> tuple[Arc, ...]:
         raise FitError("too few surface points (3)")
 
