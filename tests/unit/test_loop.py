@@ -13,11 +13,11 @@ import pytest
 
 from control_host.clock import ManualClock, MonotonicClock, set_timer_slack_ns
 from control_host.config import ControlConfig
-from control_host.cycle import ControlPhase
-from control_host.gravity import FeedbackModel, GravityModel
+from control_host.cycle import Command, ControlPhase
+from control_host.gravity import Feedback, FeedbackModel, GravityModel
 from control_host.loop_timer import LoopTimer
 from control_host.plan_track import PlanTrack
-from control_host.rig_io import JointSpeeds, pose_with
+from control_host.rig_io import JointSpeeds, Measurements, pose_with
 from control_host.runner import CycleEnd, CycleReport, run_cycles
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from control_host.scan_controller import ScanController
@@ -40,6 +40,8 @@ class Run:
     reports: list[CycleReport]
     true_force_n: list[tuple[ControlPhase, float]] = field(default_factory=list)
     psi_true_error_deg: list[float] = field(default_factory=list)
+    controller_steps: int = 0
+    steps_at_abort: int = 0
 
 
 def phantom_plan(theta_from: float = 45.0, theta_to: float = 127.0, dtheta: float = 0.5) -> RefPlan:
@@ -49,7 +51,7 @@ def phantom_plan(theta_from: float = 45.0, theta_to: float = 127.0, dtheta: floa
 
 def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTIC,
              plan: RefPlan | None = None, stiffen: tuple[float, float, float] | None = None,
-             stall_at_sweep_cycle: tuple[int, float] | None = None) -> Run:
+             stall_at_sweep_cycle: tuple[int, float] | None = None, abort_at_sweep_cycle: int | None = None) -> Run:
     """Position at the stand-off, tare, then run the controller to the end in CSP."""
     config = config or ControlConfig()
     clock = ManualClock()
@@ -67,6 +69,14 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
         plant.stiffen(clock.now_s() + stiffen[0], stiffen[1], stiffen[2])
     track = PlanTrack.from_plan(plan)
     run = Run(plant, ctl, CycleEnd(False, SafetySupervisor(config, ROBOT).verdict, None, False), [])
+    signals = ExternalSignals()
+    controller_step = ctl.step
+
+    def counted_step(t_s: float, meas: Measurements, fb: Feedback) -> Command:
+        run.controller_steps += 1
+        return controller_step(t_s, meas, fb)
+
+    ctl.step = counted_step  # type: ignore[method-assign]
 
     def on_cycle(report: CycleReport) -> None:
         run.reports.append(report)
@@ -74,12 +84,15 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
         if stall_at_sweep_cycle is not None and n_sweep == stall_at_sweep_cycle[0] \
                 and report.command.phase is ControlPhase.SWEEP:
             clock.advance(stall_at_sweep_cycle[1])   # the machine stalls (docs/library-notes.md §4)
+        if abort_at_sweep_cycle is not None and n_sweep == abort_at_sweep_cycle:
+            signals.request_abort("test")
+            run.steps_at_abort = run.controller_steps
         run.true_force_n.append((report.command.phase, plant.contact_force_n()))
         if report.command.phase is ControlPhase.SWEEP:
             _, psi_plan = track.at(plant.pos["theta"])
             run.psi_true_error_deg.append(plant.true_psi_deg - psi_plan)
 
-    run.end = run_cycles(plant, clock, config, ROBOT, SafetySupervisor(config, ROBOT), ExternalSignals(), feedback,
+    run.end = run_cycles(plant, clock, config, ROBOT, SafetySupervisor(config, ROBOT), signals, feedback,
                          ctl, LoopTimer(config.period_s), on_cycle=on_cycle)
     return run
 
@@ -176,6 +189,25 @@ def test_reverse_sweep_runs_from_127_to_45() -> None:
     st = run.controller.stats
     assert st.theta_first_deg == pytest.approx(127.0, abs=0.3) and st.theta_last_deg == pytest.approx(45.0, abs=0.3)
     assert abs(statistics.fmean(st.force_n) - 2.5) <= 0.05
+
+
+@pytest.mark.timeout(60)
+def test_a_trip_hands_the_motion_from_the_controller_to_the_runners_retract() -> None:
+    cfg = ControlConfig()
+    run = run_scan(cfg, abort_at_sweep_cycle=30)
+    assert not run.end.completed and not run.end.quick_stopped and run.end.failure is None
+    assert run.end.verdict.code is FaultCode.SCAN_ABORT and run.end.verdict.reason == "scan aborted: test"
+    # the abort is seen at the next cycle; from then on the controller is never asked again
+    assert run.controller_steps == run.steps_at_abort
+    after = run.reports[run.steps_at_abort:]
+    assert after and all(r.command.phase is ControlPhase.RETRACT for r in after) and after[-1].command.done
+    last_sweep = run.reports[run.steps_at_abort - 1].command
+    assert {r.command.pose.theta_deg for r in after} == {last_sweep.pose.theta_deg}     # θ held where it was
+    assert {r.command.planned for r in after} == {last_sweep.planned}
+    r_cmds = [r.command.pose.r_mm for r in after]
+    assert r_cmds == sorted(r_cmds) and r_cmds[0] > last_sweep.pose.r_mm                  # r only backs off
+    assert max(b - a for a, b in itertools.pairwise(r_cmds)) <= cfg.retract_speed_mm_s * cfg.period_s + 1e-9
+    assert run.plant.contact_force_n() < cfg.force_contact_n                            # released
 
 
 def test_plan_track_interpolates_and_rejects_bad_plans() -> None:
