@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import pytest
@@ -99,75 +100,64 @@ def _assert_safe_end(system: System, t_fault: float, *, released: bool = True, s
     assert peak <= FORCE_LIMIT_N + FORCE_MARGIN_N, f"true force reached {peak:.2f} N"
 
 
-@pytest.mark.parametrize("fault, reason", [("ft_stall", "F/T"), ("ahrs_stall", "AHRS")])
-def test_stale_sensor_retracts(clean_rig: System, fault: str, reason: str) -> None:
-    scan = RunningScan(clean_rig)
+@contextmanager
+def scan_in_sweep(system: System, min_cycles: int = 10) -> Iterator[RunningScan]:
+    """A scan that has swept ``min_cycles`` cycles; killed on the way out if it still runs."""
+    scan = RunningScan(system)
     try:
-        scan.wait_for_phase("sweep")
-        t = _fault(clean_rig, fault)
-        code, summary = scan.finish()
-        assert code == 1 and summary["status"] == "aborted"
-        assert reason in summary["reason"]
-        _assert_safe_end(clean_rig, t)
+        scan.wait_for_phase("sweep", min_cycles)
+        yield scan
     finally:
         scan.kill()
 
 
+def _assert_stopped_within_the_limit(system: System, t_fault: float) -> None:
+    """θ stands still a second after the fault, and the true force stayed within limit + margin since it."""
+    time.sleep(1.0)
+    late = system.truth(time.time() - 0.5, time.time())
+    assert max(r["theta_deg"] for r in late) - min(r["theta_deg"] for r in late) < 0.2, "θ still moving"
+    rows = system.truth(t_fault, time.time())
+    assert max(r["force_n"] for r in rows) <= FORCE_LIMIT_N + FORCE_MARGIN_N
+
+
 @pytest.mark.parametrize("fault, words", [
+    ("ft_stall", ("f/t",)),
+    ("ahrs_stall", ("ahrs",)),
     ("drive_fault:theta", ("theta",)),
     # Z did not move during the sweep, so r can still retract: the probe is released
     ("can_silent:z", ("z", "heartbeat")),
 ])
-def test_a_failing_drive_other_than_r_retracts_then_stops(clean_rig: System, fault: str,
-                                                           words: tuple[str, ...]) -> None:
-    scan = RunningScan(clean_rig)
-    try:
-        scan.wait_for_phase("sweep")
+def test_a_stale_sensor_or_a_failing_drive_other_than_r_retracts_then_stops(clean_rig: System, fault: str,
+                                                                             words: tuple[str, ...]) -> None:
+    with scan_in_sweep(clean_rig) as scan:
         t = _fault(clean_rig, fault)
         code, summary = scan.finish()
         assert code == 1 and summary["status"] == "aborted"
         assert all(w in summary["reason"].lower() for w in words), summary["reason"]
         _assert_safe_end(clean_rig, t)
-    finally:
-        scan.kill()
 
 
 @pytest.mark.parametrize("fault", ["tissue_stiffen:3:0.5", "patient_move:8:10"])
 def test_force_disturbances_stay_below_the_limit(clean_rig: System, fault: str) -> None:
-    scan = RunningScan(clean_rig)
-    try:
-        scan.wait_for_phase("sweep")
+    with scan_in_sweep(clean_rig) as scan:
         t = _fault(clean_rig, fault)
         code, summary = scan.finish()
-        print("DISTURBANCE", fault, code, summary.get("status"), summary.get("reason"), flush=True)
         assert code in (0, 1), summary.get("_stderr")
         _assert_safe_end(clean_rig, t)
-    finally:
-        scan.kill()
 
 
 def test_estop_stops_the_rig(clean_rig: System) -> None:
-    scan = RunningScan(clean_rig)
-    try:
-        scan.wait_for_phase("sweep")
+    with scan_in_sweep(clean_rig) as scan:
         t = time.time()
         proc = clean_rig.cli("estop", "--reason", "test")
         assert proc.returncode == 0, proc.stderr
         code, summary = scan.finish()
         assert code == 1 and "stop" in summary["reason"].lower()
-        rows = clean_rig.truth(t, time.time())
-        assert max(r["force_n"] for r in rows) <= FORCE_LIMIT_N + FORCE_MARGIN_N
-        time.sleep(1.0)
-        late = clean_rig.truth(time.time() - 0.5, time.time())
-        assert max(r["theta_deg"] for r in late) - min(r["theta_deg"] for r in late) < 0.2, "θ still moving"
-    finally:
-        scan.kill()
+        _assert_stopped_within_the_limit(clean_rig, t)
 
 
 def test_abort_lifts_off_and_marks_the_record(clean_rig: System) -> None:
-    scan = RunningScan(clean_rig)
-    try:
-        scan.wait_for_phase("sweep")
+    with scan_in_sweep(clean_rig) as scan:
         t = time.time()
         scan.proc.send_signal(signal.SIGINT)            # what Ctrl-C does: ScanAbort
         code, summary = scan.finish()
@@ -176,58 +166,49 @@ def test_abort_lifts_off_and_marks_the_record(clean_rig: System) -> None:
         assert on_disk["status"] == "aborted"
         assert "Aborted" in (scan.record / "report.html").read_text()
         _assert_safe_end(clean_rig, t)
-    finally:
-        scan.kill()
 
 
 def test_imaging_host_killed_mid_scan(clean_rig: System) -> None:
-    scan = RunningScan(clean_rig)
     try:
-        scan.wait_for_phase("sweep", min_cycles=40)
-        imaging = clean_rig.children["imaging"]
-        t = time.time()
-        os.kill(imaging.pid, signal.SIGKILL)
-        imaging.proc.wait(timeout=10)
-        code, summary = scan.finish()
-        assert code == 1 and summary["status"] == "aborted", summary.get("_stderr")
-        _assert_safe_end(clean_rig, t)
-        # the record a crash leaves: scan.json still says running, every older frame readable
-        on_disk = json.loads((scan.record / "scan.json").read_text())
-        assert on_disk["status"] == "running"
-        frames = [f for f in read_jsonl(scan.record / "frames.jsonl") if f["stamp_ns"] / 1e9 < t - 1.0]
-        assert frames, "no frame older than one second was on disk"
-        import cv2
+        with scan_in_sweep(clean_rig, min_cycles=40) as scan:
+            imaging = clean_rig.children["imaging"]
+            t = time.time()
+            os.kill(imaging.pid, signal.SIGKILL)
+            imaging.proc.wait(timeout=10)
+            code, summary = scan.finish()
+            assert code == 1 and summary["status"] == "aborted", summary.get("_stderr")
+            _assert_safe_end(clean_rig, t)
+            # the record a crash leaves: scan.json still says running, every older frame readable
+            on_disk = json.loads((scan.record / "scan.json").read_text())
+            assert on_disk["status"] == "running"
+            frames = [f for f in read_jsonl(scan.record / "frames.jsonl") if f["stamp_ns"] / 1e9 < t - 1.0]
+            assert frames, "no frame older than one second was on disk"
+            import cv2
 
-        for f in frames:
-            img = cv2.imread(str(scan.record / f["file"]), cv2.IMREAD_UNCHANGED)
-            assert img is not None and img.ndim == 2
-        report = run_cli("report", str(scan.record), "--json", check=True)
-        assert json.loads(report.stdout)["status"] == "running"
-        assert "Incomplete" in (scan.record / "report.html").read_text()
+            for f in frames:
+                img = cv2.imread(str(scan.record / f["file"]), cv2.IMREAD_UNCHANGED)
+                assert img is not None and img.ndim == 2
+            report = run_cli("report", str(scan.record), "--json", check=True)
+            assert json.loads(report.stdout)["status"] == "running"
+            assert "Incomplete" in (scan.record / "report.html").read_text()
     finally:
-        scan.kill()
         clean_rig.start("imaging")
         clean_rig.wait_ready()
 
 
 def test_control_host_killed_mid_scan(clean_rig: System) -> None:
-    scan = RunningScan(clean_rig)
     try:
-        scan.wait_for_phase("sweep")
-        control = clean_rig.children["control"]
-        t = time.time()
-        os.kill(control.pid, signal.SIGKILL)
-        control.proc.wait(timeout=10)
-        # the imaging host closes the record as aborted when the control host's token goes
-        wait_until(lambda: json.loads((scan.record / "scan.json").read_text())["status"] == "aborted", 30,
-                   "the record to be closed as aborted")
-        # the drives quick-stop on their own when the master's heartbeat stops (0x1016)
-        time.sleep(1.5)
-        late = clean_rig.truth(time.time() - 0.5, time.time())
-        assert max(r["theta_deg"] for r in late) - min(r["theta_deg"] for r in late) < 0.2, "θ still moving"
-        rows = clean_rig.truth(t, time.time())
-        assert max(r["force_n"] for r in rows) <= FORCE_LIMIT_N + FORCE_MARGIN_N
+        with scan_in_sweep(clean_rig) as scan:
+            control = clean_rig.children["control"]
+            t = time.time()
+            os.kill(control.pid, signal.SIGKILL)
+            control.proc.wait(timeout=10)
+            # the imaging host closes the record as aborted when the control host's token goes
+            wait_until(lambda: json.loads((scan.record / "scan.json").read_text())["status"] == "aborted", 30,
+                       "the record to be closed as aborted")
+            # the drives quick-stop on their own when the master's heartbeat stops (0x1016)
+            time.sleep(0.5)
+            _assert_stopped_within_the_limit(clean_rig, t)
     finally:
-        scan.kill()
         clean_rig.start("control")
         clean_rig.wait_ready()
