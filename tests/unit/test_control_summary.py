@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 
-from control_host.loop import LoopStats
+from control_host.loop_timer import LoopStats
 from control_host.safety import FaultCode
 from control_host.sequencer import ForceStats, ScanOutcome, ScanStatusCode, SliceResult
 from control_host.summary import control_summary

@@ -72,25 +72,25 @@ def test_scan_summary_mean_of_one_operator_is_table4s_and_its_sd_is_the_sample_s
     values = TABLE4[op]
     stats = thickness_stats(_frames(list(zip(TABLE4_THETA_DEG, values, strict=True))))
     mean_printed, sd_printed = TABLE4_PRINTED[op]
-    assert stats["n_frames_measured"] == 6 and stats["n_frames_rejected"] == 0
-    assert abs(stats["mean_mm"] - mean_printed) <= PRINTED_MM
+    assert stats.n_frames_measured == 6 and stats.n_frames_rejected == 0
+    assert abs(stats.mean_mm - mean_printed) <= PRINTED_MM
     # sarcoscan reports the sample SD (÷ N−1); the paper printed the population SD truncated
-    assert stats["std_mm"] == pytest.approx(statistics.stdev(values), rel=1e-12)
+    assert stats.std_mm == pytest.approx(statistics.stdev(values), rel=1e-12)
     assert _truncate(statistics.pstdev(values)) == pytest.approx(sd_printed, abs=1e-9)
-    assert stats["std_mm"] - sd_printed > 0.05
+    assert stats.std_mm - sd_printed > 0.05
 
 
 def test_scan_summary_per_angle_bins_are_table4s_columns_and_average_row() -> None:
     frames = _frames([(t, v) for values in TABLE4.values() for t, v in zip(TABLE4_THETA_DEG, values, strict=True)])
     stats = thickness_stats(frames)
-    rows = stats["per_angle"]
-    assert [row["theta_deg"] for row in rows] == TABLE4_THETA_DEG
-    assert [row["n"] for row in rows] == [4] * 6
+    rows = stats.per_angle
+    assert [row.theta_deg for row in rows] == TABLE4_THETA_DEG
+    assert [row.n for row in rows] == [4] * 6
     for row, printed in zip(rows, TABLE4_AVERAGE_ROW, strict=True):
-        assert abs(row["thickness_mm"] - printed) <= PRINTED_MM, row
+        assert abs(row.thickness_mm - printed) <= PRINTED_MM, row
     # equal counts per angle: the mean over every frame is the mean of the average row (26.005)
-    assert abs(stats["mean_mm"] - TABLE4_OVERALL[0]) <= PRINTED_MM
-    column_means = [row["thickness_mm"] for row in rows]
+    assert abs(stats.mean_mm - TABLE4_OVERALL[0]) <= PRINTED_MM
+    column_means = [row.thickness_mm for row in rows]
     # the paper's ± 1.00 is the population SD of the average row, truncated (1.009)
     assert _truncate(statistics.pstdev(column_means)) == pytest.approx(TABLE4_OVERALL[1], abs=1e-9)
 
@@ -98,8 +98,8 @@ def test_scan_summary_per_angle_bins_are_table4s_columns_and_average_row() -> No
 def test_scan_summary_bins_frames_around_table4s_angles() -> None:
     """Frames within ± 5° of 70° count in the 70° column, as an operator reading the image at 70° would."""
     stats = thickness_stats(_frames([(65.0, 27.0), (69.5, 27.5), (74.9, 28.0), (75.0, 26.0)]))
-    assert [(row["theta_deg"], row["n"]) for row in stats["per_angle"]] == [(70.0, 3), (80.0, 1)]
-    assert stats["per_angle"][0]["thickness_mm"] == pytest.approx(27.5)
+    assert [(row.theta_deg, row.n) for row in stats.per_angle] == [(70.0, 3), (80.0, 1)]
+    assert stats.per_angle[0].thickness_mm == pytest.approx(27.5)
 
 
 # --------------------------------------------------------------------------- Tables 1 and 3
