@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from imaging_host.screening import BELOW, load_criteria
+from imaging_host.screening import load_criteria
+from shared_schema.messages import ScreeningResult
 from sim_devices.world.phantom import load_phantom
 from tests.conftest import System, read_jsonl
 
@@ -55,7 +56,7 @@ def test_scan_completes_with_a_record(paper_scan: dict[str, Any]) -> None:
     assert s["screening"]["criterion"] == CRITERION.key
     assert s["screening"]["cutoff_mm"] == CRITERION.male_cutoff_mm
     assert s["thickness"]["mean_mm"] < PHANTOM_MUSCLE_MM
-    assert s["screening"]["result"] == BELOW
+    assert s["screening"]["result"] == ScreeningResult.BELOW_CUTOFF
     assert len({s["hosts"][h]["pid"] for h in ("rig", "imaging", "control")}) == 3
 
 
@@ -82,7 +83,8 @@ def test_thickness_against_the_truth(system: System, paper_scan: dict[str, Any])
     truth = [r for r in system.truth(*_sweep_window(record)) if r["contact"]]
     t_truth = np.array([r["t_s"] for r in truth])
     true_mm = np.array([r["muscle_thickness_mm"] for r in truth])
-    in_contact = [f for f in frames if f["force_n"] is not None and f["force_n"] > 0.5]
+    contact_n = json.loads((record / "scan.json").read_text())["contact_force_n"]  # the control host's threshold
+    in_contact = [f for f in frames if f["force_n"] is not None and f["force_n"] > contact_n]
     measured = [f for f in in_contact if f["thickness"]["accepted"]]
     assert len(in_contact) >= 50
     assert len(measured) >= 0.9 * len(in_contact), f"{len(measured)} of {len(in_contact)} measured"
@@ -172,4 +174,4 @@ def test_several_slices_in_one_scan(system: System) -> None:
     assert CRITERION.female_cutoff_mm > PHANTOM_MUSCLE_MM
     assert s["sex"] == "female" and s["thickness"]["mean_mm"] < PHANTOM_MUSCLE_MM
     assert s["screening"]["cutoff_mm"] == CRITERION.female_cutoff_mm
-    assert s["screening"]["result"] == BELOW
+    assert s["screening"]["result"] == ScreeningResult.BELOW_CUTOFF
