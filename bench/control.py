@@ -270,8 +270,9 @@ def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, fl
         read_epoch_s = time.time()
         meas = hw.read()
         fb = feedback.derive(meas)
-        force = fb.force_comp_n if fb.force_comp_n is not None else cfg.force_ref_n
-        corr = max(-SETPOINT_BOUND_MM, min(SETPOINT_BOUND_MM, cfg.force_kp_mm_per_n * (cfg.force_ref_n - force)))
+        force_ref_n = REQUEST_DEFAULTS.force_ref_n
+        force = fb.force_comp_n if fb.force_comp_n is not None else force_ref_n
+        corr = max(-SETPOINT_BOUND_MM, min(SETPOINT_BOUND_MM, cfg.force_kp_mm_per_n * (force_ref_n - force)))
         hw.command_csp(pose_with(hold, r_mm=hold.r_mm - corr))
         sent_epoch_s = time.time()
         # ft_age_s is measured from read()'s own monotonic stamp, a few µs after read_epoch_s

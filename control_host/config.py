@@ -42,11 +42,9 @@ class ControlConfig:
 
     # loop timing
     loop_rate_hz: Positive = 50.0               # Fig. 11: the paper's 50 Hz
-    theta_speed_deg_s: Positive = 25.0          # 0.5° per 50 Hz cycle, as the paper stepped
     timer_slack_ns: NonNegativeInt = 1          # Linux timer slack for the loop thread (0: leave)
 
     # radial force loop (r = planned r − correction; correction > 0 pushes into tissue)
-    force_ref_n: Positive = 2.5                 # §3.2.2
     force_limit_n: Positive = 6.0               # supervisor limit, well below the 12 N range
     force_contact_n: Positive = 0.2             # "in contact" / "released" threshold
     force_kp_mm_per_n: NonNegative = 0.25
@@ -99,12 +97,14 @@ class ControlConfig:
     calibration_file: str | None = field(default=None, metadata=path_field())
 
     def __post_init__(self) -> None:
-        # every field's own range is declared above (checked here for configs built in code too,
-        # e.g. a scan request's F_ref); what ties fields together is checked here
+        # every field's own range is declared above (checked here for configs built
+        # in code too); what ties fields together is checked here
         check_fields(self, "control config")
-        if not self.force_contact_n < self.force_ref_n < self.force_limit_n:
-            raise ConfigError("control config: need force_contact_n < force_ref_n < force_limit_n "
-                              f"(got {self.force_contact_n}, {self.force_ref_n}, {self.force_limit_n})")
+        # F_ref and the θ speed are the scan request's (shared_schema.messages.ScanRequest holds their
+        # defaults, control_host.scan_job checks each request against the limits below)
+        if not self.force_contact_n < self.force_limit_n:
+            raise ConfigError("control config: need force_contact_n < force_limit_n "
+                              f"(got {self.force_contact_n}, {self.force_limit_n})")
         if self.approach_contact_speed_mm_s > self.approach_speed_mm_s:
             raise ConfigError("control config: approach_contact_speed_mm_s must not exceed approach_speed_mm_s")
 

@@ -19,12 +19,12 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing, contextmanager
 
-from control_host.drivers.cia402 import DriveState
 from control_host.drivers.epos4 import Epos4Bus
 from control_host.drivers.myahrs import AhrsDriver
 from control_host.drivers.netft import NetFtDriver
 from control_host.host_config import ControlHostConfig
 from control_host.rig_io import NEVER_S, DriveHealth, JointSpeeds, Measurements
+from shared_schema.devices.cia402 import DriveState
 from shared_schema.errors import DeviceError
 from shared_schema.messages import JointPose
 from shared_schema.robot import JOINT_NAMES, Robot

@@ -18,7 +18,7 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import zenoh
 
@@ -37,8 +37,18 @@ from control_host.summary import control_summary
 from shared_schema import messages as m
 from shared_schema.errors import InputError, SarcoscanError
 from shared_schema.keys import Keys
-from shared_schema.node import DecodeCounter, ServiceError, TypedPublisher, call, serve, serve_in_thread, subscribe
+from shared_schema.node import (
+    Declarations,
+    DecodeCounter,
+    ServiceError,
+    TypedPublisher,
+    call,
+    serve,
+    serve_in_thread,
+    subscribe,
+)
 from shared_schema.robot import Robot
+from shared_schema.threads import Workers
 from shared_schema.transport import close_session
 
 log = logging.getLogger(__name__)
@@ -92,9 +102,10 @@ class ControlNode:
         self._busy = threading.Lock()      # held while a scan or the stiffness routine runs
         self._job: _Job | None = None
         self._states: queue.Queue[m.ControlState] = queue.Queue(maxsize=1000)
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
-        self._decls: list[Any] = []
+        self._workers = Workers("control")
+        self._stop = self._workers.stop_event
+        self._stopped = False
+        self._decls = Declarations(owner="control")
         self._session: zenoh.Session | None = None
         self.rig: ClosableRig | None = None
         self.states_dropped = 0
@@ -106,46 +117,36 @@ class ControlNode:
         """Connect the devices, then open Zenoh and declare everything (the token last)."""
         self.rig = self._rig_factory()
         self.gravity = load_gravity_model(self.config.control, self.robot)
-        self._session = self.config.zenoh.open()
-        s, k = self._session, self.keys
-        self._pub_state = TypedPublisher(s, k.state, express=True)
-        self._pub_status = TypedPublisher(s, k.scan_status)
-        self._pub_fault = TypedPublisher(s, k.fault)
-        self._decls += [
+        self._session = self._decls.session = self.config.zenoh.open()
+        s, k, d = self._session, self.keys, self._decls
+        self._pub_state = d.add(TypedPublisher(s, k.state, express=True))
+        self._pub_status = d.add(TypedPublisher(s, k.scan_status))
+        self._pub_fault = d.add(TypedPublisher(s, k.fault))
+        d.extend([
             serve_in_thread(s, k.scan, m.ScanRequest, self._on_scan, self.decode_errors, name="scan"),
             serve(s, k.scan_abort, m.ScanAbort, self._on_abort, self.decode_errors),
             serve_in_thread(s, k.stiffness, m.StiffnessRequest, self._on_stiffness, self.decode_errors,
                             name="stiffness"),
             subscribe(s, k.estop, m.EStop, self._on_estop, self.decode_errors),
             s.liveliness().declare_subscriber(k.alive("imaging"), self._on_imaging_alive, history=True),
-        ]
-        self._start_thread(self._state_publisher, "state-pub")
-        self._start_thread(self._idle_states, "idle-state")
-        self._decls.append(s.liveliness().declare_token(k.alive("control")))
-
-    def _start_thread(self, target: Callable[[], None], name: str) -> None:
-        t = threading.Thread(target=target, name=name, daemon=True)
-        t.start()
-        self._threads.append(t)
+        ])
+        self._workers.start(self._state_publisher, "state-pub")
+        self._workers.start(self._idle_states, "idle-state")
+        d.add(s.liveliness().declare_token(k.alive("control")))
 
     def stop(self) -> None:
         """Abort any scan (lift off, home), close the devices and Zenoh. Safe to call twice."""
-        if self._stop.is_set():
+        if self._stopped:
             return
+        self._stopped = True
         self.signals.request_abort("control host stopping")
         # wait for the scan thread to bring the probe off the skin
         if self._busy.acquire(timeout=self.config.control.retract_timeout_s + 30.0):
             self._busy.release()
-        self._stop.set()
-        for t in self._threads:
-            t.join(timeout=5.0)
+        self._workers.stop()
         if self.rig is not None:
             self.rig.close()
-        for d in reversed(self._decls):
-            try:
-                d.undeclare()
-            except Exception as exc:  # gone with the session already
-                log.debug("undeclare: %s", exc)
+        self._decls.close()
         if self._session is not None:
             close_session(self._session)
 
@@ -197,7 +198,7 @@ class ControlNode:
         scan_id = _new_scan_id()
         self._job = _Job(scan_id, req, planned)
         self.signals.clear_requests()
-        self._start_thread(lambda: self._run_scan(self._job_or_fail()), f"scan-{scan_id}")
+        self._workers.start(lambda: self._run_scan(self._job_or_fail()), f"scan-{scan_id}")
         return m.ScanReply(rig_id=self.config.rig_id, sender=SENDER, accepted=True, scan_id=scan_id)
 
     def _job_or_fail(self) -> _Job:

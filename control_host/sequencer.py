@@ -14,7 +14,6 @@ trip → retract (where r still answers), then quick stop: motion stopped where 
 
 from __future__ import annotations
 
-import enum
 import logging
 import statistics
 from collections.abc import Callable, Sequence
@@ -32,7 +31,7 @@ from control_host.safety import GO_HOME_AFTER, ExternalSignals, FaultCode, Safet
 from control_host.scan_controller import ScanController
 from control_host.scan_job import PlannedScan, SlicePlan
 from shared_schema.errors import DeviceError
-from shared_schema.messages import Arc, ScanPhase
+from shared_schema.messages import Arc, ScanPhase, SliceStatus
 from shared_schema.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -44,14 +43,6 @@ StatusCallback = Callable[[ScanPhase, float, int, str], None]
 _SLICE_PROGRESS = {ScanPhase.MOVING_Z: 0.0, ScanPhase.POSITIONING: 0.05, ScanPhase.APPROACH: 0.1,
                    ScanPhase.SWEEP: 0.1, ScanPhase.LIFT_OFF: 0.95, ScanPhase.RETRACTING: 0.95}
 _SWEEP_SHARE = 0.85
-
-
-class ScanStatusCode(enum.StrEnum):
-    """How a scan or a slice ended."""
-
-    COMPLETE = "complete"
-    ABORTED = "aborted"
-    NOT_RUN = "not_run"
 
 
 @dataclass(frozen=True)
@@ -78,7 +69,7 @@ class SliceResult:
     index: int
     z_mm: float
     arcs: tuple[Arc, ...]
-    status: ScanStatusCode
+    status: SliceStatus
     reason: str
     n_steps: int                         # planned poses reached (the plan's length for a full sweep)
     n_cycles: int                        # control cycles spent sweeping
@@ -95,7 +86,7 @@ class SliceResult:
 class ScanOutcome:
     """The result of a scan (the control side of the scan summary)."""
 
-    status: ScanStatusCode
+    status: SliceStatus
     reason: str
     fault_code: FaultCode | None
     slices: tuple[SliceResult, ...]
@@ -166,7 +157,7 @@ class ScanSequencer:
         self._n_slices = len(scan.slices)
         timer = LoopTimer(self._cfg.period_s)
         results: list[SliceResult] = []
-        status, reason, code, end_state = ScanStatusCode.COMPLETE, "", None, "home"
+        status, reason, code, end_state = SliceStatus.COMPLETE, "", None, "home"
         try:
             self._in_air.preflight()
             self._status(ScanPhase.HOMING, 0, 0.0, "homing")
@@ -178,12 +169,12 @@ class ScanSequencer:
                     raise end
             self._in_air.go_home()
         except Abort as ab:
-            status, reason, code, end_state = ScanStatusCode.ABORTED, ab.verdict.reason, ab.verdict.code, ab.end_state
+            status, reason, code, end_state = SliceStatus.ABORTED, ab.verdict.reason, ab.verdict.code, ab.end_state
         except DeviceError as exc:
             self._rig.quick_stop()
-            status, reason, code, end_state = (ScanStatusCode.ABORTED, f"device error: {exc}",
+            status, reason, code, end_state = (SliceStatus.ABORTED, f"device error: {exc}",
                                                FaultCode.DEVICE_ERROR, "quick-stopped")
-        if status is ScanStatusCode.COMPLETE:
+        if status is SliceStatus.COMPLETE:
             self._status(ScanPhase.COMPLETE, self._n_slices - 1, 1.0, "scan complete", progress=1.0)
         else:  # progress stays where the scan stopped
             self._status(ScanPhase.ABORTED, self._n_slices - 1, 1.0, reason, progress=self._progress)
@@ -215,9 +206,9 @@ class ScanSequencer:
                          ctl, timer, on_cycle=on_cycle, first_cycle=self._cycle)
         st = ctl.stats
         abs_psi = [abs(e) for e in st.psi_error_deg]
-        status, reason, abort = ScanStatusCode.COMPLETE, "", None
+        status, reason, abort = SliceStatus.COMPLETE, "", None
         if not end.completed:
-            status = ScanStatusCode.ABORTED
+            status = SliceStatus.ABORTED
             if end.verdict.tripped:
                 reason = end.verdict.reason
                 if end.quick_stopped:
@@ -241,7 +232,7 @@ class ScanSequencer:
             force_samples_n=tuple(st.force_n), psi_error_samples_deg=tuple(st.psi_error_deg))
         return result, abort
 
-    def _outcome(self, status: ScanStatusCode, reason: str, code: FaultCode | None, results: list[SliceResult],
+    def _outcome(self, status: SliceStatus, reason: str, code: FaultCode | None, results: list[SliceResult],
                  force_ref: float, timer: LoopTimer, t_start: float, end_state: str) -> ScanOutcome:
         forces = [f for r in results for f in r.force_samples_n]
         psi = [abs(e) for r in results for e in r.psi_error_samples_deg]

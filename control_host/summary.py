@@ -32,7 +32,7 @@ def control_summary(outcome: ScanOutcome, stream_age_max_s: Mapping[str, float],
         loop=m.LoopSummary(rate_hz=lp.rate_hz, period_p99_ms=_finite(lp.period_p99_ms),
                            period_max_ms=_finite(lp.period_max_ms), overruns=lp.overruns, n_cycles=lp.n_cycles,
                            stream_age_max_ms=m.StreamAges(ft=ages_ms.get("ft"), ahrs=ages_ms.get("ahrs"))),
-        slices=tuple(m.ControlSliceSummary(z_mm=s.z_mm, status=m.SliceStatus(s.status.value), n_steps=s.n_steps,
+        slices=tuple(m.ControlSliceSummary(z_mm=s.z_mm, status=s.status, n_steps=s.n_steps,
                                            theta_first_deg=_finite(s.theta_first_deg),
                                            theta_last_deg=_finite(s.theta_last_deg))
                      for s in outcome.slices),

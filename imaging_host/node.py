@@ -18,7 +18,6 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import zenoh
@@ -37,8 +36,9 @@ from imaging_host.thickness import measure_thickness
 from shared_schema import messages as m
 from shared_schema.errors import ConfigError, DeviceConnectionError, InputError
 from shared_schema.keys import Keys
-from shared_schema.node import DecodeCounter, TypedPublisher, now_ns, serve_in_thread, subscribe
+from shared_schema.node import Declarations, DecodeCounter, TypedPublisher, now_ns, serve_in_thread, subscribe
 from shared_schema.robot import Robot, load_robot
+from shared_schema.threads import Workers
 from shared_schema.transport import close_session
 
 log = logging.getLogger(__name__)
@@ -90,11 +90,12 @@ class ImagingNode:
         self._lock = threading.RLock()
         self._scan: _Scan | None = None
         self._frames: queue.Queue[ProbeFrame] = queue.Queue(maxsize=256)
-        self._stop = threading.Event()
-        self._threads: list[threading.Thread] = []
+        self._workers = Workers("imaging")
+        self._stop = self._workers.stop_event
+        self._stopped = False
         self._closers: list[threading.Thread] = []
         self._session: zenoh.Session | None = None
-        self._decls: list[Any] = []
+        self._decls = Declarations(owner="imaging")
         self._probe: IgtlProbeClient | None = None
         self.camera: DepthCamera | None = None
         self.frames_received = 0
@@ -104,31 +105,25 @@ class ImagingNode:
 
     def start(self) -> None:
         """Open the Zenoh session, the camera, the probe client and every declaration."""
-        self._session = self.config.zenoh.open()
-        s = self._session
+        self._session = self._decls.session = self.config.zenoh.open()
+        s, k, d = self._session, self.keys, self._decls
         self.camera = self._open_camera(s)
-        k = self.keys
-        self._pub_surface = TypedPublisher(s, k.surface)
-        self._pub_depth = TypedPublisher(s, k.depth)
-        self._pub_frame = TypedPublisher(s, k.us_frame)
-        self._pub_thickness = TypedPublisher(s, k.thickness)
-        self._pub_result = TypedPublisher(s, k.scan_result)
-        self._pub_fault = TypedPublisher(s, k.fault)
-        self._decls += [
+        self._pub_surface = d.add(TypedPublisher(s, k.surface))
+        self._pub_depth = d.add(TypedPublisher(s, k.depth))
+        self._pub_frame = d.add(TypedPublisher(s, k.us_frame))
+        self._pub_thickness = d.add(TypedPublisher(s, k.thickness))
+        self._pub_result = d.add(TypedPublisher(s, k.scan_result))
+        self._pub_fault = d.add(TypedPublisher(s, k.fault))
+        d.extend([
             serve_in_thread(s, k.arcfit, m.ArcFitRequest, self._on_arcfit, self.decode_errors, name="arcfit"),
             subscribe(s, k.state, m.ControlState, self._on_state, self.decode_errors),
             subscribe(s, k.scan_status, m.ScanStatus, self._on_status, self.decode_errors),
             s.liveliness().declare_subscriber(k.alive("control"), self._on_control_alive),
             s.liveliness().declare_token(k.alive("imaging")),
-        ]
-        self._start_thread(self._frame_worker, "us-frames")
-        self._start_thread(self._preview_worker, "depth-preview")
+        ])
+        self._workers.start(self._frame_worker, "us-frames")
+        self._workers.start(self._preview_worker, "depth-preview")
         self._probe = self._open_probe()
-
-    def _start_thread(self, target: Callable[[], None], name: str) -> None:
-        t = threading.Thread(target=target, name=name, daemon=True)
-        t.start()
-        self._threads.append(t)
 
     def _open_camera(self, session: zenoh.Session) -> DepthCamera:
         if self._camera_factory is not None:
@@ -152,14 +147,15 @@ class ImagingNode:
                     log.warning("ultrasound probe: %s; retrying", exc)
                     self._stop.wait(1.0)
 
-        self._start_thread(connect, "probe-connect")
+        self._workers.start(connect, "probe-connect")
         return client
 
     def stop(self) -> None:
         """Close the record (aborted if a scan runs), the probe, the camera and the session."""
-        if self._stop.is_set():
+        if self._stopped:
             return
-        self._stop.set()
+        self._stopped = True
+        self._stop.set()   # the workers' loops end; they are joined below, after the record is out
         with self._lock:
             if self._scan is not None:
                 self._finish(m.ScanPhase.ABORTED, "imaging host stopped", None)
@@ -167,15 +163,10 @@ class ImagingNode:
             closer.join(timeout=60.0)      # records being closed are written out before we go
         if self._probe is not None:
             self._probe.close()
-        for t in self._threads:
-            t.join(timeout=5.0)
+        self._workers.stop()
         if self.camera is not None:
             self.camera.close()
-        for d in reversed(self._decls):
-            try:
-                d.undeclare()
-            except Exception as exc:  # already gone with the session
-                log.debug("undeclare: %s", exc)
+        self._decls.close()
         if self._session is not None:
             close_session(self._session)
 
@@ -389,16 +380,3 @@ def _settings(r: m.ScanRequest) -> m.ScanSettings:
     return m.ScanSettings(z_mm=r.z_mm, theta_from_deg=r.theta_from_deg, theta_to_deg=r.theta_to_deg,
                           dtheta_deg=r.dtheta_deg, force_ref_n=r.force_ref_n, theta_speed_deg_s=r.theta_speed_deg_s,
                           arcs=r.arcs, fit_method=r.fit_method, plan_method=r.plan_method)
-
-
-def run_imaging_host(config: ImagingConfig, stop: threading.Event) -> None:
-    """Run the node until ``stop`` is set (the CLI sets it on SIGINT/SIGTERM)."""
-    node = ImagingNode(config)
-    try:
-        node.start()
-        log.info("imaging host up (rig %s)", config.rig_id)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        node.stop()
-

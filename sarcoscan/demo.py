@@ -8,7 +8,6 @@ started here is stopped here — also on Ctrl-C/SIGTERM or when a child dies.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -19,12 +18,12 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from imaging_host.record import amend_summary
 from sarcoscan.client import Connection, require_hosts, session_for
 from sarcoscan.output import summary_json
 from sarcoscan.procs import Child, read_json_file, wait_for
 from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
-from shared_schema.atomic import write_json_atomic
 from shared_schema.endpoints import load_endpoints
 from shared_schema.errors import DeviceTimeoutError
 
@@ -127,10 +126,8 @@ def run_demo(opts: DemoOptions) -> tuple[dict[str, Any], int]:
     summary["files"] = files
     summary["demo_timing_s"] = {"startup": t_ready - t0, "scan": t_scan - t_ready, "shutdown": t_end - t_scan,
                                 "total": t_end - t0}
-    if (record / "scan.json").exists():
-        on_disk = json.loads((record / "scan.json").read_text(encoding="utf-8"))
-        write_json_atomic(record / "scan.json", {**on_disk, "hosts": hosts, "files": files,
-                                                 "demo_timing_s": summary["demo_timing_s"]})
+    if (record / "scan.json").exists():  # the record's one producer checks the fields against the types
+        amend_summary(record, {"hosts": hosts, "files": files, "demo_timing_s": summary["demo_timing_s"]})
     return summary, 0 if summary.get("status") == "complete" else 1
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from shared_schema.devices.cia402 import DriveState, EmcyCode
+from shared_schema.devices.cia402 import EmcyCode
 
 EMCY_TEXT: Mapping[int, str] = {
     EmcyCode.GENERIC: "generic error",
@@ -49,5 +49,3 @@ def emcy_text(code: int) -> str:
     return "unknown error"
 
 
-__all__ = ["EMCY_TEXT", "DriveState", "emcy_text"]
-"""``DriveState`` is re-exported for ``control_host/hardware.py``, which imports it from here."""

@@ -478,11 +478,7 @@ class Epos4Bus:
                       **kwargs: Any) -> Epos4Bus:
         """A bus for the rig's endpoints-file entry (``interface``, ``host``, ``port``, ``channel``);
         ``kwargs`` are extra ``can.Bus`` arguments."""
-        can_kwargs: dict[str, Any] = {"interface": endpoint.interface, "channel": endpoint.channel}
-        if endpoint.interface == "socketcand":
-            can_kwargs.update(host=endpoint.host, port=endpoint.port, tcp_tune=True)
-        can_kwargs.update(kwargs)
-        return cls(robot, can_kwargs, heartbeat_timeout_s=heartbeat_timeout_s)
+        return cls(robot, {**endpoint.bus_kwargs(), **kwargs}, heartbeat_timeout_s=heartbeat_timeout_s)
 
     def axis(self, joint: str) -> Epos4Axis:
         """The axis of ``joint``."""

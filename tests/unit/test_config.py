@@ -183,8 +183,9 @@ def test_read_toml_names_the_file(tmp_path: Path) -> None:
 @pytest.mark.parametrize(("load", "text", "message"), [
     (load_control_host_config, '[can]\nbitrate = "1M"\n', "{path}: can.bitrate must be an integer, got '1M'"),
     (load_control_host_config, "[netft]\nrdt_port = 0\n", "{path}: netft.rdt_port must be > 0 and <= 65535, got 0"),
-    (load_control_host_config, "[control]\nforce_ref_n = -1.0\n", "{path}: control.force_ref_n must be > 0, got -1.0"),
-    (load_control_host_config, "[control]\nforse_ref_n = 2.0\n", "{path}: unknown key(s) control.forse_ref_n"),
+    (load_control_host_config, "[control]\nforce_limit_n = -1.0\n",
+     "{path}: control.force_limit_n must be > 0, got -1.0"),
+    (load_control_host_config, "[control]\nforce_ref_n = 2.0\n", "{path}: unknown key(s) control.force_ref_n"),
     (load_control_host_config, '[zenoh]\nlisten = "tcp/127.0.0.1:0"\n',
      "{path}: zenoh.listen must be a list, got 'tcp/127.0.0.1:0'"),
     (load_control_host_config, "realtime_priority = 100\n",
@@ -209,12 +210,12 @@ def test_host_file_errors_name_the_file_and_dotted_key(tmp_path: Path, load: Any
 def test_control_host_file_resolves_relative_paths(tmp_path: Path) -> None:
     path = tmp_path / "host.toml"
     path.write_text('robot_file = "robot.toml"\n[zenoh]\nconfig_file = "z.json5"\n'
-                    '[control]\ncalibration_file = "cal.json"\nforce_ref_n = 3.0\n', encoding="utf-8")
+                    '[control]\ncalibration_file = "cal.json"\nforce_limit_n = 7.0\n', encoding="utf-8")
     cfg = load_control_host_config(path)
     base = tmp_path.resolve()
     assert cfg.robot_file == str(base / "robot.toml")
     assert cfg.zenoh.config_file == str(base / "z.json5") and cfg.zenoh.listen == ()
-    assert cfg.control.calibration_file == str(base / "cal.json") and cfg.control.force_ref_n == 3.0
+    assert cfg.control.calibration_file == str(base / "cal.json") and cfg.control.force_limit_n == 7.0
     assert cfg.can == CanEndpoint() and cfg.netft == NetFtEndpoint() and cfg.ahrs == AhrsEndpoint()
 
 

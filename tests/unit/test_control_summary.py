@@ -7,15 +7,16 @@ import math
 
 from control_host.loop_timer import LoopStats
 from control_host.safety import FaultCode
-from control_host.sequencer import ForceStats, ScanOutcome, ScanStatusCode, SliceResult
+from control_host.sequencer import ForceStats, ScanOutcome, SliceResult
 from control_host.summary import control_summary
 from shared_schema import codec
 from shared_schema import messages as m
+from shared_schema.messages import SliceStatus
 
 HOSTS = m.Hosts(control=m.HostInfo(pid=11), rig=m.HostInfo(pid=None))
 
 
-def _slice(i: int, status: ScanStatusCode, theta_last_deg: float | None) -> SliceResult:
+def _slice(i: int, status: SliceStatus, theta_last_deg: float | None) -> SliceResult:
     return SliceResult(index=i, z_mm=95.0 + 20 * i, arcs=(), status=status, reason="", n_steps=165 if i == 0 else 40,
                        n_cycles=400, theta_first_deg=45.0, theta_last_deg=theta_last_deg,
                        force=ForceStats(2.5, 0.01, 2.6, 400), psi_error_mean_deg=0.1, psi_error_max_deg=0.5)
@@ -23,8 +24,8 @@ def _slice(i: int, status: ScanStatusCode, theta_last_deg: float | None) -> Slic
 
 def _outcome(**changes: object) -> ScanOutcome:
     base: dict[str, object] = dict(
-        status=ScanStatusCode.ABORTED, reason="AHRS data stale", fault_code=FaultCode.AHRS_STALE,
-        slices=(_slice(0, ScanStatusCode.COMPLETE, 127.0), _slice(1, ScanStatusCode.ABORTED, 60.0)),
+        status=SliceStatus.ABORTED, reason="AHRS data stale", fault_code=FaultCode.AHRS_STALE,
+        slices=(_slice(0, SliceStatus.COMPLETE, 127.0), _slice(1, SliceStatus.ABORTED, 60.0)),
         force_ref_n=2.5, force=ForceStats(mean_n=2.51, std_n=0.02, max_n=2.7, n=800), psi_error_mean_deg=0.12,
         psi_error_max_deg=0.9,
         loop=LoopStats(rate_hz=50.0, n_cycles=800, period_mean_ms=20.0, period_p99_ms=20.4, period_max_ms=23.0,

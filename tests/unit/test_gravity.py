@@ -143,20 +143,21 @@ def test_feedback_takes_psi_from_the_ahrs_and_drops_stale_streams() -> None:
 
 def test_control_config_loads_a_control_table_and_validates(tmp_path: Path) -> None:
     path = tmp_path / "control.toml"
-    path.write_text('[control]\nloop_rate_hz = 200\nforce_ref_n = 3.0\nhoming = "always"\n'
+    path.write_text('[control]\nloop_rate_hz = 200\nforce_limit_n = 7.0\nhoming = "always"\n'
                     'calibration_file = "cal.json"\n', encoding="utf-8")
     cfg = load_control_config(path)
     assert cfg.loop_rate_hz == 200.0 and cfg.period_s == pytest.approx(0.005)
-    assert cfg.force_ref_n == 3.0 and cfg.homing is HomingMode.ALWAYS
+    assert cfg.force_limit_n == 7.0 and cfg.homing is HomingMode.ALWAYS
     assert cfg.calibration_file == str(tmp_path.resolve() / "cal.json")
     assert load_control_config(None) == ControlConfig()
-    for text, match in [("force_ref_n = 7.0\n", "force_contact_n < force_ref_n < force_limit_n"),
+    for text, match in [("force_contact_n = 7.0\n", "force_contact_n < force_limit_n"),
+                        ("force_ref_n = 2.5\n", "unknown control setting"),   # F_ref is the scan request's
                         ("loop_rate_hz = 0\n", "loop_rate_hz must be > 0"),
                         ("loop_rate_hz = true\n", "must be a number"),
                         ("forse_ref_n = 2.0\n", "unknown control setting"),
                         ('homing = "sometimes"\n', "homing must be one of"),
                         ("ft_axis = 3\n", "ft_axis"),
-                        ("force_ref_n = \n", "not valid TOML")]:
+                        ("force_limit_n = \n", "not valid TOML")]:
         path.write_text(text, encoding="utf-8")
         with pytest.raises(ConfigError, match=match):
             load_control_config(path)

@@ -22,10 +22,12 @@ from control_host.runner import CycleEnd, CycleReport, run_cycles
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from control_host.scan_controller import ScanController
 from shared_schema.errors import PlanningError
+from shared_schema.messages import ScanRequest
 from shared_schema.robot import load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_plan
 
 ROBOT = load_robot()
+REQUEST = ScanRequest(rig_id="test", sender="test", z_mm=(105.4,))  # the request defaults: F_ref, θ speed
 PR_GET_TIMERSLACK = 30        # linux/prctl.h
 SPEEDS = JointSpeeds(10.0, 10.0, 10.0, 10.0)
 # a plant a little unlike the controller's model: heavier probe, noisier sensor, slower joints
@@ -57,8 +59,8 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
     clock = ManualClock()
     plant = Plant(clock, ROBOT, params)
     plan = plan or phantom_plan()
-    ctl = ScanController(PlanTrack.from_plan(plan), 105.4, config, ROBOT, config.force_ref_n,
-                         config.theta_speed_deg_s, config.standoff_mm)
+    ctl = ScanController(PlanTrack.from_plan(plan), 105.4, config, ROBOT, REQUEST.force_ref_n,
+                         REQUEST.theta_speed_deg_s, config.standoff_mm)
     start = ctl.standoff_pose()
     plant.move_to(pose_with(start, r_mm=ROBOT.joint("r").max), SPEEDS, 30.0)
     plant.move_to(start, SPEEDS, 30.0)
@@ -134,10 +136,10 @@ def test_approach_stops_at_f_ref_without_overshoot() -> None:
     run = run_scan(cfg)
     before_sweep = [f for ph, f in run.true_force_n if ph in (ControlPhase.APPROACH, ControlPhase.SETTLE)]
     assert before_sweep[0] == 0.0                                   # started in air, at the stand-off
-    assert max(before_sweep) <= cfg.force_ref_n + 0.15              # no overshoot
+    assert max(before_sweep) <= REQUEST.force_ref_n + 0.15              # no overshoot
     assert max(before_sweep) < cfg.force_limit_n
     first_sweep = next(r for r in run.reports if r.command.phase is ControlPhase.SWEEP)
-    assert first_sweep.feedback.force_comp_n == pytest.approx(cfg.force_ref_n, abs=cfg.settle_tolerance_n)
+    assert first_sweep.feedback.force_comp_n == pytest.approx(REQUEST.force_ref_n, abs=cfg.settle_tolerance_n)
     approach_cycles = [r for r in run.reports if r.command.phase is ControlPhase.APPROACH]
     r_steps = [a.command.pose.r_mm - b.command.pose.r_mm for a, b in itertools.pairwise(approach_cycles)]
     assert max(r_steps) <= cfg.approach_speed_mm_s * cfg.period_s + 0.02   # speed-limited approach (+ plan slope)
@@ -244,7 +246,7 @@ def test_a_stall_does_not_make_theta_jump_and_counts_as_overrun() -> None:
     assert run.end.completed
     sweep = [r for r in run.reports if r.command.phase is ControlPhase.SWEEP]
     steps = [b.command.pose.theta_deg - a.command.pose.theta_deg for a, b in itertools.pairwise(sweep)]
-    assert max(steps) <= 2 * cfg.theta_speed_deg_s * cfg.period_s + 1e-9   # at most two cycles' worth
+    assert max(steps) <= 2 * REQUEST.theta_speed_deg_s * cfg.period_s + 1e-9   # at most two cycles' worth
     assert max(r.period_s for r in run.reports) == pytest.approx(0.2, abs=1e-6)
     assert run.reports[-1].overruns == 1
     forces = run.controller.stats.force_n

@@ -26,8 +26,8 @@ from control_host.safety import (
     outside_limits,
 )
 from control_host.scan_job import PlannedScan, plan_scan, resolve_scan
-from control_host.sequencer import ScanOutcome, ScanSequencer, ScanStatusCode, SequencerCycle
-from shared_schema.messages import JointPose, SafetyState, ScanPhase, ScanRequest
+from control_host.sequencer import ScanOutcome, ScanSequencer, SequencerCycle
+from shared_schema.messages import JointPose, SafetyState, ScanPhase, ScanRequest, SliceStatus
 from shared_schema.robot import JOINT_NAMES, load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_planner
 
@@ -105,7 +105,7 @@ def test_stale_ft_retracts_open_loop_back_to_the_standoff() -> None:
     last = f.plant.sent[-1][1]
     planned_r = exact_planner(ROBOT)((PHANTOM_ARC,), 45.0, 127.0, 0.5)
     assert last.r_mm >= min(p.r_mm for p in planned_r.poses) + CFG.standoff_mm - 1.0
-    assert f.outcome.status is ScanStatusCode.ABORTED and f.outcome.fault_code is FaultCode.FT_STALE
+    assert f.outcome.status is SliceStatus.ABORTED and f.outcome.fault_code is FaultCode.FT_STALE
     assert f.outcome.end_state == "retracted, quick-stopped" and f.plant.quick_stopped
 
 
@@ -126,7 +126,7 @@ def test_stiffening_over_half_a_second_keeps_the_true_force_below_limit_plus_hal
     f = scan_with_fault(lambda p, s, t: p.stiffen(t, 0.5, 4.0))
     assert f.plant.max_true_force_n <= CFG.force_limit_n + 0.5
     # the PI follows a ramp this slow: the force stays under the limit and the scan completes
-    assert f.outcome.status is ScanStatusCode.COMPLETE and f.outcome.fault_code is None, f.outcome.reason
+    assert f.outcome.status is SliceStatus.COMPLETE and f.outcome.fault_code is None, f.outcome.reason
     assert f.plant.max_true_force_n < CFG.force_limit_n
 
 
@@ -186,7 +186,7 @@ def test_imaging_host_lost_retracts_lifts_off_and_goes_home() -> None:
 def test_imaging_loss_is_ignored_when_configured_so() -> None:
     cfg = ControlConfig(imaging_lost_abort=False)
     f = scan_with_fault(lambda p, s, t: s.set_imaging_alive(False), config=cfg)
-    assert f.outcome.status is ScanStatusCode.COMPLETE
+    assert f.outcome.status is SliceStatus.COMPLETE
 
 
 @pytest.mark.timeout(60)
@@ -195,7 +195,7 @@ def test_estop_quick_stops_at_the_next_cycle() -> None:
     v = f.sequencer.supervisor.verdict
     assert v.code is FaultCode.ESTOP and v.action is SafetyAction.QUICK_STOP
     assert f.plant.quick_stop_t_s is not None and f.plant.quick_stop_t_s - f.t_fault_s <= CFG.period_s + EPS
-    assert f.outcome.status is ScanStatusCode.ABORTED and f.outcome.end_state == "quick-stopped"
+    assert f.outcome.status is SliceStatus.ABORTED and f.outcome.end_state == "quick-stopped"
 
 
 @pytest.mark.timeout(60)

@@ -25,11 +25,11 @@ from control_host.scan_job import (
     request_problems,
     resolve_scan,
 )
-from control_host.sequencer import ScanOutcome, ScanSequencer, ScanStatusCode, SequencerCycle
+from control_host.sequencer import ScanOutcome, ScanSequencer, SequencerCycle
 from control_host.stiffness import run_stiffness
 from shared_schema.codec import decode, encode
 from shared_schema.errors import DeviceTimeoutError, FitError, PlanningError
-from shared_schema.messages import Arc, ControlState, JointPose, SafetyState, ScanPhase, ScanRequest
+from shared_schema.messages import Arc, ControlState, JointPose, SafetyState, ScanPhase, ScanRequest, SliceStatus
 from shared_schema.robot import load_robot
 from tests.unit.plant import PHANTOM_ARC, Plant, PlantParams, RefPlan, RefPose, exact_planner
 
@@ -95,11 +95,11 @@ def published_state(cycle: SequencerCycle) -> ControlState:
 def test_two_slice_scan_completes_and_reports_per_slice_stats() -> None:
     h = Harness()
     outcome = h.run(request((105.4, 130.0)))
-    assert outcome.status is ScanStatusCode.COMPLETE, outcome.reason
+    assert outcome.status is SliceStatus.COMPLETE, outcome.reason
     assert outcome.reason == "" and outcome.fault_code is None
     assert [s.z_mm for s in outcome.slices] == [105.4, 130.0]
     for s in outcome.slices:
-        assert s.status is ScanStatusCode.COMPLETE and s.reason == "" and s.force is not None
+        assert s.status is SliceStatus.COMPLETE and s.reason == "" and s.force is not None
         assert s.arcs == (PHANTOM_ARC,)
         assert abs(s.force.mean_n - 2.5) <= 0.05 and s.force.std_n <= 0.1
         assert s.force.max_n < ControlConfig().force_limit_n
@@ -150,9 +150,9 @@ def test_abort_mid_sweep_retracts_lifts_off_and_goes_home() -> None:
 
     h = Harness(on_cycle=abort_at_sweep_30)
     outcome = h.run(request((105.4, 130.0)))
-    assert outcome.status is ScanStatusCode.ABORTED and outcome.fault_code is FaultCode.SCAN_ABORT
+    assert outcome.status is SliceStatus.ABORTED and outcome.fault_code is FaultCode.SCAN_ABORT
     assert outcome.reason == "scan aborted: operator pressed stop"
-    assert len(outcome.slices) == 1 and outcome.slices[0].status is ScanStatusCode.ABORTED
+    assert len(outcome.slices) == 1 and outcome.slices[0].status is SliceStatus.ABORTED
     assert outcome.slices[0].reason == outcome.reason
     last_theta = outcome.slices[0].theta_last_deg
     assert last_theta is not None and 45.0 < last_theta < 70.0       # stopped early in the sweep
@@ -240,7 +240,7 @@ def test_no_arcs_and_stale_sensors_refuse_the_scan_before_anything_moves() -> No
     h.clock.advance(0.5)
     outcome = h.run(request((105.4,)))
     assert outcome.fault_code is FaultCode.AHRS_STALE and outcome.end_state == "not moved"
-    assert outcome.slices == () and outcome.status is ScanStatusCode.ABORTED
+    assert outcome.slices == () and outcome.status is SliceStatus.ABORTED
     assert h.plant.moves == [] and not h.plant.quick_stopped
 
 
@@ -261,7 +261,7 @@ def test_homing_is_configurable(mode: HomingMode, valid: bool, homed: int) -> No
     h = Harness(config=ControlConfig(homing=mode))
     h.plant.positions_valid = valid
     outcome = h.run(request((105.4,), theta_from_deg=80.0, theta_to_deg=100.0))
-    assert outcome.status is ScanStatusCode.COMPLETE
+    assert outcome.status is SliceStatus.COMPLETE
     assert h.plant.homed_count == homed
 
 
@@ -291,7 +291,7 @@ def test_scan_at_a_requested_force_and_speed() -> None:
     h = Harness()
     outcome = h.run(request((105.4,), theta_from_deg=60.0, theta_to_deg=110.0, dtheta_deg=1.0,
                             force_ref_n=3.5, theta_speed_deg_s=10.0))
-    assert outcome.status is ScanStatusCode.COMPLETE and outcome.force is not None
+    assert outcome.status is SliceStatus.COMPLETE and outcome.force is not None
     assert abs(outcome.force.mean_n - 3.5) <= 0.05 and outcome.force_ref_n == 3.5
     assert outcome.slices[0].n_cycles >= 50.0 / 10.0 * 50   # 5 s of sweep at 50 Hz
     assert outcome.slices[0].n_steps == 51
@@ -353,7 +353,7 @@ def test_the_real_planner_drives_the_sequencer(method: str) -> None:
     assert max(abs(p.r_mm - q.r_mm) for p, q in zip(reference.poses, real.poses, strict=True)) < 1e-6
     h = Harness()
     outcome = h.run(request((105.4,)), planner=planner)
-    assert outcome.status is ScanStatusCode.COMPLETE, outcome.reason
+    assert outcome.status is SliceStatus.COMPLETE, outcome.reason
     assert outcome.force is not None and abs(outcome.force.mean_n - 2.5) <= 0.05 and outcome.force.std_n <= 0.1
 
 
@@ -382,5 +382,5 @@ def test_a_failing_telemetry_callback_does_not_stop_the_scan() -> None:
 
     h = Harness(on_cycle=broken)
     outcome = h.run(request((105.4,), theta_from_deg=80.0, theta_to_deg=100.0))
-    assert outcome.status is ScanStatusCode.COMPLETE
+    assert outcome.status is SliceStatus.COMPLETE
     assert len(h.cycles) > 100
