@@ -24,7 +24,7 @@ import zenoh
 
 from control_host.calibration import load_gravity_model
 from control_host.clock import Clock, MonotonicClock
-from control_host.gravity import FeedbackModel
+from control_host.gravity import FeedbackModel, axial_reading_n
 from control_host.host_config import ControlHostConfig
 from control_host.plan_track import PlanLike
 from control_host.planner import PlanMethod, plan_sweep
@@ -322,9 +322,8 @@ class ControlNode:
             if meas.joints is None:
                 continue
             cycle += 1
-            fb_force = None
-            if meas.ft is not None:
-                fb_force = meas.ft[self.config.control.ft_axis] * self.config.control.ft_axis_sign
+            cfg = self.config.control
+            fb_force = None if meas.ft is None else axial_reading_n(meas.ft, cfg.ft_axis, cfg.ft_axis_sign)
             state = m.ControlState(
                 rig_id=self.config.rig_id, sender=SENDER, scan_id="", cycle=cycle, phase=m.ScanPhase.IDLE,
                 commanded=meas.joints, measured=meas.joints, planned=None, psi_ahrs_deg=None,
