@@ -31,17 +31,6 @@ from shared_schema.robot import JOINT_NAMES, Robot
 
 log = logging.getLogger(__name__)
 
-_FIELD = {"z": "z_mm", "theta": "theta_deg", "r": "r_mm", "psi": "psi_deg"}
-
-
-def _pose(values: dict[str, float]) -> JointPose:
-    return JointPose(z_mm=values["z"], theta_deg=values["theta"], r_mm=values["r"], psi_deg=values["psi"])
-
-
-def _values(pose: JointPose) -> dict[str, float]:
-    return {j: float(getattr(pose, f)) for j, f in _FIELD.items()}
-
-
 class HardwareRig:
     """The rig behind its three drivers; ``close()`` disables the drives and closes every link.
 
@@ -80,7 +69,7 @@ class HardwareRig:
             drives[joint] = DriveHealth(joint=joint, enabled=ax.state is DriveState.OPERATION_ENABLED,
                                         fault_code=faults.get(joint), heartbeat_age_s=ax.heartbeat_age_s())
         return Measurements(
-            joints=_pose(positions),
+            joints=JointPose.from_joints(positions),
             positions_valid=True,
             ft=ft_sample.wrench if ft_sample else None,
             ft_age_s=(now_ns - ft_sample.recv_monotonic_ns) / 1e9 if ft_sample else NEVER_S,
@@ -91,8 +80,8 @@ class HardwareRig:
 
     def command_csp(self, pose: JointPose) -> JointPose:
         """One CSP set-point to all four drives (clamped and quantised by the driver)."""
-        sent = self.bus.set_targets(_values(pose))
-        return _pose(sent)
+        sent = self.bus.set_targets(pose.joints())
+        return JointPose.from_joints(sent)
 
     def enter_csp(self) -> None:
         """All drives to cyclic synchronous position, holding where they are."""
@@ -102,7 +91,7 @@ class HardwareRig:
     def move_to(self, pose: JointPose, speeds: JointSpeeds, timeout_s: float) -> JointPose:
         """Profile-position move of every joint to ``pose`` at once; waits for all (DeviceError on failure)."""
         speed = {"z": speeds.z_mm_s, "theta": speeds.theta_deg_s, "r": speeds.r_mm_s, "psi": speeds.psi_deg_s}
-        target = _values(pose)
+        target = pose.joints()
         futures = {j: self._pool.submit(self.bus.axis(j).move_to, target[j], speed[j], timeout_s)
                    for j in JOINT_NAMES}
         errors = []
@@ -113,13 +102,13 @@ class HardwareRig:
                 errors.append(exc)
         if errors:
             raise errors[0]
-        return _pose(self.bus.positions())
+        return JointPose.from_joints(self.bus.positions())
 
     def home(self, timeout_s: float) -> None:
         """Move to the robot's home pose (see the module docstring on homing)."""
         home = {j: self.robot.joint(j).home for j in JOINT_NAMES}
         speeds = JointSpeeds(*(self.robot.joint(j).max_velocity / 2 for j in JOINT_NAMES))
-        self.move_to(_pose(home), speeds, timeout_s)
+        self.move_to(JointPose.from_joints(home), speeds, timeout_s)
 
     def recover(self) -> None:
         """Reset drive faults (rising edge of bit 7) and bring every drive back to OPERATION ENABLED."""

@@ -132,9 +132,7 @@ class InAir:
         if self._on_homing is not None:
             self._on_homing()
         self.retract_r()
-        home = JointPose(z_mm=self._robot.joint("z").home, theta_deg=self._robot.joint("theta").home,
-                         r_mm=self._robot.joint("r").home, psi_deg=self._robot.joint("psi").home)
-        self.move(home)
+        self.move(JointPose.from_joints({name: j.home for name, j in self._robot.joints.items()}))
 
     def home_if_needed(self) -> None:
         """Reference the drives as the config's ``homing`` says, retract r and check."""

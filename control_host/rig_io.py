@@ -8,13 +8,13 @@ non-blocking set-point), so a control cycle waits only on the clock.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
 from shared_schema.messages import JointPose
-from shared_schema.robot import JOINT_NAMES
 
 NEVER_S = math.inf
 """The age of a stream that never delivered anything, seconds."""
@@ -109,17 +109,12 @@ class RigIO(Protocol):
 
 def pose_with(pose: JointPose, **changes: float) -> JointPose:
     """``pose`` with some joints replaced, e.g. ``pose_with(p, r_mm=60.0)``."""
-    values = {"z_mm": pose.z_mm, "theta_deg": pose.theta_deg, "r_mm": pose.r_mm, "psi_deg": pose.psi_deg}
-    unknown = set(changes) - set(values)
+    unknown = set(changes) - set(JointPose.FIELD_OF_JOINT.values())
     if unknown:
         raise ValueError(f"unknown joint field(s) {sorted(unknown)}")
-    values.update(changes)
-    return JointPose(**values)
-
-
-_POSE_FIELD_OF: dict[str, str] = dict(zip(JOINT_NAMES, ("z_mm", "theta_deg", "r_mm", "psi_deg"), strict=True))
+    return dataclasses.replace(pose, **changes)
 
 
 def joint_value(pose: JointPose, joint: str) -> float:
     """The value of ``joint`` (one of JOINT_NAMES) in ``pose`` (mm or deg)."""
-    return float(getattr(pose, _POSE_FIELD_OF[joint]))
+    return pose.joint(joint)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -54,8 +55,24 @@ class JointPose:
     r_mm: float
     psi_deg: float
 
+    FIELD_OF_JOINT: ClassVar[dict[str, str]] = {"z": "z_mm", "theta": "theta_deg", "r": "r_mm", "psi": "psi_deg"}
+    """The one joint-name ↔ field mapping (joint names as in the robot description)."""
+
     def __post_init__(self) -> None:
         _require_finite(self, "z_mm", "theta_deg", "r_mm", "psi_deg")
+
+    @classmethod
+    def from_joints(cls, values: Mapping[str, float]) -> JointPose:
+        """A pose from ``{"z": mm, "theta": deg, "r": mm, "psi": deg}``."""
+        return cls(**{f: float(values[j]) for j, f in cls.FIELD_OF_JOINT.items()})
+
+    def joints(self) -> dict[str, float]:
+        """This pose as ``{"z": mm, "theta": deg, "r": mm, "psi": deg}``."""
+        return {j: float(getattr(self, f)) for j, f in self.FIELD_OF_JOINT.items()}
+
+    def joint(self, name: str) -> float:
+        """The value of joint ``name`` (mm or deg)."""
+        return float(getattr(self, self.FIELD_OF_JOINT[name]))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -152,7 +152,7 @@ class Plant:
 
     def pose(self) -> JointPose:
         """Where the joints are now (the encoders' truth)."""
-        return JointPose(z_mm=self.pos["z"], theta_deg=self.pos["theta"], r_mm=self.pos["r"], psi_deg=self.pos["psi"])
+        return JointPose.from_joints(self.pos)
 
     # ---- RigIO
     def read(self) -> Measurements:
@@ -227,9 +227,7 @@ class Plant:
 
     def home(self, timeout_s: float) -> None:
         """Homing: every joint to its home position."""
-        self.move_to(JointPose(z_mm=self.robot.joint("z").home, theta_deg=self.robot.joint("theta").home,
-                               r_mm=self.robot.joint("r").home, psi_deg=self.robot.joint("psi").home),
-                     JointSpeeds(1.0, 1.0, 1.0, 1.0), timeout_s)
+        self.move_to(JointPose.from_joints({name: j.home for name, j in self.robot.joints.items()}), JointSpeeds(1.0, 1.0, 1.0, 1.0), timeout_s)
         self.positions_valid = True
         self.homed_count += 1
 
