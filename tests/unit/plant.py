@@ -227,7 +227,8 @@ class Plant:
 
     def home(self, timeout_s: float) -> None:
         """Homing: every joint to its home position."""
-        self.move_to(JointPose.from_joints({name: j.home for name, j in self.robot.joints.items()}), JointSpeeds(1.0, 1.0, 1.0, 1.0), timeout_s)
+        home = JointPose.from_joints({name: j.home for name, j in self.robot.joints.items()})
+        self.move_to(home, JointSpeeds(1.0, 1.0, 1.0, 1.0), timeout_s)
         self.positions_valid = True
         self.homed_count += 1
 
