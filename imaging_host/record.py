@@ -22,7 +22,7 @@ import queue
 import re
 import threading
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -260,11 +260,3 @@ def amend_summary(record_dir: str | Path, changes: Mapping[str, Any]) -> m.ScanS
         raise InputError(str(exc)) from exc
     write_json_atomic(folder / "scan.json", scan_json_object(record.header, summary))
     return summary
-
-
-def iter_records(records_dir: str | Path) -> Iterator[Path]:
-    """Scan record folders under ``records_dir``, oldest first."""
-    root = Path(records_dir)
-    if not root.is_dir():
-        return iter(())
-    return iter(sorted((p for p in root.iterdir() if (p / "scan.json").exists()), key=lambda p: p.stat().st_mtime))

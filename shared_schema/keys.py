@@ -98,10 +98,6 @@ class Keys:
             raise ConfigError(f"no liveliness token for host {host!r}")
         return f"sarco/{self.rig}/alive/{host}"
 
-    @property
-    def alive_all(self) -> str:
-        return f"sarco/{self.rig}/alive/*"
-
     # the simulated rig only
     @property
     def sim_depth(self) -> str:

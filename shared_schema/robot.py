@@ -32,7 +32,6 @@ JOINT_NAMES: tuple[str, ...] = ("z", "theta", "r", "psi")
 """The four joints in their nesting order (Z carries θ carries r carries ψ)."""
 
 
-
 @dataclass(frozen=True)
 class JointSpec:
     """One joint: limits and resolution in joint units (mm or deg), and its drive wiring."""
@@ -70,11 +69,6 @@ class JointSpec:
     def clamp(self, value: float) -> float:
         """``value`` limited to [min, max] (joint units)."""
         return min(self.max, max(self.min, value))
-
-    def quantize(self, value: float) -> float:
-        """``value`` rounded to the joint's control resolution (joint units)."""
-        return round(value / self.resolution) * self.resolution
-
 
 @dataclass(frozen=True)
 class CameraSpec:

@@ -311,12 +311,6 @@ class OpMode(enum.IntEnum):
     CYCLIC_SYNC_VELOCITY = OperationMode.CYCLIC_SYNCHRONOUS_VELOCITY
     CYCLIC_SYNC_TORQUE = OperationMode.CYCLIC_SYNCHRONOUS_TORQUE
 
-    @property
-    def supported_bit(self) -> int:
-        """This mode's bit in 0x6502 (supported drive modes)."""
-        bit: int = OperationMode.SUPPORTED[OperationMode.CODE2NAME[self.value]]
-        return bit
-
 
 class QuickStopOption(enum.IntEnum):
     """0x605A quick stop option codes the rig uses."""

@@ -43,11 +43,6 @@ the driver downloads them (limits first: the drive's own limit stops a bad comma
 master dies mid-configuration)."""
 
 
-def eds_text() -> str:
-    """The shipped EDS, as text."""
-    return resources.files(__name__.rpartition(".")[0]).joinpath(EDS_NAME).read_text(encoding="ascii")
-
-
 @functools.cache
 def _template() -> canopen.ObjectDictionary:
     # Parsed once per process with node id 0: the EDS parse (configparser) costs tens of times

@@ -171,11 +171,6 @@ class IgtlEmulator:
         """The IMAGE device name."""
         return self._device_name
 
-    @property
-    def frame_period_s(self) -> float:
-        """Nominal time between frames (s)."""
-        return self._period_s
-
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
