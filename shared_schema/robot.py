@@ -70,6 +70,7 @@ class JointSpec:
         """``value`` limited to [min, max] (joint units)."""
         return min(self.max, max(self.min, value))
 
+
 @dataclass(frozen=True)
 class CameraSpec:
     """The fixed RGB-D camera: pose in robot coordinates and pinhole intrinsics from its FOV."""
