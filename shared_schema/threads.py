@@ -3,7 +3,8 @@
 Every long-lived object in the project that owns threads (device drivers, emulators, the hosts'
 nodes) needs the same four things: a shared stop flag its loops poll, daemon threads with names a
 debugger shows, a ``stop`` that is safe to call twice (or before anything started), and a bounded
-join so a wedged peer cannot hang shutdown. :class:`Workers` is that, once.
+join so a wedged peer cannot hang shutdown. :class:`Workers` is that, once; :class:`Service` is the
+``start``/``stop``/``with`` lifecycle of an object that owns workers.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Self
 
 log = logging.getLogger(__name__)
 
@@ -81,3 +82,40 @@ class Workers:
             if t.is_alive():
                 log.warning("%s: thread %s did not end within %.1f s", self.owner, t.name, self.join_timeout_s)
         return True
+
+
+class Service:
+    """A long-lived object that owns :class:`Workers`: started once, stopped once, usable with ``with``.
+
+    Subclasses start their threads in :meth:`start` with ``self._workers.start(...)``, loop while
+    ``not self._workers.stopping``, and close what the threads used (sockets, file descriptors,
+    servers) in :meth:`_release`. :meth:`stop` ends the workers and then runs :meth:`_release` once;
+    it is safe to call twice or before :meth:`start`.
+    """
+
+    def __init__(self, owner: str, join_timeout_s: float = DEFAULT_JOIN_TIMEOUT_S) -> None:
+        self._workers = Workers(owner, join_timeout_s=join_timeout_s)
+
+    def start(self) -> None:
+        """Open what the service needs and start its workers (returns at once)."""
+        raise NotImplementedError
+
+    def _check_startable(self) -> None:
+        """Raise RuntimeError if this service was started or stopped before (workers start once)."""
+        if self._workers.started or self._workers.stopping:
+            raise RuntimeError(f"{type(self).__name__} already started or stopped")
+
+    def stop(self) -> None:
+        """Stop the workers, then release what they used; safe to call twice or before start()."""
+        if self._workers.stop():
+            self._release()
+
+    def _release(self) -> None:
+        """Close what the workers used; runs once, after every worker ended (default: nothing)."""
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

@@ -32,7 +32,7 @@ import pyigtl
 from pyigtl.messages import CRC64
 
 from shared_schema.errors import DeviceConnectionError
-from shared_schema.threads import Workers
+from shared_schema.threads import Service
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +91,7 @@ class _ConnectionLost(Exception):
     """The TCP stream ended or carries something that is not OpenIGTLink; reconnect."""
 
 
-class IgtlProbeClient:
+class IgtlProbeClient(Service):
     """Receive B-mode frames from ``host:port`` (OpenIGTLink IMAGE).
 
     ``device_name`` filters IMAGE messages (None: accept any). ``expected_fps`` (Hz) sets the frame
@@ -108,6 +108,7 @@ class IgtlProbeClient:
                  connect_timeout_s: float = 3.0, retry_s: float = 0.2) -> None:
         if not expected_fps > 0.0:
             raise ValueError(f"expected_fps must be > 0 Hz, got {expected_fps}")
+        super().__init__("igtl-probe")
         self._addr = (host, port)
         self._device_name = device_name
         self._period_ns = round(_NS_PER_S / expected_fps)
@@ -123,14 +124,12 @@ class IgtlProbeClient:
         self._last_error = ""
         self._last_stamp_ns: int | None = None
         self._sock: socket.socket | None = None
-        self._workers = Workers("igtl-probe")
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
         """Connect (waiting up to ``connect_timeout_s``), start receiving; DeviceConnectionError if nobody listens."""
-        if self._workers.started or self._workers.stopping:
-            raise RuntimeError("IgtlProbeClient already started or closed")
+        self._check_startable()
         deadline = time.monotonic() + self._connect_timeout_s
         while True:
             try:
@@ -147,15 +146,10 @@ class IgtlProbeClient:
 
     def close(self) -> None:
         """Stop receiving and close the socket; safe to call twice or before start()."""
-        if self._workers.stop():
-            self._drop_socket()
+        self.stop()
 
-    def __enter__(self) -> IgtlProbeClient:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def _release(self) -> None:
+        self._drop_socket()
 
     # ------------------------------------------------------------------ consumer side
 

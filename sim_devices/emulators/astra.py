@@ -34,7 +34,7 @@ from shared_schema.codec import encode
 from shared_schema.keys import Keys
 from shared_schema.messages import CameraInfo, DepthFrame
 from shared_schema.robot import Robot
-from shared_schema.threads import Workers
+from shared_schema.threads import Service, Workers
 from shared_schema.transport import ENCODING
 from sim_devices.world.phantom import Phantom, line_ellipse_roots
 
@@ -186,13 +186,14 @@ def _geometry_key(p: Phantom) -> tuple[float, ...]:
     return (p.center_x_mm, p.center_y_mm, p.semi_x_mm, p.semi_y_mm, p.length_mm, p.z_center_mm, p.floor_y_mm)
 
 
-class AstraEmulator:
+class AstraEmulator(Service):
     """Publishes depth frames of the current scene on ``Keys(rig).sim_depth`` at ``fps``."""
 
     def __init__(self, robot: Robot, scene: Callable[[], Phantom], session: zenoh.Session, rig_id: str,
                  fps: float = DEFAULT_FPS, seed: int | None = None) -> None:
         if not fps > 0.0:
             raise ValueError(f"fps must be > 0, got {fps}")
+        super().__init__("astra")
         self.robot = robot
         self.scene = scene
         self.session = session
@@ -200,7 +201,6 @@ class AstraEmulator:
         self.rig_id = rig_id
         self.fps = fps
         self._rng = np.random.default_rng(seed)
-        self._workers: Workers | None = None
         self._stalled = threading.Event()
         self._noise: DepthNoise | None = None
         self._key: tuple[float, ...] | None = None
@@ -215,30 +215,19 @@ class AstraEmulator:
 
     def start(self) -> None:
         """Render the scene and start publishing (daemon thread); after stop() it may start again."""
-        if self._workers is not None:
-            raise RuntimeError("AstraEmulator already started")
+        if self._workers.stopping:
+            self._workers = Workers("astra")  # workers run once; a restart gets fresh ones
+        self._check_startable()
         self._refresh()
         self._pub_depth = self.session.declare_publisher(self.keys.sim_depth, encoding=ENCODING)
         self._pub_info = self.session.declare_publisher(self.keys.sim_info, encoding=ENCODING)
-        self._workers = Workers("astra")
         self._workers.start(self._run, "frames", self._workers)
 
-    def stop(self) -> None:
-        """Stop publishing (safe to call twice)."""
-        workers, self._workers = self._workers, None
-        if workers is not None:
-            workers.stop()
+    def _release(self) -> None:
         for pub in (self._pub_depth, self._pub_info):
             if pub is not None:
                 pub.undeclare()  # type: ignore[no-untyped-call]
         self._pub_depth = self._pub_info = None
-
-    def __enter__(self) -> AstraEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def stall(self, stalled: bool) -> None:
         """Stop (True) or resume (False) publishing frames, as a hung USB camera would."""

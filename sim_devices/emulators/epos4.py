@@ -52,7 +52,7 @@ from shared_schema.devices.epos4 import rig_od, set_default
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.errors import ConfigError
 from shared_schema.robot import JOINT_NAMES, CanSpec, JointSpec, Robot
-from shared_schema.threads import Workers
+from shared_schema.threads import Service
 from sim_devices.emulators.epos4_motion import DriveParameters, MotionProfiles
 from sim_devices.emulators.epos4_nmt import HeartbeatConsumer
 from sim_devices.emulators.epos4_pdo import PdoGlue
@@ -320,11 +320,12 @@ class Epos4Drive:
             return self.spec.from_counts(round(self.motion.position_inc))
 
 
-class DriveBusEmulator:
+class DriveBusEmulator(Service):
     """The rig's CAN bus: four EPOS4 drives behind a socketcand-compatible TCP server."""
 
     def __init__(self, robot: Robot, host: str = "127.0.0.1", port: int = 0, channel: str = "can0",
                  speed_scale: float = 1.0) -> None:
+        super().__init__("epos4")
         self.robot = robot
         self.host = host
         self.port = port
@@ -336,36 +337,22 @@ class DriveBusEmulator:
             name: Epos4Drive(robot.joint(name), robot.can, self.hub, channel, speed_scale)
             for name in JOINT_NAMES
         }
-        self._workers = Workers("epos4")
-        self._started = False
 
-    def start(self) -> DriveBusEmulator:
-        """Listen on TCP, boot the four drives and start the motion thread; returns the bus."""
-        if self._started:
-            return self
-        self._started = True
+    def start(self) -> None:
+        """Listen on TCP, boot the four drives and start the motion thread; a second call does nothing."""
+        if self._workers.started:
+            return
         self.server.start()
         self.port = self.server.port
         for drive in self.drives.values():
             drive.start()
         self._workers.start(self._run, "motion")
-        return self
 
-    def stop(self) -> None:
-        """Stop motion, drives and server; joins threads, closes sockets. Idempotent."""
-        if not self._started:
-            return
-        self._started = False
-        self._workers.stop()
+    def _release(self) -> None:
+        # After the motion thread ended: the drives leave the bus, then the server closes its sockets.
         for drive in self.drives.values():
             drive.stop()
         self.server.stop()
-
-    def __enter__(self) -> DriveBusEmulator:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def _run(self) -> None:
         period = 1.0 / STEP_HZ

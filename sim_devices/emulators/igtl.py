@@ -30,7 +30,7 @@ import pyigtl
 
 from shared_schema.endpoints import IgtlEndpoint
 from shared_schema.robot import Robot
-from shared_schema.threads import Workers
+from shared_schema.threads import Service, Workers
 from sim_devices.emulators.bmode import (
     DEFAULT_N_LINES,
     DEFAULT_N_SAMPLES,
@@ -116,7 +116,7 @@ class _Client:
         self.sock.close()
 
 
-class IgtlEmulator:
+class IgtlEmulator(Service):
     """An OpenIGTLink IMAGE server streaming B-mode frames of the world at ``fps`` (Hz).
 
     ``depth_mm`` is the imaged depth, ``n_samples`` the axial samples per line (axial spacing
@@ -135,6 +135,7 @@ class IgtlEmulator:
             raise ValueError(f"depth must be > 0 mm, got {depth_mm}")
         if len(device_name.encode("utf-8")) > 20:
             raise ValueError("OpenIGTLink device names have at most 20 bytes")
+        super().__init__("igtl")
         self._world = world
         self._host = host
         self._port_req = port
@@ -151,7 +152,6 @@ class IgtlEmulator:
         self._clients: list[_Client] = []
         self._stalled = False
         self._last_error = ""
-        self._workers = Workers("igtl")
         self._listener: socket.socket | None = None
 
     # ------------------------------------------------------------------ geometry
@@ -180,8 +180,7 @@ class IgtlEmulator:
 
     def start(self) -> None:
         """Bind and listen, start the accept and frame threads (returns at once)."""
-        if self._listener is not None or self._workers.stopping:
-            raise RuntimeError("IgtlEmulator already started or stopped")
+        self._check_startable()
         family = socket.AF_INET6 if ":" in self._host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -198,23 +197,14 @@ class IgtlEmulator:
         self._workers.start(self._accept_loop, "accept")
         self._workers.start(self._frame_loop, "frames")
 
-    def stop(self) -> None:
-        """Stop streaming, close every client and the listening socket; safe twice or before start()."""
-        if not self._workers.stop():
-            return
+    def _release(self) -> None:
+        # Stop streaming, close every client and the listening socket.
         if self._listener is not None:
             self._listener.close()  # first, so clients reconnecting meanwhile are refused, not half-accepted
         with self._lock:
             clients = list(self._clients)
         for c in clients:
             c.close()
-
-    def __enter__(self) -> IgtlEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     @property
     def port(self) -> int:

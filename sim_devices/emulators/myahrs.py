@@ -55,7 +55,7 @@ from shared_schema.devices.myahrs import (
 )
 from shared_schema.endpoints import AhrsEndpoint
 from shared_schema.robot import Robot
-from shared_schema.threads import Workers
+from shared_schema.threads import Service
 from sim_devices.world.interfaces import WorldView
 
 SEQ_MODULUS = 100
@@ -148,7 +148,7 @@ def _quaternion(roll_deg: float, pitch_deg: float, yaw_deg: float) -> tuple[floa
             cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy)
 
 
-class AhrsEmulator:
+class AhrsEmulator(Service):
     """A myAHRS+ on a pseudo-terminal, reading its attitude from the world.
 
     ``yaw_deg`` is the fixed heading it reports; ``noise`` off gives exact (quantised) angles.
@@ -156,6 +156,7 @@ class AhrsEmulator:
 
     def __init__(self, world: WorldView, robot: Robot, yaw_deg: float = 0.0, noise: bool = True,
                  seed: int | None = None, serial_number: str = "464432970808430886") -> None:
+        super().__init__("myahrs")
         self._world = world
         self._spec = robot.ahrs
         self._max_rate_hz = robot.ahrs.rate_hz
@@ -170,7 +171,6 @@ class AhrsEmulator:
         self._corrupt_pending = 0
         self._counts = dict.fromkeys(AhrsCounters.__dataclass_fields__, 0)
         self._seq = 0
-        self._workers = Workers("myahrs")
         self._master: int | None = None
         self._slave: int | None = None
         self._port = ""
@@ -189,8 +189,7 @@ class AhrsEmulator:
 
     def start(self) -> None:
         """Open the pseudo-terminal and start answering and streaming (returns at once)."""
-        if self._workers.started or self._workers.stopping:
-            raise RuntimeError("AhrsEmulator already started or stopped")
+        self._check_startable()
         master, slave = os.openpty()
         # Raw: no echo, no CR/LF translation, no line buffering — a USB CDC device has none.
         tty.setraw(slave)
@@ -199,21 +198,12 @@ class AhrsEmulator:
         self._port = os.ttyname(slave)
         self._workers.start(self._loop, "emu")
 
-    def stop(self) -> None:
-        """Stop and close both pty fds (the slave fd alone would keep the pty alive); idempotent."""
-        if not self._workers.stop():
-            return
+    def _release(self) -> None:
+        # Both pty fds: the slave fd alone would keep the pty alive.
         for fd in (self._master, self._slave):
             if fd is not None:
                 os.close(fd)
         self._master = self._slave = None
-
-    def __enter__(self) -> AhrsEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     @property
     def port(self) -> str:

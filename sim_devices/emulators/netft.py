@@ -54,7 +54,7 @@ from shared_schema.devices.netft import (
 )
 from shared_schema.endpoints import NetFtEndpoint
 from shared_schema.robot import Robot
-from shared_schema.threads import Workers
+from shared_schema.threads import Service
 from sim_devices.world.interfaces import WorldView
 
 FT_INTERNAL_RATE_HZ = MAX_RDT_RATE_HZ  # ft_sequence ticks at the box's internal sample rate
@@ -98,7 +98,7 @@ def _quantize(value: float, resolution: float, limit: float) -> float:
     return round(max(-limit, min(limit, value)) / resolution) * resolution
 
 
-class NetFtEmulator:
+class NetFtEmulator(Service):
     """A Net F/T box on loopback: RDT server on ``rdt_port`` (UDP), config XML on ``http_port`` (TCP).
 
     ``rate_hz`` overrides the robot description's ``comrdtrate`` (Hz). Ports 0 pick free ones;
@@ -109,6 +109,7 @@ class NetFtEmulator:
                  http_port: int = 0, rate_hz: float | None = None, buffer_size: int = DEFAULT_BUFFER_SIZE,
                  noise: bool = True, seed: int | None = None, force_unit: str = FORCE_UNIT_N,
                  torque_unit: str = TORQUE_UNIT_NM, rdt_enabled: bool = True) -> None:
+        super().__init__("netft")
         self._world = world
         self._spec = robot.netft
         self._host = host
@@ -132,7 +133,6 @@ class NetFtEmulator:
         self._stalled = False
         self._drop_pending = 0
         self._counts = dict.fromkeys(NetFtCounters.__dataclass_fields__, 0)
-        self._workers = Workers("netft")
         self._sock: socket.socket | None = None
         self._http: ThreadingHTTPServer | None = None
         self._t0_s = time.monotonic()
@@ -141,8 +141,7 @@ class NetFtEmulator:
 
     def start(self) -> None:
         """Bind the UDP and HTTP sockets and start serving (returns at once)."""
-        if self._sock is not None or self._workers.stopping:
-            raise RuntimeError("NetFtEmulator already started or stopped")
+        self._check_startable()
         sock = socket.socket(_family(self._host), socket.SOCK_DGRAM)
         sock.bind((self._host, self._rdt_port_req))
         sock.setblocking(False)
@@ -152,21 +151,11 @@ class NetFtEmulator:
         self._workers.start(http.serve_forever, "http", poll_interval=IDLE_POLL_S)
         self._workers.on_stop(http.shutdown)  # ends serve_forever, so the join below returns
 
-    def stop(self) -> None:
-        """Stop serving and close both sockets; safe to call twice or before start()."""
-        if not self._workers.stop():
-            return
+    def _release(self) -> None:
         if self._http is not None:
             self._http.server_close()
         if self._sock is not None:
             self._sock.close()
-
-    def __enter__(self) -> NetFtEmulator:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def endpoint(self) -> NetFtEndpoint:
         """Where this box listens (host, RDT UDP port, HTTP port); only after start()."""
