@@ -11,10 +11,10 @@ world: it imports the world's tissue-fault kinds, never the other way round.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
 from shared_schema.errors import InputError
+from shared_schema.parsing import NumberError, finite_float
 from shared_schema.robot import JOINT_NAMES
 from sim_devices.world.disturbance import TissueFaultKind
 
@@ -69,12 +69,10 @@ class FaultSpec:
 
 def _number(text: str, what: str, usage: str) -> float:
     try:
-        value = float(text)
-    except ValueError:
-        raise InputError(f"{what} must be a number, got {text!r} (usage: {usage})") from None
-    if not math.isfinite(value):
-        raise InputError(f"{what} must be finite, got {text!r} (usage: {usage})")
-    return value
+        return finite_float(text)
+    except NumberError as exc:
+        wanted = "finite" if exc.is_number else "a number"
+        raise InputError(f"{what} must be {wanted}, got {text!r} (usage: {usage})") from None
 
 
 def make_fault(name: str, args: tuple[str, ...] | list[str] = ()) -> FaultSpec:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -23,6 +22,7 @@ import numpy.typing as npt
 from imaging_host.arcfit import ArcFitResult, FitMethod, fit_arcs, parse_arc_count
 from sarcoscan.output import print_json
 from shared_schema.errors import InputError
+from shared_schema.parsing import NumberError, finite_float
 
 HEADER_POINTS = ("x", "y")
 HEADER_LABELLED = ("x", "y", "arc")
@@ -88,12 +88,10 @@ def read_points_csv(path: Path) -> PointsFile:
 
 def _number(path: Path, line_no: int, name: str, cell: str) -> float:
     try:
-        value = float(cell)
-    except ValueError:
-        raise InputError(f"{path}: line {line_no}: {name} is not a number: {cell.strip()!r}") from None
-    if not math.isfinite(value):
-        raise InputError(f"{path}: line {line_no}: {name} is not finite: {cell.strip()!r}")
-    return value
+        return finite_float(cell)
+    except NumberError as exc:
+        problem = "not finite" if exc.is_number else "not a number"
+        raise InputError(f"{path}: line {line_no}: {name} is {problem}: {cell.strip()!r}") from None
 
 
 def _label(path: Path, line_no: int, cell: str) -> int:
