@@ -13,15 +13,14 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from bench.common import report
+from bench.common import median_ms, report
 from examples.make_examples import PHANTOM, ArcPiece, camera_view_points, pigdoll_pieces
 from imaging_host.arcfit import ArcFitResult, fit_arcs
 
@@ -56,16 +55,6 @@ def _fit(case: Case, points: FloatArray, labels: npt.NDArray[np.int64], method: 
     return fit_arcs(points, labels=labels if case.labelled else None, method=method)
 
 
-def _median_ms(fn: Callable[[], object], reps: int) -> float:
-    fn()  # warm-up: first-call imports and caches are not the steady state
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
-
-
 def _quality(case: Case, res: ArcFitResult) -> tuple[float, float]:
     """Worst centre error and worst |radius error| (mm) over the arcs of one fit."""
     centre = max(math.hypot(a.center_x_mm - p.center_x_mm, a.center_y_mm - p.center_y_mm)
@@ -78,10 +67,10 @@ def bench_case(case: Case, method: str, trials: int, reps: int) -> tuple[list[An
     """One table row (times in ms, errors in mm, means over ``trials`` noisy samples) and the fits."""
     samples = [_sample(case, seed) for seed in range(trials)]
     points, labels = samples[0]
-    median_ms = _median_ms(lambda: _fit(case, points, labels, method), reps)
+    fit_ms = median_ms(lambda: _fit(case, points, labels, method), reps)
     fits = [_fit(case, p, lab, method) for p, lab in samples]
     quality = [_quality(case, r) for r in fits]
-    row = [case.name, method, median_ms,
+    row = [case.name, method, fit_ms,
            statistics.fmean(q[0] for q in quality), statistics.fmean(q[1] for q in quality),
            statistics.fmean(r.total_error_mm for r in fits), statistics.fmean(r.average_error_mm for r in fits)]
     return row, fits

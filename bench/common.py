@@ -1,13 +1,22 @@
-"""Shared bench output: a table on stdout and JSON under ``bench/results/``."""
+"""What the benches share: a table on stdout and JSON under ``bench/results/``, timing, work folders, messages."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import platform
+import shutil
+import statistics
+import sys
+import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+
+from shared_schema import messages as m
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -39,3 +48,51 @@ def _fmt(v: Any) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
     return str(v)
+
+
+def median_ms(fn: Callable[[], object], repeats: int, *, warm_up: bool = True) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls (ms), after one untimed call if ``warm_up``."""
+    if warm_up:
+        fn()  # first-call imports and caches are not the steady state
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+@contextlib.contextmanager
+def work_folder(prefix: str, keep: bool = False) -> Iterator[Path]:
+    """A fresh temporary folder for a run's records and logs; removed afterwards unless ``keep``.
+
+    A kept folder's path goes to stderr, so the table on stdout stays clean.
+    """
+    work = Path(tempfile.mkdtemp(prefix=prefix))
+    try:
+        yield work
+    finally:
+        if keep:
+            print(f"work folder kept: {work}", file=sys.stderr)
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+BENCH_SCAN_ID = "20261212T000000Z-bench0"
+"""The scan id of the benches' synthetic messages."""
+
+
+def bench_state(i: int, rig_id: str) -> m.ControlState:
+    """A sweep-phase ControlState of cycle ``i`` (θ creeping 0.01° a cycle), as the control host sends."""
+    pose = m.JointPose(z_mm=105.4, theta_deg=45.0 + i * 0.01, r_mm=60.0, psi_deg=0.0)
+    return m.ControlState(rig_id=rig_id, sender="bench", scan_id=BENCH_SCAN_ID, cycle=i,
+                          phase=m.ScanPhase.SWEEP, commanded=pose, measured=pose, planned=pose, psi_ahrs_deg=0.1,
+                          force_raw_n=2.6, force_comp_n=2.5, force_ref_n=2.5, loop_period_ms=20.0, overruns=0,
+                          safety=m.SafetyState.OK)
+
+
+def bench_frame(i: int, image: np.ndarray[Any, np.dtype[np.uint8]], rig_id: str) -> m.UsFrame:
+    """UsFrame number ``i`` carrying ``image`` (0.1 mm pixels), as the imaging host sends."""
+    pose = m.JointPose(z_mm=105.4, theta_deg=45.0, r_mm=60.0, psi_deg=0.0)
+    return m.UsFrame(rig_id=rig_id, sender="bench", scan_id=BENCH_SCAN_ID, frame_seq=i, image=image,
+                     axial_spacing_mm=0.1, lateral_spacing_mm=0.1, pose=pose, force_n=2.5)

@@ -29,11 +29,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -43,7 +41,7 @@ import can
 import numpy as np
 import psutil  # type: ignore[import-untyped]
 
-from bench.common import report
+from bench.common import report, work_folder
 from control_host.calibration import load_gravity_model
 from control_host.clock import MonotonicClock
 from control_host.config import ControlConfig
@@ -56,6 +54,7 @@ from sarcoscan.commands.scan import REQUEST_DEFAULTS
 from sarcoscan.procs import Child
 from shared_schema.endpoints import CanEndpoint, RigEndpoints
 from shared_schema.errors import DeviceTimeoutError
+from shared_schema.jsonl import read_jsonl
 from shared_schema.robot import load_robot
 from sim_devices.launch import RigProcess
 
@@ -76,17 +75,6 @@ HOST_POLL_S = 1.0             # between checks that the new control host is stil
 
 def _pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(np.asarray(values), q)) if values else None
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    rows = []
-    with path.open(encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # a line still being written
-    return rows
 
 
 def _connection(ep: RigEndpoints) -> Connection:
@@ -123,7 +111,7 @@ def _quality(truth_log: Path, control: list[dict[str, Any]]) -> dict[str, Any]:
     if not sweep:
         return {"force_mean_n": None, "force_sd_n": None, "normal_p95_deg": None, "n_truth": 0, "sweep_s": None}
     t0, t1 = min(sweep) / 1e9, max(sweep) / 1e9
-    rows = [r for r in _read_jsonl(truth_log) if t0 <= r["t_s"] <= t1 and r["contact"]]
+    rows = [r for r in read_jsonl(truth_log) if t0 <= r["t_s"] <= t1 and r["contact"]]
     force = [r["force_n"] for r in rows if r["force_n"] is not None]
     normal = [abs(r["normal_error_deg"]) for r in rows if r["normal_error_deg"] is not None]
     return {"force_mean_n": statistics.fmean(force) if force else None,
@@ -183,7 +171,7 @@ def run_rate(rig: RigProcess, work: Path, rate_hz: float, theta: str, stale_s: t
         return [f"{rate_hz:g}", "no host", *([None] * (len(RATE_COLUMNS) - 2))], failures
     loop = summary.get("loop") or {}
     record = Path(summary["files"]["record"])
-    control = _read_jsonl(record / "control.jsonl")
+    control = read_jsonl(record / "control.jsonl")
     periods = [c["loop_period_ms"] for c in control if c["phase"] in LOOP_PHASES]
     assert rig.truth_log_path is not None
     q = _quality(rig.truth_log_path, control)
@@ -346,8 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stale_limits:
         ft_s, ahrs_s = (float(v) for v in args.stale_limits.split(","))
         stale_s = (ft_s, ahrs_s)
-    work = Path(tempfile.mkdtemp(prefix="bench-control-"))
-    try:
+    with work_folder("bench-control-", args.keep) as work:
         if args.only in (None, "rates"):
             rows, failures = bench_rates(rates, args.theta, work, stale_s, args.attempts)
             # a run with relaxed limits is a different experiment: it must not overwrite the production one
@@ -370,11 +357,6 @@ def main(argv: list[str] | None = None) -> int:
                 "loop_rate_hz": LATENCY_RATE_HZ, "load_avg": list(os.getloadavg()), "cpus": os.cpu_count(),
                 "notes": "production HardwareRig in the bench process against a rig process; times on the "
                          "wall clock shared by both processes; the bus server stamps a frame when it parses it"})
-    finally:
-        if args.keep:
-            print(f"work folder kept: {work}", file=sys.stderr)
-        else:
-            shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

@@ -7,11 +7,7 @@ Run: ``python -m bench.planner``. The sweep is the paper's (§3.2): Table 3's ar
 
 from __future__ import annotations
 
-import statistics
-import time
-from collections.abc import Callable
-
-from bench.common import report
+from bench.common import median_ms, report
 from control_host.planner import PaperInverse, PaperOptions, Plan, deviation, plan_sweep
 from shared_schema.messages import Arc
 from shared_schema.robot import load_robot
@@ -29,15 +25,6 @@ VARIANTS: dict[str, PaperOptions] = {
 }
 
 
-def _median_ms(fn: Callable[[], object], repeats: int = REPEATS) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
 def bench_timing() -> None:
     """Median wall time (ms) to plan the paper's sweep with each method."""
     robot = load_robot()
@@ -46,7 +33,7 @@ def bench_timing() -> None:
         def run(method: str = method) -> Plan:
             return plan_sweep([TABLE3_ARC], THETA_FROM_DEG, THETA_TO_DEG, DTHETA_DEG, method=method, robot=robot)
         n = len(run().poses)
-        ms = _median_ms(run)
+        ms = median_ms(run, REPEATS, warm_up=False)
         rows.append([method, n, round(ms, 3), round(1e3 * ms / n, 2)])
     report("planner", ["method", "poses", "median_ms", "us_per_pose"], rows,
            extra={"repeats": REPEATS, "sweep": {"theta_deg": [THETA_FROM_DEG, THETA_TO_DEG],

@@ -13,29 +13,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from bench.common import report
+from bench.common import report, work_folder
 from sarcoscan.client import Connection, require_hosts, session_for
 from sarcoscan.procs import Child
+from shared_schema.jsonl import read_jsonl
 from sim_devices.launch import RigProcess
-
-
-def _jsonl(path: Path) -> list[dict[str, Any]]:
-    rows = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return rows
 
 
 def one_run(work: Path) -> dict[str, float]:
@@ -59,8 +47,8 @@ def one_run(work: Path) -> dict[str, float]:
             for c in children:
                 c.stop()
         assert rig.truth_log_path is not None
-        truth = _jsonl(rig.truth_log_path)
-    frames = [f for f in _jsonl(Path(summary["files"]["record"]) / "frames.jsonl")
+        truth = read_jsonl(rig.truth_log_path)
+    frames = [f for f in read_jsonl(Path(summary["files"]["record"]) / "frames.jsonl")
               if f.get("phase") == "sweep" and f.get("pose")]
     t = np.array([r["t_s"] for r in truth])
     out: dict[str, float] = {"frames": float(len(frames))}
@@ -80,15 +68,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=1)
     args = ap.parse_args(argv)
     rows = []
-    work_root = Path(tempfile.mkdtemp(prefix="bench-pose-"))
-    try:
+    with work_folder("bench-pose-") as work_root:
         for i in range(args.runs):
             res = one_run(work_root / f"run{i}")
             rows.append([i, int(res["frames"]),
                          *(round(res[f"{k}_{q}"], 4) for k in ("theta_deg", "r_mm", "psi_vs_true_roll_deg")
                            for q in ("p50", "p99", "max"))])
-    finally:
-        shutil.rmtree(work_root, ignore_errors=True)
     report("pose_tags", ["run", "frames", "θ p50°", "θ p99°", "θ max°", "r p50 mm", "r p99 mm", "r max mm",
                          "ψ-roll p50°", "ψ-roll p99°", "ψ-roll max°"], rows,
            {"notes": "tag = ControlState (encoders) interpolated at the IGTL acquisition stamp; truth = the rig's "

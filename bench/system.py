@@ -28,11 +28,9 @@ import argparse
 import contextlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import replace
@@ -41,10 +39,11 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import report
+from bench.common import bench_frame, bench_state, report, work_folder
 from shared_schema import messages as m
 from shared_schema.codec import encode
 from shared_schema.endpoints import load_endpoints
+from shared_schema.jsonl import read_jsonl
 from shared_schema.keys import Keys
 from shared_schema.node import TypedPublisher, now_ns, subscribe
 from shared_schema.transport import close_session, listen_endpoints, make_config, open_session
@@ -93,17 +92,6 @@ class StatusListener:
         for sub in self._subs:
             sub.undeclare()  # type: ignore[no-untyped-call]
         close_session(self.session)
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    rows = []
-    with path.open(encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return rows
 
 
 def run_demo(work: Path) -> tuple[dict[str, Any], StatusListener | None]:
@@ -155,7 +143,7 @@ def demo_split(summary: dict[str, Any], listener: StatusListener | None) -> list
     timing = summary["demo_timing_s"]
     scan_id = summary.get("scan_id")
     record = (summary.get("files") or {}).get("record")
-    control = _read_jsonl(Path(record) / "control.jsonl") if record else []
+    control = read_jsonl(Path(record) / "control.jsonl") if record else []
     stamps: dict[str, list[int]] = {}
     for c in control:
         stamps.setdefault(c["phase"], []).append(c["stamp_ns"])
@@ -267,20 +255,6 @@ def pong(connect: str, rig: str) -> int:
     return 0
 
 
-def _state(i: int) -> m.ControlState:
-    pose = m.JointPose(z_mm=105.4, theta_deg=45.0 + i * 0.01, r_mm=60.0, psi_deg=0.0)
-    return m.ControlState(rig_id=BENCH_RIG, sender="bench", scan_id="20261212T000000Z-bench0", cycle=i,
-                          phase=m.ScanPhase.SWEEP, commanded=pose, measured=pose, planned=pose, psi_ahrs_deg=0.1,
-                          force_raw_n=2.6, force_comp_n=2.5, force_ref_n=2.5, loop_period_ms=20.0, overruns=0,
-                          safety=m.SafetyState.OK)
-
-
-def _frame(i: int, image: np.ndarray) -> m.UsFrame:
-    pose = m.JointPose(z_mm=105.4, theta_deg=45.0, r_mm=60.0, psi_deg=0.0)
-    return m.UsFrame(rig_id=BENCH_RIG, sender="bench", scan_id="20261212T000000Z-bench0", frame_seq=i, image=image,
-                     axial_spacing_mm=0.1, lateral_spacing_mm=0.1, pose=pose, force_n=2.5)
-
-
 class _Echoes:
     """Pongs by ping index: (child stamp ns, our receive ns)."""
 
@@ -353,10 +327,10 @@ def bench_zenoh(n_pings: int, n_frames: int) -> list[list[Any]]:
         pub_state = TypedPublisher(session, ping_state, express=True)
         pub_frame = TypedPublisher(session, ping_frame)
         image = np.random.default_rng(1).integers(0, 256, FRAME_SHAPE, dtype=np.uint8)
-        cases = (("ControlState", pub_state, _state, state_echoes, n_pings, PING_GAP_S,
-                  len(encode(_state(0)))),
-                 ("UsFrame 640x480", pub_frame, lambda i: _frame(i, image), frame_echoes, n_frames, FRAME_GAP_S,
-                  len(encode(_frame(0, image)))))
+        cases = (("ControlState", pub_state, lambda i: bench_state(i, BENCH_RIG), state_echoes, n_pings, PING_GAP_S,
+                  len(encode(bench_state(0, BENCH_RIG)))),
+                 ("UsFrame 640x480", pub_frame, lambda i: bench_frame(i, image, BENCH_RIG), frame_echoes, n_frames,
+                  FRAME_GAP_S, len(encode(bench_frame(0, image, BENCH_RIG)))))
         for name, pub, make, echoes, n, gap, size in cases:
             _wait_first_pong(pub, make, echoes)
             res = _pingpong(pub, make, echoes, n, gap)
@@ -405,14 +379,8 @@ def main(argv: list[str] | None = None) -> int:
                                "stamps on the shared wall clock; forward/back include encode and decode"})
         print()
     if args.only in (None, "demo"):
-        work = Path(tempfile.mkdtemp(prefix="bench-system-"))
-        try:
+        with work_folder("bench-system-", args.keep) as work:
             bench_demo(work, args.attempts)
-        finally:
-            if args.keep:
-                print(f"work folder kept: {work}", file=sys.stderr)
-            else:
-                shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import report
+from bench.common import bench_frame, bench_state, report
 from shared_schema import messages as m
 from shared_schema.codec import decode, encode
 
@@ -53,18 +53,9 @@ NS_TO_MS = 1e-6
 
 # ---------------------------------------------------------------------------- messages
 
-def _state(i: int) -> m.ControlState:
-    pose = m.JointPose(z_mm=105.4, theta_deg=45.0 + i * 0.01, r_mm=60.0, psi_deg=0.0)
-    return m.ControlState(rig_id=BENCH_RIG, sender="bench", scan_id="20261212T000000Z-bench0", cycle=i,
-                          phase=m.ScanPhase.SWEEP, commanded=pose, measured=pose, planned=pose, psi_ahrs_deg=0.1,
-                          force_raw_n=2.6, force_comp_n=2.5, force_ref_n=2.5, loop_period_ms=20.0, overruns=0,
-                          safety=m.SafetyState.OK)
-
-
-def _frame(i: int, image: np.ndarray[Any, np.dtype[np.uint8]]) -> m.UsFrame:
-    pose = m.JointPose(z_mm=105.4, theta_deg=45.0, r_mm=60.0, psi_deg=0.0)
-    return m.UsFrame(rig_id=BENCH_RIG, sender="bench", scan_id="20261212T000000Z-bench0", frame_seq=i, image=image,
-                     axial_spacing_mm=0.1, lateral_spacing_mm=0.1, pose=pose, force_n=2.5)
+def _message(kind: str, i: int, image: np.ndarray[Any, np.dtype[np.uint8]]) -> m.ControlState | m.UsFrame:
+    """Message number ``i`` of ``kind`` (``state`` or ``frame``) on the bench rig."""
+    return bench_state(i, BENCH_RIG) if kind == "state" else bench_frame(i, image, BENCH_RIG)
 
 
 KINDS: dict[str, tuple[str, type[m.Message], float]] = {
@@ -129,7 +120,7 @@ def run_pub(args: argparse.Namespace) -> dict[str, Any]:
         period_s = 1.0 / rate_hz
         next_t = time.monotonic()
         for i in range(WARMUP + args.count + args.count // 10):  # a few extra in case the tail is lost
-            pub.put(_state(i) if args.kind == "state" else _frame(i, image))
+            pub.put(_message(args.kind, i, image))
             next_t += period_s
             time.sleep(max(0.0, next_t - time.monotonic()))
         pub.undeclare()
@@ -261,8 +252,8 @@ def main(argv: list[str] | None = None) -> int:
                 for kind, count in (("state", args.states), ("frame", args.frames)):
                     r = _measure(lab, configs, kind, count, tls)
                     lat = r["latencies_ms"]
-                    rows.append([kind, "TLS+mTLS+ACL" if tls else "TCP", len(encode(
-                        _state(0) if kind == "state" else _frame(0, np.zeros(FRAME_SHAPE, np.uint8)))),
+                    rows.append([kind, "TLS+mTLS+ACL" if tls else "TCP",
+                                 len(encode(_message(kind, 0, np.zeros(FRAME_SHAPE, np.uint8)))),
                         count, r["received"], round(statistics.median(lat), 3) if lat else None,
                         round(_pct(lat, 90), 3), round(_pct(lat, 99), 3), round(max(lat), 3) if lat else None])
     finally:

@@ -8,7 +8,6 @@ started here is ended here, by PID, even when a test fails.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -22,6 +21,7 @@ import pytest
 import zenoh
 
 from sarcoscan.procs import Child
+from shared_schema.jsonl import read_jsonl
 from shared_schema.transport import close_session, listen_endpoints, make_config, open_session
 from sim_devices.launch import RigProcess
 
@@ -42,18 +42,6 @@ def run_cli(*args: str, timeout_s: float = CLI_TIMEOUT_S, check: bool = False) -
     if check and proc.returncode != 0:
         raise AssertionError(f"sarcoscan {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc
-
-
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    """Every complete JSON line of a file (a line being written is skipped)."""
-    rows = []
-    with open(path, encoding="utf-8") as fh:
-        for line in fh:
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
-    return rows
 
 
 @dataclass

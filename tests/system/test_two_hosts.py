@@ -11,7 +11,7 @@ import pytest
 
 from shared_schema import messages as m
 from shared_schema.codec import decode, encode
-from tests.conftest import read_jsonl
+from shared_schema.jsonl import read_jsonl
 from tests.system.conftest import RIG_ID, ROGUE_PORT, LabSystem, parse_probe_report
 from tests.system.netns import NsProcess
 
