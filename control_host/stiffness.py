@@ -35,7 +35,7 @@ from control_host.rig_io import Measurements, RigIO
 from control_host.runner import CycleReport, run_cycles
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from shared_schema.errors import DeviceError, InputError
-from shared_schema.messages import JointPose
+from shared_schema.messages import JointPose, Stiffness
 from shared_schema.robot import Robot
 
 STIFFNESS_THETA_DEG = 90.0
@@ -44,16 +44,11 @@ ZERO_FORCE_FRACTION = 0.25       # "zero force" = below this fraction of force_c
 ZERO_HOLD_S = 0.3                # average F_i over this long at the zero-force position
 
 
-@dataclass(frozen=True)
-class StiffnessOutcome:
-    """Result of the routine: k (N/mm), F_i, F_f (N), the measured push (mm), or why it failed."""
+@dataclass(frozen=True, kw_only=True)
+class StiffnessOutcome(Stiffness):
+    """Result of the routine (what StiffnessResult carries), with the fault that ended a failed one
+    and whether the push stopped at the force limit."""
 
-    ok: bool
-    stiffness_n_per_mm: float | None
-    force_initial_n: float | None
-    force_final_n: float | None
-    push_mm: float | None
-    reason: str = ""
     fault_code: FaultCode | None = None
     limited_by_force: bool = False
 
@@ -174,7 +169,8 @@ def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
                    go_home_after=frozenset())
 
     def fail(code: FaultCode, reason: str) -> StiffnessOutcome:
-        return StiffnessOutcome(False, None, None, None, None, reason, code)
+        return StiffnessOutcome(ok=False, stiffness_n_per_mm=None, force_initial_n=None, force_final_n=None,
+                                push_mm=None, reason=reason, fault_code=code)
 
     try:
         in_air.preflight()
@@ -213,4 +209,5 @@ def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
     except DeviceError as exc:
         rig.quick_stop()
         return fail(FaultCode.DEVICE_ERROR, f"device error lifting off: {exc}")
-    return StiffnessOutcome(True, (f_f - f_i) / dr, f_i, f_f, dr, limited_by_force=controller.limited_by_force)
+    return StiffnessOutcome(ok=True, stiffness_n_per_mm=(f_f - f_i) / dr, force_initial_n=f_i, force_final_n=f_f,
+                            push_mm=dr, limited_by_force=controller.limited_by_force)

@@ -596,16 +596,22 @@ class StiffnessRequest(Message):
 
 
 @dataclass(frozen=True, kw_only=True)
-class StiffnessResult(Message):
-    """k = ΔF/Δr of the push."""
+class Stiffness:
+    """k = ΔF/Δr of the push: k (N/mm), F_i and F_f (N), the measured push Δr (mm), or why it failed."""
 
-    TYPE: ClassVar[str] = "StiffnessResult"
     ok: bool
     stiffness_n_per_mm: float | None
     force_initial_n: float | None
     force_final_n: float | None
     push_mm: float | None
     reason: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
+class StiffnessResult(Stiffness, Message):
+    """The stiffness routine's answer (the header's fields come first on the wire, as in every message)."""
+
+    TYPE: ClassVar[str] = "StiffnessResult"
 
 
 @dataclass(frozen=True, kw_only=True)
