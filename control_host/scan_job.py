@@ -19,7 +19,7 @@ from control_host.plan_track import PlanLike, PlanTrack
 from control_host.planner import PlanMethod
 from control_host.safety import FaultCode, outside_limits
 from shared_schema.errors import InputError, SarcoscanError
-from shared_schema.messages import Arc, JointPose, ScanRequest
+from shared_schema.messages import Arc, JointPose, ScanRequest, ScanSettings
 from shared_schema.robot import Robot
 
 MAX_DTHETA_DEG = 5.0
@@ -51,20 +51,12 @@ class PlanRejected(SarcoscanError):
         self.reason = reason
 
 
-@dataclass(frozen=True)
-class ScanSpec:
-    """A validated scan: slices at ``z_mm`` (mm) in order, θ range and step (deg), F_ref (N), θ speed
-    (deg/s), and how to fit and plan."""
+@dataclass(frozen=True, kw_only=True)
+class ScanSpec(ScanSettings):
+    """A validated scan: the request's settings (the very ones the record keeps) on this rig, with
+    the planning method as the planner's enum."""
 
-    z_mm: tuple[float, ...]
-    theta_from_deg: float
-    theta_to_deg: float
-    dtheta_deg: float
-    force_ref_n: float
-    theta_speed_deg_s: float
     plan_method: PlanMethod
-    fit_method: str
-    arcs: str
 
 
 @dataclass(frozen=True)
