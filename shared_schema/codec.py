@@ -129,6 +129,9 @@ def _is_ndarray_hint(hint: Any) -> bool:
 
 Decoder = Callable[[Any, str], Any]
 
+_PLAIN_WANTED: dict[type, str] = {bool: "a bool", int: "an int", str: "a string", bytes: "bytes"}
+"""The wire types taken as they come, checked only for their type (and how an error names each)."""
+
 
 @cache
 def _decoder_for(hint: Any) -> Decoder:
@@ -180,20 +183,16 @@ def _decoder_for(hint: Any) -> Decoder:
         return enum_value
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
         return lambda value, where: _decode_fields(hint, value, where)
-    if hint is bool:
-        def boolean(value: Any, where: str) -> Any:
-            if not isinstance(value, bool):
-                raise SchemaError(f"{where}: expected a bool, got {type(value).__name__}")
+    if hint in _PLAIN_WANTED:
+        wanted = _PLAIN_WANTED[hint]
+        bool_ok = hint is bool  # bool is an int subclass: a true/false is never an int on the wire
+
+        def plain(value: Any, where: str) -> Any:
+            if not isinstance(value, hint) or (isinstance(value, bool) and not bool_ok):
+                raise SchemaError(f"{where}: expected {wanted}, got {type(value).__name__}")
             return value
 
-        return boolean
-    if hint is int:
-        def integer(value: Any, where: str) -> Any:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise SchemaError(f"{where}: expected an int, got {type(value).__name__}")
-            return value
-
-        return integer
+        return plain
     if hint is float:
         def real(value: Any, where: str) -> Any:
             if isinstance(value, bool) or not isinstance(value, int | float):
@@ -203,20 +202,6 @@ def _decoder_for(hint: Any) -> Decoder:
             return float(value)
 
         return real
-    if hint is str:
-        def text(value: Any, where: str) -> Any:
-            if not isinstance(value, str):
-                raise SchemaError(f"{where}: expected a string, got {type(value).__name__}")
-            return value
-
-        return text
-    if hint is bytes:
-        def blob(value: Any, where: str) -> Any:
-            if not isinstance(value, bytes):
-                raise SchemaError(f"{where}: expected bytes, got {type(value).__name__}")
-            return value
-
-        return blob
     if origin in (dict, Mapping) or hint in (dict, Mapping):
         return _decode_json_like
     raise TypeError(f"unsupported field type {hint!r}")
