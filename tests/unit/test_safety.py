@@ -23,6 +23,7 @@ from control_host.safety import (
     SafetyAction,
     SafetySupervisor,
     SignalsSnapshot,
+    Verdict,
     outside_limits,
 )
 from control_host.scan_job import PlannedScan, plan_scan, resolve_scan
@@ -85,6 +86,16 @@ def assert_detected_within(f: Faulted, threshold_s: float) -> None:
     assert threshold_s - EPS <= delay <= threshold_s + CFG.period_s + EPS, delay
 
 
+def assert_tripped(f: Faulted, code: FaultCode, action: SafetyAction, threshold_s: float | None = None) -> Verdict:
+    """The supervisor's latched verdict is ``code`` with ``action`` (and, with ``threshold_s``, came that
+    long after the fault, within one cycle); returns the verdict."""
+    v = f.sequencer.supervisor.verdict
+    assert v.code is code and v.action is action, v
+    if threshold_s is not None:
+        assert_detected_within(f, threshold_s)
+    return v
+
+
 def assert_theta_frozen_after(f: Faulted) -> None:
     after = f.sent_after(f.t_detect_s)
     assert after, "the retract sends set-points"
@@ -97,9 +108,7 @@ def assert_theta_frozen_after(f: Faulted) -> None:
 @pytest.mark.timeout(60)
 def test_stale_ft_retracts_open_loop_back_to_the_standoff() -> None:
     f = scan_with_fault(lambda p, s, t: setattr(p, "ft_stall_at_s", t))
-    v = f.sequencer.supervisor.verdict
-    assert v.code is FaultCode.FT_STALE and v.action is SafetyAction.RETRACT_OPEN_LOOP
-    assert_detected_within(f, CFG.ft_stale_s)
+    assert_tripped(f, FaultCode.FT_STALE, SafetyAction.RETRACT_OPEN_LOOP, CFG.ft_stale_s)
     assert_theta_frozen_after(f)
     assert f.plant.contact_force_n() == 0.0                       # off the skin although blind
     last = f.plant.sent[-1][1]
@@ -112,9 +121,7 @@ def test_stale_ft_retracts_open_loop_back_to_the_standoff() -> None:
 @pytest.mark.timeout(60)
 def test_stale_ahrs_retracts_until_the_force_is_released() -> None:
     f = scan_with_fault(lambda p, s, t: setattr(p, "ahrs_stall_at_s", t))
-    v = f.sequencer.supervisor.verdict
-    assert v.code is FaultCode.AHRS_STALE and v.action is SafetyAction.RETRACT
-    assert_detected_within(f, CFG.ahrs_stale_s)
+    assert_tripped(f, FaultCode.AHRS_STALE, SafetyAction.RETRACT, CFG.ahrs_stale_s)
     assert_theta_frozen_after(f)
     assert f.plant.contact_force_n() < CFG.force_contact_n
     assert "AHRS" in f.outcome.reason and f.plant.quick_stopped
@@ -134,8 +141,7 @@ def test_stiffening_over_half_a_second_keeps_the_true_force_below_limit_plus_hal
 def test_force_limit_retracts_until_the_force_is_released() -> None:
     # a sudden 10x stiffening (faster than any loop can follow): the limit trips
     f = scan_with_fault(lambda p, s, t: p.stiffen(t, 0.0, 10.0))
-    v = f.sequencer.supervisor.verdict
-    assert v.code is FaultCode.FORCE_LIMIT and v.action is SafetyAction.RETRACT
+    v = assert_tripped(f, FaultCode.FORCE_LIMIT, SafetyAction.RETRACT)
     assert v.t_s - f.t_fault_s <= CFG.period_s + EPS                 # the next cycle sees it
     assert_theta_frozen_after(f)
     assert f.plant.contact_force_n() < CFG.force_contact_n
@@ -147,9 +153,7 @@ def test_force_limit_retracts_until_the_force_is_released() -> None:
 @pytest.mark.timeout(60)
 def test_lost_r_drive_heartbeat_quick_stops_and_nothing_more_is_sent() -> None:
     f = scan_with_fault(lambda p, s, t: p.heartbeat_lost.__setitem__("r", t))
-    v = f.sequencer.supervisor.verdict
-    assert v.code is FaultCode.HEARTBEAT_LOST and v.action is SafetyAction.QUICK_STOP
-    assert_detected_within(f, CFG.heartbeat_timeout_s)
+    assert_tripped(f, FaultCode.HEARTBEAT_LOST, SafetyAction.QUICK_STOP, CFG.heartbeat_timeout_s)
     assert f.plant.quick_stop_t_s == pytest.approx(f.t_detect_s)
     assert f.sent_after(f.t_detect_s - EPS) == []
     assert f.outcome.end_state == "quick-stopped"
@@ -158,9 +162,7 @@ def test_lost_r_drive_heartbeat_quick_stops_and_nothing_more_is_sent() -> None:
 @pytest.mark.timeout(60)
 def test_lost_theta_heartbeat_still_takes_the_probe_off_the_skin() -> None:
     f = scan_with_fault(lambda p, s, t: p.heartbeat_lost.__setitem__("theta", t))
-    v = f.sequencer.supervisor.verdict
-    assert v.code is FaultCode.HEARTBEAT_LOST and v.action is SafetyAction.RETRACT
-    assert_detected_within(f, CFG.heartbeat_timeout_s)
+    assert_tripped(f, FaultCode.HEARTBEAT_LOST, SafetyAction.RETRACT, CFG.heartbeat_timeout_s)
     assert f.plant.contact_force_n() < CFG.force_contact_n and f.plant.quick_stopped
 
 
@@ -192,8 +194,7 @@ def test_imaging_loss_is_ignored_when_configured_so() -> None:
 @pytest.mark.timeout(60)
 def test_estop_quick_stops_at_the_next_cycle() -> None:
     f = scan_with_fault(lambda p, s, t: s.estop("test"))
-    v = f.sequencer.supervisor.verdict
-    assert v.code is FaultCode.ESTOP and v.action is SafetyAction.QUICK_STOP
+    assert_tripped(f, FaultCode.ESTOP, SafetyAction.QUICK_STOP)
     assert f.plant.quick_stop_t_s is not None and f.plant.quick_stop_t_s - f.t_fault_s <= CFG.period_s + EPS
     assert f.outcome.status is ScanStatusCode.ABORTED and f.outcome.end_state == "quick-stopped"
 
