@@ -12,10 +12,10 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import pytest
 import zenoh
@@ -42,6 +42,21 @@ def run_cli(*args: str, timeout_s: float = CLI_TIMEOUT_S, check: bool = False) -
     if check and proc.returncode != 0:
         raise AssertionError(f"sarcoscan {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc
+
+
+class Stoppable(Protocol):
+    """A started process a test owns (a host child here, a host in a namespace in tests/system)."""
+
+    def stop(self) -> object: ...
+
+
+def stop_system(hosts: dict[str, Stoppable], rig: RigProcess) -> None:
+    """Stop the control host, the imaging host, then the rig; each host is stopped (and forgotten) once."""
+    for name in ("control", "imaging"):
+        host = hosts.pop(name, None)
+        if host is not None:
+            host.stop()
+    rig.stop()
 
 
 @dataclass
@@ -92,11 +107,7 @@ class System:
         return [r for r in read_jsonl(self.rig.truth_log_path) if t0_s <= r["t_s"] <= t1_s]
 
     def stop(self) -> None:
-        for name in ("control", "imaging"):
-            child = self.children.pop(name, None)
-            if child is not None:
-                child.stop()
-        self.rig.stop()
+        stop_system(self.children, self.rig)
 
 
 @pytest.fixture(scope="module")
@@ -127,11 +138,12 @@ def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
         close_session(a)
 
 
-def wait_until(predicate: Any, timeout_s: float, what: str) -> None:
-    """Poll until ``predicate()`` is true, else fail naming ``what``."""
+def wait_until(predicate: Any, timeout_s: float, what: str, detail: Callable[[], str] | None = None) -> None:
+    """Poll until ``predicate()`` is true, else fail naming ``what`` (and adding ``detail()``, e.g. host logs)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():
             return
         time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    more = f"\n{detail()}" if detail is not None else ""
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{more}")

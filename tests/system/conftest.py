@@ -24,6 +24,7 @@ import pytest
 
 from sarcoscan.procs import sarcoscan_argv
 from sim_devices.launch import RigProcess
+from tests.conftest import stop_system
 from tests.system.netns import Lab, NamespaceUnavailable, NsProcess, Side, run_in
 
 REPO = Path(__file__).resolve().parents[2]
@@ -96,11 +97,7 @@ class LabSystem:
         raise AssertionError(f"hosts not ready after {timeout_s} s (tokens {sorted(seen)}):\n{self.host_failure()}")
 
     def stop(self) -> None:
-        for name in ("control", "imaging"):
-            p = self.hosts.pop(name, None)
-            if p is not None:
-                p.stop()
-        self.rig.stop()
+        stop_system(self.hosts, self.rig)
 
 
 def parse_probe_report(stdout: str) -> dict[str, Any]:

@@ -12,6 +12,7 @@ import pytest
 from shared_schema import messages as m
 from shared_schema.codec import decode, encode
 from shared_schema.jsonl import read_jsonl
+from tests.conftest import wait_until
 from tests.system.conftest import RIG_ID, ROGUE_PORT, LabSystem, parse_probe_report
 from tests.system.netns import NsProcess
 
@@ -98,8 +99,8 @@ def test_imaging_certificate_cannot_serve_control_keys(lab_system: LabSystem) ->
         "--put", CONTROL_STATE, "--put", ROGUE_IMAGING_KEY, "--token", f"sarco/{RIG_ID}/alive/control",
         "--get", SCAN_KEY), lab_system.tmp / "logs")
     try:
-        _wait(lambda: "probe ready" in rogue.log_path.read_text(encoding="utf-8", errors="replace"), 60,
-              "the rogue peer to be up", lab_system)
+        wait_until(lambda: "probe ready" in rogue.log_path.read_text(encoding="utf-8", errors="replace"), 60,
+                   "the rogue peer to be up", lab_system.host_failure)
         time.sleep(1.0)
         op = lab_system.probe(lab.control, "operator", "--connect", lab_system.endpoint(lab.control),
                               "--connect", lab_system.endpoint(lab.imaging), "--connect", rogue_ep,
@@ -139,8 +140,8 @@ def test_every_authenticated_peer_may_stop_the_rig(lab_system: LabSystem) -> Non
         "operator", "--connect", lab_system.endpoint(lab.control), "--duration", "120", "--until-file",
         str(stop_file), "--sub", f"sarco/{RIG_ID}/fault", "--record", str(fault_log)), lab_system.tmp / "logs")
     try:
-        _wait(lambda: "probe ready" in watcher.log_path.read_text(encoding="utf-8", errors="replace"), 60,
-              "the fault watcher to be up", lab_system)
+        wait_until(lambda: "probe ready" in watcher.log_path.read_text(encoding="utf-8", errors="replace"), 60,
+                   "the fault watcher to be up", lab_system.host_failure)
         r = lab_system.probe(lab.imaging, "imaging-host", "--no-acl", "--listen", f"tls/{lab.imaging.address}:0",
                              "--connect", lab_system.endpoint(lab.control), "--duration", "2",
                              "--put-hex", f"sarco/{RIG_ID}/estop={estop.hex()}")
@@ -149,7 +150,7 @@ def test_every_authenticated_peer_may_stop_the_rig(lab_system: LabSystem) -> Non
         def reported() -> bool:
             return any(f.code == "estop" and sender in f.text for _, f in _decoded(fault_log, "/fault", m.Fault))
 
-        _wait(reported, 30, "the control host to report the EStop", lab_system)
+        wait_until(reported, 30, "the control host to report the EStop", lab_system.host_failure)
     finally:
         stop_file.touch()
         watcher.stop()
@@ -165,15 +166,6 @@ def _decoded(path: Path, key_suffix: str, cls: type[Any]) -> list[tuple[float, A
     rows = read_jsonl(path) if path.exists() else []
     return [(float(r["t_s"]), decode(bytes.fromhex(r["payload"]), cls)) for r in rows
             if r["key"].endswith(key_suffix)]
-
-
-def _wait(predicate: Any, timeout_s: float, what: str, system: LabSystem) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{system.host_failure()}")
 
 
 def test_link_down_mid_scan_aborts_then_reconnects(lab_system: LabSystem) -> None:
@@ -196,7 +188,7 @@ def test_link_down_mid_scan_aborts_then_reconnects(lab_system: LabSystem) -> Non
                     return True
             return False
 
-        _wait(in_sweep, 120, "the scan to reach the sweep", lab_system)
+        wait_until(in_sweep, 120, "the scan to reach the sweep", lab_system.host_failure)
         time.sleep(1.0)  # well into the sweep, in contact
         t_down = time.time()
         lab.set_link(lab.imaging, up=False)
@@ -210,7 +202,7 @@ def test_link_down_mid_scan_aborts_then_reconnects(lab_system: LabSystem) -> Non
             return None
 
         # the scan is marked aborted once the probe is off the skin and the axes are home
-        _wait(lambda: final_status() is not None, 90, "the control host to end the scan", lab_system)
+        wait_until(lambda: final_status() is not None, 90, "the control host to end the scan", lab_system.host_failure)
         final = final_status()
         assert final is not None and final.phase is m.ScanPhase.ABORTED, final
         assert "imaging" in final.message.lower(), final.message
@@ -231,7 +223,7 @@ def test_link_down_mid_scan_aborts_then_reconnects(lab_system: LabSystem) -> Non
             last = [r for r in read_jsonl(truth) if now - 0.5 <= r["t_s"] <= now]
             return bool(last) and all(r["force_n"] < 0.2 for r in last)
 
-        _wait(released, 20, "the probe to be released (true force < 0.2 N)", lab_system)
+        wait_until(released, 20, "the probe to be released (true force < 0.2 N)", lab_system.host_failure)
         peak = max(r["force_n"] for r in read_jsonl(truth) if r["t_s"] >= t_down - 0.1)
         assert peak <= 6.5, f"true force reached {peak:.2f} N after the link went down"
     finally:
