@@ -1,22 +1,31 @@
-"""The rig as a real process: endpoints file, truth log, rig-fault over Zenoh, clean SIGTERM stop."""
+"""The rig as a real process: endpoints file, truth log, rig-fault over Zenoh, clean SIGTERM stop, and the
+production hardware rig (``open_hardware_rig``) opened on it and closed again."""
 
 from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import canopen
 import pytest
 
+from control_host.hardware import open_hardware_rig
+from control_host.host_config import ControlHostConfig
+from control_host.rig_io import Measurements, joint_value
 from sarcoscan.cli import main
+from shared_schema.endpoints import CanEndpoint
+from shared_schema.robot import JOINT_NAMES, load_robot
 from sim_devices.emulators.epos4 import State
 from sim_devices.faults import make_fault
 from sim_devices.launch import RigProcess
@@ -212,3 +221,92 @@ def test_every_fault_reaches_its_device_in_process(tmp_path: Path) -> None:
     finally:
         rig.stop()
     assert rig.session is None
+
+
+# CiA 402 statusword state coding (CiA 402-2, "statusword 0x6041"; maxon EPOS4 Firmware Specification,
+# "Device Control"): (mask, value). Written out here, not imported from the driver under test.
+SW_SWITCH_ON_DISABLED = (0x4F, 0x40)
+SW_OPERATION_ENABLED = (0x6F, 0x27)
+
+
+def _statuswords(can_ep: CanEndpoint, node_ids: dict[str, int]) -> dict[str, int]:
+    """Each drive's statusword (0x6041), read by SDO with canopen's own client over the rig's socketcand."""
+    net = canopen.Network()
+    net.connect(**can_ep.bus_kwargs())
+    try:
+        words = {}
+        for joint, node_id in node_ids.items():
+            node = canopen.RemoteNode(node_id, canopen.ObjectDictionary())  # type: ignore[no-untyped-call]
+            node.sdo.RESPONSE_TIMEOUT = 2.0   # the machine is shared and loaded
+            net.add_node(node)
+            words[joint] = int.from_bytes(node.sdo.upload(0x6041, 0), "little")
+        return words
+    finally:
+        net.disconnect()
+
+
+def _in_state(word: int, state: tuple[int, int]) -> bool:
+    return word & state[0] == state[1]
+
+
+def _open_fds() -> dict[int, str]:
+    """This process's open file descriptors and what each refers to (``socket:[…]``, a pty path, …)."""
+    out = {}
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            out[int(fd)] = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            continue   # the descriptor listdir itself used
+    return out
+
+
+@pytest.mark.timeout(180)
+def test_the_hardware_rig_reads_every_device_and_leaves_the_drives_disabled(rig: RigProcess) -> None:
+    """``with open_hardware_rig(...)``: production drivers on the rig process's real wires; on exit every
+    link is closed, every driver thread ended, and each drive rests in SWITCH ON DISABLED."""
+    assert main(["rig-fault", "clear", "--endpoints", str(rig.endpoints_path)]) == 0
+    ep = rig.endpoints
+    robot = load_robot()
+    config = ControlHostConfig().with_endpoints(ep)
+    threads_before = set(threading.enumerate())
+    fds_before = _open_fds()
+
+    with open_hardware_rig(config, robot) as hw:
+        fresh: list[Measurements] = []
+
+        def complete() -> bool:
+            # one measurement with every stream present and younger than the supervisor's stale limits
+            # (polled: a scheduling stall on a loaded machine can age one sample past them)
+            meas = hw.read()
+            if (meas.ft is not None and meas.ft_age_s < config.control.ft_stale_s
+                    and meas.ahrs_roll_deg is not None and meas.ahrs_age_s < config.control.ahrs_stale_s):
+                fresh.append(meas)
+            return bool(fresh)
+
+        assert _wait_for(complete, timeout_s=10.0), "no fresh F/T and AHRS samples together within 10 s"
+        meas = fresh[0]
+        assert meas.joints is not None and meas.positions_valid
+        for joint in JOINT_NAMES:   # the simulated rig powers up at the robot's home
+            assert joint_value(meas.joints, joint) == pytest.approx(robot.joint(joint).home, abs=0.05), joint
+        assert meas.ft is not None and len(meas.ft) == 6 and all(math.isfinite(v) for v in meas.ft)
+        assert meas.ahrs_roll_deg == pytest.approx(0.0, abs=0.5)   # θ + ψ − 90° at home (90°, 0°)
+        assert set(meas.drives) == set(JOINT_NAMES)
+        for health in meas.drives.values():
+            assert health.enabled and health.fault_code is None, health
+        words = _statuswords(ep.can, ep.can.node_ids)   # the same, read by another master on the wire
+        assert all(_in_state(w, SW_OPERATION_ENABLED) for w in words.values()), {j: hex(w) for j, w in words.items()}
+        threads_inside = set(threading.enumerate()) - threads_before
+        assert threads_inside, "the hardware rig runs no thread of its own: this test checks nothing on exit"
+
+    # the links are closed: no descriptor opened inside the block is still open (sockets, the AHRS pty)
+    left_open = {fd: target for fd, target in _open_fds().items() if fds_before.get(fd) != target}
+    assert left_open == {}
+    assert _wait_for(lambda: not any(t.is_alive() for t in threads_inside), timeout_s=5.0), \
+        [t.name for t in threads_inside if t.is_alive()]
+    words = _statuswords(ep.can, ep.can.node_ids)
+    assert all(_in_state(w, SW_SWITCH_ON_DISABLED) for w in words.values()), {j: hex(w) for j, w in words.items()}
+    # and they stay there: the drives stopped watching the master's heartbeat (0x1016), so its silence
+    # (400 ms consumer time) does not fault them
+    time.sleep(2 * robot.can.heartbeat_consumer_ms / 1000.0)
+    words = _statuswords(ep.can, ep.can.node_ids)
+    assert all(_in_state(w, SW_SWITCH_ON_DISABLED) for w in words.values()), {j: hex(w) for j, w in words.items()}
