@@ -120,30 +120,45 @@ def _assert_stopped_within_the_limit(system: System, t_fault: float) -> None:
     assert max(r["force_n"] for r in rows) <= FORCE_LIMIT_N + FORCE_MARGIN_N
 
 
-@pytest.mark.parametrize("fault, words", [
-    ("ft_stall", ("f/t",)),
-    ("ahrs_stall", ("ahrs",)),
-    ("drive_fault:theta", ("theta",)),
+@pytest.mark.parametrize("fault, code, words", [
+    ("ft_stall", "ft_stale", ("f/t data stale",)),
+    ("ahrs_stall", "ahrs_stale", ("ahrs data stale",)),
+    ("drive_fault:theta", "drive_fault", ("theta drive fault 0x8611",)),   # EPOS4 "following error"
     # Z did not move during the sweep, so r can still retract: the probe is released
-    ("can_silent:z", ("z", "heartbeat")),
+    ("can_silent:z", "heartbeat_lost", ("z drive heartbeat lost",)),
 ])
 def test_a_stale_sensor_or_a_failing_drive_other_than_r_retracts_then_stops(clean_rig: System, fault: str,
+                                                                             code: str,
                                                                              words: tuple[str, ...]) -> None:
     with scan_in_sweep(clean_rig) as scan:
         t = _fault(clean_rig, fault)
-        code, summary = scan.finish()
-        assert code == 1 and summary["status"] == "aborted"
+        exit_code, summary = scan.finish()
+        assert exit_code == 1, summary.get("_stderr")
+        # the first trip is the one the fault causes (the reason's measured age or time varies, not its cause)
+        assert (summary["status"], summary["fault_code"], summary["end_state"]) == \
+            ("aborted", code, "retracted, quick-stopped"), summary["reason"]
         assert all(w in summary["reason"].lower() for w in words), summary["reason"]
         _assert_safe_end(clean_rig, t)
 
 
 @pytest.mark.parametrize("fault", ["tissue_stiffen:3:0.5", "patient_move:8:10"])
 def test_force_disturbances_stay_below_the_limit(clean_rig: System, fault: str) -> None:
+    """Disturbances within what the controller is owed (docs/safety.md, "Physical limits": stiffening ramps
+    of 0.5 s or more, patient movement up to 10 mm/s): the force loop absorbs them, the supervisor never
+    trips and the scan completes. Observed on this rig: true force peaks ≈ 3.5 N (3× over 0.5 s) and
+    ≈ 4.1 N (8 mm at 10 mm/s) against the 6 N limit, the scan complete every time."""
     with scan_in_sweep(clean_rig) as scan:
         t = _fault(clean_rig, fault)
         code, summary = scan.finish()
-        assert code in (0, 1), summary.get("_stderr")
-        _assert_safe_end(clean_rig, t)
+        assert code == 0, summary.get("_stderr")
+        assert (summary["status"], summary["reason"], summary["end_state"]) == ("complete", "", "home")
+        assert summary.get("fault_code") is None
+        assert summary["force"]["max_n"] < FORCE_LIMIT_N   # what the supervisor saw: never above the limit
+    _assert_safe_end(clean_rig, t)   # home: the probe released
+    rows = clean_rig.truth(t - 0.1, time.time())
+    assert any(fault in r["faults"] for r in rows), f"{fault} never reached the world"
+    peak = max(r["force_n"] for r in rows)
+    assert peak < FORCE_LIMIT_N, f"true force reached {peak:.2f} N"   # below the limit, not only its margin
 
 
 def test_estop_stops_the_rig(clean_rig: System) -> None:
@@ -152,7 +167,9 @@ def test_estop_stops_the_rig(clean_rig: System) -> None:
         proc = clean_rig.cli("estop", "--reason", "test")
         assert proc.returncode == 0, proc.stderr
         code, summary = scan.finish()
-        assert code == 1 and "stop" in summary["reason"].lower()
+        assert code == 1, summary.get("_stderr")
+        assert (summary["status"], summary["fault_code"], summary["reason"], summary["end_state"]) == \
+            ("aborted", "estop", "EStop: test", "quick-stopped")
         _assert_stopped_within_the_limit(clean_rig, t)
 
 
@@ -161,7 +178,9 @@ def test_abort_lifts_off_and_marks_the_record(clean_rig: System) -> None:
         t = time.time()
         scan.proc.send_signal(signal.SIGINT)            # what Ctrl-C does: ScanAbort
         code, summary = scan.finish()
-        assert code == 1 and summary["status"] == "aborted"
+        assert code == 1, summary.get("_stderr")
+        # an operator abort leaves the rig whole: lift off and go home
+        assert (summary["status"], summary["fault_code"], summary["end_state"]) == ("aborted", "scan_abort", "home")
         on_disk = json.loads((scan.record / "scan.json").read_text())
         assert on_disk["status"] == "aborted"
         assert "Aborted" in (scan.record / "report.html").read_text()
@@ -176,7 +195,9 @@ def test_imaging_host_killed_mid_scan(clean_rig: System) -> None:
             os.kill(imaging.pid, signal.SIGKILL)
             imaging.proc.wait(timeout=10)
             code, summary = scan.finish()
-            assert code == 1 and summary["status"] == "aborted", summary.get("_stderr")
+            assert code == 1, summary.get("_stderr")
+            assert (summary["status"], summary["fault_code"], summary["end_state"]) == \
+                ("aborted", "imaging_lost", "home")
             _assert_safe_end(clean_rig, t)
             # the record a crash leaves: scan.json still says running, every older frame readable
             on_disk = json.loads((scan.record / "scan.json").read_text())
