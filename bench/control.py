@@ -46,7 +46,7 @@ from control_host.calibration import load_gravity_model
 from control_host.clock import MonotonicClock
 from control_host.config import ControlConfig
 from control_host.gravity import FeedbackModel
-from control_host.hardware import HardwareRig
+from control_host.hardware import HardwareRig, open_hardware_rig
 from control_host.host_config import ControlHostConfig
 from control_host.rig_io import pose_with
 from sarcoscan.client import Connection, require_hosts, session_for
@@ -273,8 +273,7 @@ def bench_latency(n_cycles: int, work: Path) -> list[list[Any]]:
     robot = load_robot()
     with RigProcess(work / "latency-rig", phantom=PHANTOM, truth_log=False) as rig:
         config = ControlHostConfig().with_endpoints(rig.endpoints)
-        hw = HardwareRig(config, robot)
-        try:
+        with open_hardware_rig(config, robot) as hw:
             if hw.netft is not None:
                 hw.netft.wait_for_sample(5.0)
             recorder = BusRecorder(rig.endpoints.can)
@@ -284,8 +283,6 @@ def bench_latency(n_cycles: int, work: Path) -> list[list[Any]]:
                 r_stamps = recorder.stamps_of(RPDO1_COB_BASE + robot.joint("r").node_id)
             finally:
                 recorder.close()
-        finally:
-            hw.close()
     # one r RPDO per cycle and no other sender of it: the k-th frame after the first read answers cycle k
     frames = [t for t in r_stamps if t >= cycles[0][1]][:len(cycles)]
     age_ms, host_ms, bus_ms, wire_ms, ahrs_ms = [], [], [], [], []
