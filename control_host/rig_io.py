@@ -113,8 +113,3 @@ def pose_with(pose: JointPose, **changes: float) -> JointPose:
     if unknown:
         raise ValueError(f"unknown joint field(s) {sorted(unknown)}")
     return dataclasses.replace(pose, **changes)
-
-
-def joint_value(pose: JointPose, joint: str) -> float:
-    """The value of ``joint`` (one of JOINT_NAMES) in ``pose`` (mm or deg)."""
-    return pose.joint(joint)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from control_host.config import ControlConfig
 from control_host.gravity import Feedback
-from control_host.rig_io import Measurements, joint_value
+from control_host.rig_io import Measurements
 from shared_schema.messages import JointPose, SafetyState
 from shared_schema.robot import JOINT_NAMES, Robot
 
@@ -139,7 +139,7 @@ def outside_limits(pose: JointPose, robot: Robot) -> list[str]:
     out: list[str] = []
     for joint in JOINT_NAMES:
         spec = robot.joint(joint)
-        value = joint_value(pose, joint)
+        value = pose.joint(joint)
         if not spec.contains(value, tol=1e-6):
             out.append(f"{joint} {value:.3f} {spec.unit} outside [{spec.min:g}, {spec.max:g}]")
     return out

@@ -22,7 +22,7 @@ import pytest
 
 from control_host.hardware import open_hardware_rig
 from control_host.host_config import ControlHostConfig
-from control_host.rig_io import Measurements, joint_value
+from control_host.rig_io import Measurements
 from sarcoscan.cli import main
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.robot import JOINT_NAMES, load_robot
@@ -287,7 +287,7 @@ def test_the_hardware_rig_reads_every_device_and_leaves_the_drives_disabled(rig:
         meas = fresh[0]
         assert meas.joints is not None and meas.positions_valid
         for joint in JOINT_NAMES:   # the simulated rig powers up at the robot's home
-            assert joint_value(meas.joints, joint) == pytest.approx(robot.joint(joint).home, abs=0.05), joint
+            assert meas.joints.joint(joint) == pytest.approx(robot.joint(joint).home, abs=0.05), joint
         assert meas.ft is not None and len(meas.ft) == 6 and all(math.isfinite(v) for v in meas.ft)
         assert meas.ahrs_roll_deg == pytest.approx(0.0, abs=0.5)   # θ + ψ − 90° at home (90°, 0°)
         assert set(meas.drives) == set(JOINT_NAMES)

@@ -20,7 +20,7 @@ import numpy as np
 
 from control_host.clock import ManualClock
 from control_host.gravity import STANDARD_GRAVITY_M_S2
-from control_host.rig_io import DriveHealth, JointSpeeds, Measurements, joint_value
+from control_host.rig_io import DriveHealth, JointSpeeds, Measurements
 from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError
 from shared_schema.messages import Arc, JointPose
 from shared_schema.robot import JOINT_NAMES, Robot
@@ -185,7 +185,7 @@ class Plant:
 
     def _set_targets(self, pose: JointPose) -> None:
         for j in JOINT_NAMES:
-            self.target[j] = joint_value(pose, j)
+            self.target[j] = pose.joint(j)
 
     def command_csp(self, pose: JointPose) -> JointPose:
         """Take a CSP set-point (requires enter_csp)."""
