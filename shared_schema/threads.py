@@ -36,6 +36,7 @@ class Workers:
         self._threads: list[threading.Thread] = []
         self._on_stop: list[Callable[[], Any]] = []
         self._lock = threading.Lock()
+        self._started = False
         self._stopped = False
 
     @property
@@ -46,7 +47,7 @@ class Workers:
     @property
     def started(self) -> bool:
         """True once any worker was started."""
-        return bool(self._threads)
+        return self._started
 
     def start(self, target: Callable[..., Any], name: str, *args: Any, **kwargs: Any) -> threading.Thread:
         """Start ``target(*args, **kwargs)`` on a daemon thread called ``<owner>-<name>``."""
@@ -54,8 +55,11 @@ class Workers:
             if self._stopped:
                 raise RuntimeError(f"{self.owner}: workers already stopped, cannot start {name}")
             t = threading.Thread(target=target, args=args, kwargs=kwargs, name=f"{self.owner}-{name}", daemon=True)
+            # a host starts a thread per scan for months: keep only the workers that may still run
+            self._threads = [w for w in self._threads if w.is_alive()]
             self._threads.append(t)
-        t.start()
+            self._started = True
+            t.start()  # under the lock: a thread not yet started is not alive and must not be pruned
         return t
 
     def on_stop(self, hook: Callable[[], Any]) -> None:
