@@ -42,7 +42,7 @@ import numpy as np
 import psutil  # type: ignore[import-untyped]
 
 from bench.common import report, work_folder
-from control_host.calibration import load_gravity_model
+from control_host.calibration import gravity_from_section
 from control_host.clock import MonotonicClock
 from control_host.config import ControlConfig
 from control_host.gravity import FeedbackModel
@@ -245,7 +245,7 @@ def _cycles(hw: HardwareRig, cfg: ControlConfig, n: int) -> list[tuple[float, fl
     """``n`` loop-like cycles at LATENCY_RATE_HZ; per cycle (F/T receive, read start, send return) in Unix s
     and the AHRS sample's age at the read, s."""
     robot = hw.robot
-    feedback = FeedbackModel.from_config(cfg, load_gravity_model(cfg, robot))
+    feedback = FeedbackModel.from_config(cfg, gravity_from_section(None, robot, ""))  # latency only: nominal mass
     clock = MonotonicClock(timer_slack_ns=cfg.timer_slack_ns)
     hw.enter_csp()
     hold = hw.read().joints

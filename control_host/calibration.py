@@ -1,88 +1,173 @@
-"""Probe-mass and sensor-bias calibration, and the per-rig calibration file.
+"""The gravity calibration in air: probe mass, centre of mass and the six F/T biases.
 
-Routine: with the probe in air (r fully retracted), visit a few orientations α = θ + ψ, average
-the axial F/T reading at each, and fit ``reading = b − m·g·sin(α)`` by linear least squares
-for m and b. The result goes into the ``gravity`` section of the per-rig calibration file
-(JSON; other routines own other sections, which are kept), read at start-up.
+Routine (``sarcoscan calibrate gravity``): with r fully retracted (probe in air), visit K
+orientations of the probe axis α (= θ + ψ, measured by the AHRS on the roll frame), average the
+whole F/T wrench at each, and fit every axis j by linear least squares (NumPy ``lstsq``) as
+
+    w_j(α, t) = b_j + d_j·t + p_j·cos α + q_j·sin α
+
+The probe turns about one axis fixed in the sensor frame (robot Z), so the weight seen in the
+sensor frame is m·g·(e₁ cos α + e₂ sin α) with e₁, e₂ orthonormal there: the force phasors
+P = (p_x, p_y, p_z) and Q = (q_x, q_y, q_z) both have length m·g, whatever way the sensor is
+mounted. The torque phasors are r × P and r × Q for the centre of mass r (sensor frame), a linear
+least-squares problem in r. ``d_j·t`` absorbs a thermal drift that is linear over the routine's
+half minute (up to 0.05 N/min: 0.025 N, 1.7 % of the weight if left in). The axial bias and the
+mass go into the control loop's gravity model; the rest is recorded (the biases are relative to the
+sensor's last tare, which the scan repeats before every slice anyway).
+
+A fit is stored only if it is tight and plausible (:func:`check_gravity_calibration`).
 """
 
 from __future__ import annotations
 
-import time
-from collections.abc import Sequence
-from dataclasses import asdict, dataclass
-from pathlib import Path
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from control_host.clock import Clock
 from control_host.config import ControlConfig
-from control_host.gravity import STANDARD_GRAVITY_M_S2, GravityModel, axial_reading_n, probe_axis_deg
+from control_host.gravity import AHRS_LEVEL_OFFSET_DEG, STANDARD_GRAVITY_M_S2, GravityModel
 from control_host.rig_io import JointSpeeds, MoveWatch, RigIO, pose_with, watched_move
-from shared_schema.atomic import write_json_atomic
-from shared_schema.config import NonNegative, NonNegativeInt, load_dataclass, read_json_object
-from shared_schema.errors import ConfigError, DeviceTimeoutError, InputError
+from shared_schema import messages as m
+from shared_schema.config import NonNegative, NonNegativeInt, load_dataclass
+from shared_schema.errors import DeviceTimeoutError, InputError
 from shared_schema.robot import Robot
 
-GRAVITY_SECTION = "gravity"
-MIN_SIN_SPREAD = 0.3       # the orientations must span at least this much of sin(α)
+GRAVITY_SECTION = m.CalibrationRoutine.GRAVITY.value
+MIN_SIN_SPREAD = 0.3       # the orientations must span at least this much of sin(α) …
+MIN_COS_SPREAD = 0.6       # … and of cos(α), so both phasors and the drift term are determined
 MAX_RESIDUAL_RMS_N = 0.1
-"""A fit whose RMS residual is above this is not stored: the readings did not follow one mass and one
-bias (a bias step, a touch, a moving sensor mid-routine). The nominal simulated rig fits to a few mN;
-a real Net F/T drifts at most 0.05 N/min over the routine's half minute."""
+"""A fit whose RMS force residual is above this is not stored: the readings did not follow one mass
+and one bias (a bias step, a touch, a moving sensor mid-routine). The simulated builds fit to a few
+mN (σ 0.008 N per raw sample, averaged); a real Net F/T of the Nano17 class resolves 1/320 N."""
 MASS_TOLERANCE = 0.5
 """A fitted probe mass more than this fraction away from the robot description's is not stored (a
 wrong axis, a sign error, the probe not mounted): builds differ by ±20 %."""
+MAX_AXIS_MISALIGNMENT_DEG = 5.0
+"""The weight on the configured axial axis (``ft_axis``, ``ft_axis_sign``) must follow −m·g·sin α to
+within this angle: more means the configured axis is not the probe's (a wrong ``ft_axis``, a sign
+error, a sensor mounted turned)."""
+MAX_PHASOR_MISMATCH = 0.05
+"""|P| and |Q| are both m·g for a rigid probe turned about one axis; a relative difference above this
+means the readings did not come from one rigid load."""
 DEFAULT_ORIENTATIONS_DEG: tuple[tuple[float, float], ...] = (
-    (90.0, 0.0), (60.0, -25.0), (45.0, 0.0), (120.0, 25.0), (135.0, 0.0), (90.0, 30.0),
+    (90.0, 0.0), (60.0, -25.0), (120.0, 25.0), (45.0, 0.0), (135.0, 0.0), (90.0, 30.0), (90.0, -30.0), (90.0, 0.0),
 )
-"""(θ, ψ) pairs visited by the routine: α from 35° to 145° (sin α 0.57 … 1)."""
+"""(θ, ψ) pairs visited by the routine: α = 90, 35, 145, 45, 135, 120, 60, 90° — cos α and sin α
+spread widely and, in this order, little correlated with time (the drift term), back at the start
+at the end."""
 
 
 @dataclass(frozen=True)
 class GravityCalibration:
-    """The fitted probe mass (kg), sensor bias (N) and the fit's RMS residual (N).
+    """The gravity section of the calibration file.
 
-    Also the calibration file's ``gravity`` section; a section written by hand needs only the
-    mass and the bias.
+    ``probe_mass_kg`` the mass beyond the sensor; ``bias_n`` the axial bias (N, pressing positive)
+    the control loop's model uses; ``force_bias_n``/``torque_bias_nm`` all six (sensor frame, N and
+    N·m, relative to the last tare); ``com_mm`` the centre of mass in the sensor frame (mm);
+    residuals: RMS over the orientations of the force (N) and torque (N·m) fit; ``drift_n_per_min``
+    the largest fitted force drift; ``axis_misalignment_deg`` how far the weight on the configured
+    axial axis is from −m·g·sin α. A section written by hand needs only the mass and the bias.
     """
 
     probe_mass_kg: NonNegative
     bias_n: float
     residual_rms_n: NonNegative = 0.0
     n_orientations: NonNegativeInt = 0
-    written_utc: str = ""
+    force_bias_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    torque_bias_nm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    com_mm: tuple[float, float, float] | None = None
+    torque_residual_rms_nm: NonNegative = 0.0
+    drift_n_per_min: float = 0.0
+    axis_misalignment_deg: float = 0.0
+    phasor_mismatch: NonNegative = 0.0
+    samples: tuple[tuple[float, ...], ...] = field(default=(), compare=False)
 
     def model(self) -> GravityModel:
         """The gravity model this calibration describes."""
         return GravityModel(probe_mass_kg=self.probe_mass_kg, bias_n=self.bias_n)
 
+    def to_section(self) -> dict[str, Any]:
+        """As the calibration file stores it (the raw samples too, so the fit can be redone)."""
+        return asdict(self)
 
-def fit_gravity(samples: Sequence[tuple[float, float]]) -> GravityCalibration:
-    """Least-squares m (kg) and b (N) from (α deg, mean axial reading N) pairs taken in air."""
-    if len(samples) < 2:
-        raise InputError(f"gravity calibration needs at least 2 orientations, got {len(samples)}")
-    alpha = np.radians(np.array([s[0] for s in samples], dtype=np.float64))
-    reading = np.array([s[1] for s in samples], dtype=np.float64)
-    if not (np.all(np.isfinite(alpha)) and np.all(np.isfinite(reading))):
-        raise InputError("gravity calibration samples must be finite")
-    sin_a = np.sin(alpha)
-    if float(np.ptp(sin_a)) < MIN_SIN_SPREAD:
-        raise InputError(f"gravity calibration orientations too alike: sin(α) spans {np.ptp(sin_a):.2f}, "
-                         f"need ≥ {MIN_SIN_SPREAD}; add orientations far from the vertical")
-    design = np.column_stack([np.ones_like(sin_a), -STANDARD_GRAVITY_M_S2 * sin_a])
-    (bias, mass), *_ = np.linalg.lstsq(design, reading, rcond=None)
-    residual = reading - design @ np.array([bias, mass])
-    return GravityCalibration(probe_mass_kg=float(mass), bias_n=float(bias),
-                              residual_rms_n=float(np.sqrt(np.mean(residual ** 2))),
-                              n_orientations=len(samples))
+    def text(self) -> str:
+        """One line for the operator: the estimates and the residuals."""
+        com = ", ".join(f"{v:.1f}" for v in self.com_mm) if self.com_mm is not None else "—"
+        return (f"probe mass {self.probe_mass_kg:.4f} kg, centre of mass ({com}) mm, axial bias {self.bias_n:.3f} N; "
+                f"residuals {self.residual_rms_n * 1e3:.1f} mN, {self.torque_residual_rms_nm * 1e3:.2f} N·mm over "
+                f"{self.n_orientations} orientations; drift {self.drift_n_per_min:.3f} N/min, axis "
+                f"{self.axis_misalignment_deg:.1f}° off")
 
 
-def _average_axial_n(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
-                     watch: MoveWatch | None = None) -> float:
-    """Mean axial F/T reading (N) over ``duration_s`` seconds of loop cycles (``watch`` sees each)."""
-    values: list[float] = []
+@dataclass(frozen=True)
+class WrenchSample:
+    """One orientation's mean wrench: α (deg), the time from the routine's start (s), (fx, fy, fz N,
+    tx, ty, tz N·m)."""
+
+    alpha_deg: float
+    t_s: float
+    wrench: tuple[float, float, float, float, float, float]
+
+
+def _skew(v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """[v]× such that [v]× @ u = v × u."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign: float = 1.0) -> GravityCalibration:
+    """Least-squares mass (kg), centre of mass (mm), six biases and drifts from wrenches taken in air
+    (see the module docstring); ``ft_axis``/``ft_axis_sign`` name the probe's axis in the sensor frame."""
+    if len(samples) < 5:
+        raise InputError(f"gravity calibration needs at least 5 orientations, got {len(samples)}")
+    alpha = np.radians(np.array([s.alpha_deg for s in samples], dtype=np.float64))
+    t_min = np.array([s.t_s for s in samples], dtype=np.float64) / 60.0
+    w = np.array([s.wrench for s in samples], dtype=np.float64)
+    finite = np.all(np.isfinite(alpha)) and np.all(np.isfinite(t_min)) and np.all(np.isfinite(w))
+    if w.shape[1:] != (6,) or not finite:
+        raise InputError("gravity calibration samples must be finite six-axis wrenches")
+    cos_a, sin_a = np.cos(alpha), np.sin(alpha)
+    if float(np.ptp(sin_a)) < MIN_SIN_SPREAD or float(np.ptp(cos_a)) < MIN_COS_SPREAD:
+        raise InputError(f"gravity calibration orientations too alike: sin α spans {np.ptp(sin_a):.2f} (need ≥ "
+                         f"{MIN_SIN_SPREAD}), cos α {np.ptp(cos_a):.2f} (need ≥ {MIN_COS_SPREAD})")
+    design = np.column_stack([np.ones_like(alpha), t_min, cos_a, sin_a])
+    coef, *_ = np.linalg.lstsq(design, w, rcond=None)          # (4, 6): b, d, p, q per axis
+    residual = w - design @ coef
+    bias, drift, p, q = coef
+    pf, qf, pt, qt = p[:3], q[:3], p[3:], q[3:]
+    weight_n = 0.5 * (float(np.linalg.norm(pf)) + float(np.linalg.norm(qf)))
+    mismatch = abs(float(np.linalg.norm(pf)) - float(np.linalg.norm(qf))) / weight_n if weight_n > 0 else math.inf
+    # torque phasors = r × P and r × Q: −[P]× r = r × P
+    com_m, *_ = np.linalg.lstsq(np.vstack([-_skew(pf), -_skew(qf)]), np.concatenate([pt, qt]), rcond=None)
+    # the weight on the probe axis should be −m·g·sin α (gravity.py): its phasor (p, q) = (0, −m·g)
+    p_ax, q_ax = ft_axis_sign * pf[ft_axis], ft_axis_sign * qf[ft_axis]
+    return GravityCalibration(
+        probe_mass_kg=weight_n / STANDARD_GRAVITY_M_S2, bias_n=float(ft_axis_sign * bias[ft_axis]),
+        residual_rms_n=float(np.sqrt(np.mean(residual[:, :3] ** 2))), n_orientations=len(samples),
+        force_bias_n=(float(bias[0]), float(bias[1]), float(bias[2])),
+        torque_bias_nm=(float(bias[3]), float(bias[4]), float(bias[5])),
+        com_mm=(float(com_m[0] * 1e3), float(com_m[1] * 1e3), float(com_m[2] * 1e3)),
+        torque_residual_rms_nm=float(np.sqrt(np.mean(residual[:, 3:] ** 2))),
+        drift_n_per_min=float(np.max(np.abs(drift[:3]))),
+        axis_misalignment_deg=float(math.degrees(math.atan2(p_ax, -q_ax))), phasor_mismatch=mismatch,
+        samples=tuple((s.alpha_deg, s.t_s, *s.wrench) for s in samples))
+
+
+def _average_in_air(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
+                    watch: MoveWatch | None = None) -> tuple[float, tuple[float, float, float, float, float, float]]:
+    """Mean probe-axis angle α from the AHRS (deg) and mean F/T wrench (N, N·m) over ``duration_s``
+    seconds of loop cycles (``watch`` sees each).
+
+    α comes from the AHRS, not the encoders: the sensor and the AHRS sit on the roll frame, behind the
+    ψ cable, whose play and stretch put the true roll up to about a degree off the motor's (the reason
+    the scan's ψ loop uses the AHRS too). An AHRS bias only shifts every α alike, which leaves the
+    mass and the centre of mass unchanged (module docstring)."""
+    values: list[tuple[float, ...]] = []
+    rolls: list[float] = []
     t_end = clock.now_s() + duration_s
     t_next = clock.now_s()
     while clock.now_s() < t_end:
@@ -91,23 +176,28 @@ def _average_axial_n(rig: RigIO, clock: Clock, config: ControlConfig, duration_s
             watch(meas)
         if meas.ft is None or meas.ft_age_s > config.ft_stale_s:
             raise DeviceTimeoutError(f"F/T data stale ({meas.ft_age_s * 1e3:.0f} ms) during calibration")
-        values.append(axial_reading_n(meas.ft, config.ft_axis, config.ft_axis_sign))
+        if meas.ahrs_roll_deg is None or meas.ahrs_age_s > config.ahrs_stale_s:
+            raise DeviceTimeoutError(f"AHRS data stale ({meas.ahrs_age_s * 1e3:.0f} ms) during calibration")
+        values.append(tuple(meas.ft))
+        rolls.append(meas.ahrs_roll_deg)
         t_next += config.period_s
         clock.sleep_until(t_next)
     if not values:
         raise DeviceTimeoutError("no F/T data during calibration")
-    return float(np.mean(values))
+    mean = np.mean(np.array(values, dtype=np.float64), axis=0)
+    alpha_deg = float(np.mean(rolls)) + AHRS_LEVEL_OFFSET_DEG
+    return alpha_deg, (float(mean[0]), float(mean[1]), float(mean[2]), float(mean[3]), float(mean[4]), float(mean[5]))
 
 
 def run_gravity_calibration(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
                             orientations_deg: Sequence[tuple[float, float]] = DEFAULT_ORIENTATIONS_DEG,
                             settle_s: float = 0.5, average_s: float = 0.5,
                             watch: MoveWatch | None = None) -> GravityCalibration:
-    """Visit (θ, ψ) orientations in air with r retracted and fit the probe mass and sensor bias.
+    """Visit (θ, ψ) orientations in air with r retracted and fit mass, centre of mass and biases.
 
     Every move is polled each loop cycle and ``watch`` sees every cycle's measurements (the
     control host passes one that acts on EStop, ScanAbort and the drives; it raises to stop).
-    The sensor must not be tared between orientations (it is not, here). Leaves r retracted.
+    The sensor is not tared during the routine (a tare would be a bias step). Leaves r retracted.
     """
     speeds = JointSpeeds(config.move_z_speed_mm_s, config.move_theta_speed_deg_s,
                          config.move_r_speed_mm_s, config.move_psi_speed_deg_s)
@@ -117,15 +207,17 @@ def run_gravity_calibration(rig: RigIO, clock: Clock, config: ControlConfig, rob
     r_air = robot.joint("r").max
     pose = watched_move(rig, clock, config.period_s, pose_with(meas.joints, r_mm=r_air), speeds,
                         config.move_timeout_s, watch)
-    samples: list[tuple[float, float]] = []
+    t0_s = clock.now_s()
+    samples: list[WrenchSample] = []
     for theta_deg, psi_deg in orientations_deg:
         target = pose_with(pose, theta_deg=robot.joint("theta").clamp(theta_deg),
                            psi_deg=robot.joint("psi").clamp(psi_deg))
         pose = watched_move(rig, clock, config.period_s, target, speeds, config.move_timeout_s, watch)
         clock.sleep_until(clock.now_s() + settle_s)
-        reading = _average_axial_n(rig, clock, config, average_s, watch)
-        samples.append((probe_axis_deg(pose.theta_deg, pose.psi_deg), reading))
-    return fit_gravity(samples)
+        t_mid_s = clock.now_s() + 0.5 * average_s - t0_s
+        alpha_deg, wrench = _average_in_air(rig, clock, config, average_s, watch)
+        samples.append(WrenchSample(alpha_deg, t_mid_s, wrench))
+    return fit_gravity(samples, config.ft_axis, config.ft_axis_sign)
 
 
 class CalibrationRejected(InputError):
@@ -133,8 +225,8 @@ class CalibrationRejected(InputError):
 
 
 def check_gravity_calibration(calibration: GravityCalibration, robot: Robot) -> None:
-    """CalibrationRejected unless the fit is tight (RMS residual ≤ MAX_RESIDUAL_RMS_N) and the mass
-    near the robot description's (within MASS_TOLERANCE); written so that a NaN fails."""
+    """CalibrationRejected unless the fit is tight, its mass near the robot description's and the weight
+    on the configured axis where it belongs (the bounds above); written so that a NaN fails."""
     if not calibration.residual_rms_n <= MAX_RESIDUAL_RMS_N:
         raise CalibrationRejected(f"the readings do not fit one mass and bias (RMS residual "
                                   f"{calibration.residual_rms_n:.3f} N > {MAX_RESIDUAL_RMS_N} N): did the "
@@ -143,42 +235,19 @@ def check_gravity_calibration(calibration: GravityCalibration, robot: Robot) -> 
     if not abs(calibration.probe_mass_kg - nominal) <= MASS_TOLERANCE * nominal:
         raise CalibrationRejected(f"fitted probe mass {calibration.probe_mass_kg:.4f} kg is not within "
                                   f"{MASS_TOLERANCE:.0%} of the description's {nominal:g} kg: nothing stored")
+    if not calibration.phasor_mismatch <= MAX_PHASOR_MISMATCH:
+        raise CalibrationRejected(f"the weight's two components differ by {calibration.phasor_mismatch:.0%} "
+                                  f"(> {MAX_PHASOR_MISMATCH:.0%}): not one rigid load turned about one axis; "
+                                  "nothing stored")
+    if not abs(calibration.axis_misalignment_deg) <= MAX_AXIS_MISALIGNMENT_DEG:
+        raise CalibrationRejected(
+            f"the weight on the configured probe axis is {calibration.axis_misalignment_deg:.1f}° off −m·g·sin α "
+            f"(> {MAX_AXIS_MISALIGNMENT_DEG}°): check ft_axis and ft_axis_sign; nothing stored")
 
 
-def read_calibration_file(path: str | Path) -> dict[str, Any]:
-    """The whole calibration file as a dict ({} if it does not exist)."""
-    if not Path(path).exists():
-        return {}
-    return read_json_object(path, "calibration file")
-
-
-def write_gravity_calibration(path: str | Path, calibration: GravityCalibration) -> None:
-    """Store ``calibration`` in the ``gravity`` section of the file, atomically, keeping the rest."""
-    data = read_calibration_file(path)
-    data[GRAVITY_SECTION] = {**asdict(calibration),
-                             "written_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    write_json_atomic(path, data)
-
-
-def load_gravity_model(config: ControlConfig, robot: Robot) -> GravityModel:
-    """The gravity model for start-up: the calibration file's, else the robot description's mass."""
-    if config.calibration_file is not None:
-        section = read_calibration_file(config.calibration_file).get(GRAVITY_SECTION)
-        if section is not None:
-            where = f"calibration file {config.calibration_file}: bad gravity section"
-            return load_dataclass(GravityCalibration, section, where, prefix=f"{GRAVITY_SECTION}.").model()
-    return GravityModel(probe_mass_kg=robot.probe_mass_kg, bias_n=0.0)
-
-
-def calibrate_and_store(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
-                        path: str | Path | None = None, watch: MoveWatch | None = None) -> GravityCalibration:
-    """Run the gravity calibration (``watch``: see :func:`run_gravity_calibration`) and write it to
-    ``path`` (default: the config's calibration_file); CalibrationRejected (nothing written) for an
-    implausible fit."""
-    target = path if path is not None else config.calibration_file
-    if target is None:
-        raise ConfigError("no calibration file: set calibration_file in the control config or pass a path")
-    calibration = run_gravity_calibration(rig, clock, config, robot, watch=watch)
-    check_gravity_calibration(calibration, robot)
-    write_gravity_calibration(target, calibration)
-    return calibration
+def gravity_from_section(section: Mapping[str, Any] | None, robot: Robot, where: str) -> GravityModel:
+    """The gravity model of a calibration file's gravity section, else (None) the robot description's mass."""
+    if section is None:
+        return GravityModel(probe_mass_kg=robot.probe_mass_kg, bias_n=0.0)
+    return load_dataclass(GravityCalibration, dict(section), f"{where}: bad gravity section",
+                          prefix=f"{GRAVITY_SECTION}.").model()

@@ -27,7 +27,7 @@ from control_host.drivers.epos4 import Epos4Bus
 from control_host.drivers.myahrs import AhrsDriver
 from control_host.drivers.netft import NetFtDriver
 from control_host.host_config import ControlHostConfig
-from control_host.rig_io import NEVER_S, DriveHealth, JointSpeeds, Measurements
+from control_host.rig_io import NEVER_S, DriveHealth, JointSpeeds, Measurements, RigIdentity
 from shared_schema.devices.cia402 import DriveState
 from shared_schema.errors import DeviceError, DeviceTimeoutError
 from shared_schema.messages import JointPose
@@ -207,6 +207,11 @@ class HardwareRig:
     def bias_force(self) -> tuple[float, ...] | None:
         """Tare the F/T sensor (Net F/T bias command); returns the untared load tared away (None: unknown)."""
         return self.netft.bias() if self.netft is not None else None
+
+    def identity(self) -> RigIdentity:
+        """The drives' 0x1018 serial numbers and the Net F/T's calibration serial, read at connect."""
+        return RigIdentity(drive_serials={j: int(self.bus.axis(j).identity["serial_number"]) for j in JOINT_NAMES},
+                           netft_serial=self.netft.config.calibration_serial if self.netft is not None else "")
 
     def close(self) -> None:
         """Disable the drives and close every link (safe twice)."""

@@ -30,7 +30,14 @@ from typing import Protocol
 
 import zenoh
 
-from control_host.calibration import CalibrationRejected, calibrate_and_store, load_gravity_model
+from control_host.calibration import (
+    GRAVITY_SECTION,
+    CalibrationRejected,
+    check_gravity_calibration,
+    gravity_from_section,
+    run_gravity_calibration,
+)
+from control_host.calibration_file import CalibrationFile, CalibrationFileError, load_calibration, store_section
 from control_host.clock import Clock, MonotonicClock
 from control_host.gravity import FeedbackModel, axial_reading_n
 from control_host.host_config import ControlHostConfig
@@ -163,6 +170,7 @@ class _Job:
     scan_id: str
     request: m.ScanRequest
     scan: PlannedScan
+    calibration: m.CalibrationRef | None = None   # the calibration file taken at the scan's start
 
     @property
     def arcs(self) -> dict[float, tuple[m.Arc, ...]]:
@@ -203,13 +211,16 @@ class ControlNode:
         self.rig: ClosableRig | None = None
         self.states_dropped = 0
         self._stream_ages: dict[str, float] = {}
+        self.gravity = gravity_from_section(None, robot, "")
+        self.calibration: CalibrationFile | None = None
+        self.calibration_problem: str | None = None   # why the configured file is refused (scans refused too)
 
     # ------------------------------------------------------------------ lifecycle
 
     def start(self) -> None:
         """Connect the devices, then open Zenoh and declare everything (the token last)."""
         self.rig = self._rig_factory()
-        self.gravity = load_gravity_model(self.config.control, self.robot)
+        self._take_calibration()
         crash = self._start_problems(self.rig.read())
         if crash:
             self.interlock.latch("crash", "at start-up " + "; ".join(crash) + ": a previous run may have ended "
@@ -281,6 +292,39 @@ class ControlNode:
         with self.interlock.lock:
             if self.interlock.latch(code, reason):
                 log.warning("latched (%s): %s", code, reason)
+
+    def _take_calibration(self) -> None:
+        """(Re)read the configured calibration file against the rig's devices: at start-up, after a
+        reconnect and before each scan, so a new calibration is taken without a restart. A refused
+        file leaves the host on the description's nominal values and refuses scans until it is
+        replaced (by a calibration routine) or removed; it is never used."""
+        path = self.config.control.calibration_file
+        rig = self.rig
+        if path is None or rig is None:
+            self.calibration, self.calibration_problem = None, None
+            self.gravity = gravity_from_section(None, self.robot, "")
+            return
+        try:
+            cal = load_calibration(path, rig.identity(), self.config.rig_id)
+            gravity = gravity_from_section(cal.section(GRAVITY_SECTION) if cal else None, self.robot,
+                                           f"calibration file {path}")
+        except (CalibrationFileError, ConfigError) as exc:
+            if self.calibration_problem != str(exc):
+                log.error("calibration refused: %s", exc)
+            self.calibration, self.calibration_problem = None, str(exc)
+            self.gravity = gravity_from_section(None, self.robot, "")
+            return
+        if cal is not None and (self.calibration is None or self.calibration.ref != cal.ref):
+            log.info("calibration %s of %s (%s)", cal.ref.id, cal.ref.date, ", ".join(sorted(cal.sections)))
+        self.calibration, self.calibration_problem, self.gravity = cal, None, gravity
+
+    def _calibration_refusal(self) -> str | None:
+        """Why a scan or the stiffness routine must not run on the configured calibration (None: it may)."""
+        self._take_calibration()
+        if self.calibration_problem is None:
+            return None
+        return (f"calibration refused: {self.calibration_problem} (run sarcoscan calibrate gravity to replace it, "
+                "or remove the file to scan uncalibrated)")
 
     def _refusal(self) -> str | None:
         """Why a motion request is refused now (None: it may run)."""
@@ -457,6 +501,7 @@ class ControlNode:
         rig = self._rig_factory()
         self.rig = rig
         log.warning("rig links reopened")
+        self._take_calibration()   # a device may have been replaced meanwhile
         return rig
 
     def _on_reset(self, req: m.ResetRequest) -> m.Ack:
@@ -609,6 +654,9 @@ class ControlNode:
         try:
             if not self.signals.snapshot().imaging_alive and not req.given_arcs:
                 return self._reject(["the imaging host is not running (no liveliness token)"], by_state=True)
+            refusal = self._calibration_refusal()
+            if refusal is not None:
+                return self._reject([refusal], by_state=True)
             try:
                 planned = plan_scan(spec, lambda z: self._arcs_for(req, z), self._planner(spec.plan_method), cfg,
                                     self.robot)
@@ -618,7 +666,7 @@ class ControlNode:
             if refusal is not None:
                 return self._reject([refusal], by_state=True)
             scan_id = _new_scan_id()
-            self._job = _Job(scan_id, req, planned)
+            self._job = _Job(scan_id, req, planned, self.calibration.ref if self.calibration else None)
             self._workers.start(lambda: self._run_scan(self._job_or_fail()), f"scan-{scan_id}")
             started = True
             return m.ScanReply(rig_id=self.config.rig_id, sender=SENDER, accepted=True, scan_id=scan_id)
@@ -669,7 +717,7 @@ class ControlNode:
             progress=min(1.0, max(0.0, progress)), slice_index=slice_index, message=message, request=job.request,
             slice_z_mm=z, theta_range_deg=(job.request.theta_from_deg, job.request.theta_to_deg),
             n_steps=job.n_steps.get(z, 0), arcs=job.arcs.get(z, ()),
-            contact_force_n=self.config.control.force_contact_n, control=control))
+            contact_force_n=self.config.control.force_contact_n, control=control, calibration=job.calibration))
 
     def _run_scan(self, job: _Job) -> None:
         try:
@@ -796,7 +844,7 @@ class ControlNode:
         try:
             if self.rig is None:
                 return result(False, "refused: no rig")
-            refusal = self._enable_for_motion()
+            refusal = self._calibration_refusal() or self._enable_for_motion()
             if refusal is not None:
                 return result(False, f"refused: {refusal}")
             self._stiffness_running = self._loop_running = True
@@ -813,10 +861,13 @@ class ControlNode:
             self._busy.release()
 
     def _on_calibrate(self, req: m.CalibrateRequest) -> m.Ack:
-        """The gravity calibration in air, refused by state like any motion; every move and sample
-        is watched each cycle (EStop, ScanAbort, a stale sensor, a drive): a trip quick-stops and latches."""
-        if self.config.control.calibration_file is None:
-            raise ConfigError("no calibration file: set calibration_file in the control config")
+        """A calibration routine (``req.routine``), refused by state like any motion; every move and
+        sample is watched each cycle (EStop, ScanAbort, a stale sensor, a drive): a trip quick-stops
+        and latches. Written to the calibration file only when its residuals are within bounds."""
+        path = self.config.control.calibration_file
+        if path is None:
+            raise ConfigError("no calibration file: set calibration_file in the control config "
+                              "(or start the control host with --calibration FILE)")
         refusal = self._claim_motion()
         if refusal is not None:
             return self._ack(False, f"refused: {refusal}")
@@ -840,11 +891,12 @@ class ControlNode:
 
             self._loop_running = True
             try:
-                cal = calibrate_and_store(rig, self.clock, cfg, self.robot, watch=watch)
+                cal = run_gravity_calibration(rig, self.clock, cfg, self.robot, watch=watch)
+                check_gravity_calibration(cal, self.robot)
             except CalibrationStopped as exc:
                 self._latch_after(exc.code, "quick-stopped", exc.reason)
                 return self._ack(False, f"calibration stopped: {exc.reason}")
-            except CalibrationRejected as exc:   # the routine ended with r retracted: the rig is whole
+            except (CalibrationRejected, InputError) as exc:   # the routine ended with r retracted: the rig is whole
                 return self._ack(False, f"calibration rejected: {exc}")
             except DeviceError as exc:
                 rig.quick_stop()
@@ -852,10 +904,10 @@ class ControlNode:
                 return self._ack(False, f"calibration failed: {exc}")
             finally:
                 self._loop_running = False
-            self.gravity = cal.model()
-            return self._ack(True, f"probe mass {cal.probe_mass_kg:.4f} kg, bias {cal.bias_n:.3f} N "
-                                   f"(rms {cal.residual_rms_n:.3f} N over {cal.n_orientations} orientations), "
-                                   f"written to {cfg.calibration_file}")
+            written = store_section(path, rig.identity(), self.config.rig_id, GRAVITY_SECTION, cal.to_section())
+            self.calibration, self.calibration_problem, self.gravity = written, None, cal.model()
+            return self._ack(True, f"{req.routine.value}: {cal.text()}; written to {path} as calibration "
+                                   f"{written.ref.id}")
         finally:
             self._busy.release()
 

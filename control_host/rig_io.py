@@ -23,6 +23,30 @@ NEVER_S = math.inf
 
 
 @dataclass(frozen=True)
+class RigIdentity:
+    """Who the rig's devices say they are on their wire protocols: each drive's serial number
+    (CANopen 0x1018 sub 4, by joint) and the F/T transducer's calibration serial (Net F/T
+    ``cfgcalsn``). A calibration file is bound to these (docs/calibration.md)."""
+
+    drive_serials: Mapping[str, int]
+    netft_serial: str
+
+    def to_json(self) -> dict[str, object]:
+        """As the calibration file stores it."""
+        return {"drive_serials": dict(sorted(self.drive_serials.items())), "netft_serial": self.netft_serial}
+
+    def differences(self, other: RigIdentity) -> list[str]:
+        """How ``other`` (another reading, or a file's) differs from this one, one phrase per device."""
+        out = [f"{joint} drive serial {other.drive_serials.get(joint)} ≠ {serial}"
+               for joint, serial in sorted(self.drive_serials.items()) if other.drive_serials.get(joint) != serial]
+        out += [f"{joint} drive serial {serial} (no such drive here)"
+                for joint, serial in sorted(other.drive_serials.items()) if joint not in self.drive_serials]
+        if other.netft_serial != self.netft_serial:
+            out.append(f"Net F/T serial {other.netft_serial!r} ≠ {self.netft_serial!r}")
+        return out
+
+
+@dataclass(frozen=True)
 class DriveHealth:
     """One drive as the master sees it right now."""
 
@@ -121,6 +145,10 @@ class RigIO(Protocol):
 
         Returns the load tared away, untared (fx, fy, fz N, tx, ty, tz N·m), None if unknown.
         """
+        ...
+
+    def identity(self) -> RigIdentity:
+        """The devices' identities as read when the links were opened (never blocks)."""
         ...
 
 

@@ -91,6 +91,7 @@ class _Scan:
     writer: ScanRecordWriter
     started_ns: int
     contact_force_n: float
+    calibration: m.CalibrationRef | None   # the control host's calibration at the scan's start
     slice_index: int = 0
     slices: dict[int, _Slice] = field(default_factory=dict)
     frames: list[tuple[int, FrameThickness]] = field(default_factory=list)  # (slice, outcome)
@@ -291,11 +292,12 @@ class ImagingNode:
             scan_id=status.scan_id, started_ns=now_ns(), phantom=self.config.phantom or None,
             subject_id=req.subject_id if req else "", sex=req.sex if req else m.Sex.UNKNOWN,
             settings=_settings(req) if req else None, hosts=m.Hosts(imaging=m.HostInfo(pid=os.getpid())),
-            contact_force_n=status.contact_force_n)
+            contact_force_n=status.contact_force_n, calibration=status.calibration)
         scan_id = status.scan_id
         writer = ScanRecordWriter(self.config.records_dir, header,
                                   on_error=lambda reason: self._on_record_error(scan_id, reason))
-        self._scan = _Scan(status.scan_id, req, writer, header.started_ns, status.contact_force_n)
+        self._scan = _Scan(status.scan_id, req, writer, header.started_ns, status.contact_force_n,
+                           status.calibration)
         log.info("scan %s: recording to %s", status.scan_id, writer.path)
         return self._scan
 
@@ -395,9 +397,11 @@ class ImagingNode:
             subject_id=scan.request.subject_id if scan.request else "", sex=sex, slices=tuple(slices),
             force=control.force if control else None,
             psi_tracking_error_deg=control.psi_tracking_error_deg if control else None,
-            thickness=overall, screening=screen_request(scan.indentation, scan.request, self.criterion),
+            thickness=overall,
+            screening=screen_request(scan.indentation, scan.request, self.criterion, scan.calibration),
             loop=control.loop if control else None, hosts=hosts, duration_s=(now_ns() - scan.started_ns) / 1e9,
-            contact_force_n=scan.contact_force_n, end_state=control.end_state if control else None,
+            contact_force_n=scan.contact_force_n, calibration=scan.calibration,
+            end_state=control.end_state if control else None,
             fault_code=control.fault_code if control else None, files=files)
 
     # ------------------------------------------------------------------ ultrasound

@@ -187,7 +187,8 @@ def _screening_table(sc: m.Screening | None) -> str:
                       f"Z {_fmt(site.z_mm if site else None, 1)} mm, θ {_fmt(site.theta_deg if site else None, 1)}°"),
         ("imaging depth (mm)", _fmt(site.imaging_depth_mm if site else None, 1)),
         ("target", _fmt(sc.target.value)),
-        ("calibration", _fmt(sc.calibration or "none (uncalibrated)")),
+        ("calibration", _fmt(f"{sc.calibration.id} of {sc.calibration.date}" if sc.calibration
+                             else "none (uncalibrated: the robot description's nominal values)")),
         ("software version", _fmt(sc.software_version or "—")),
     ]
     body = "".join(f"<tr><th>{html.escape(k)}</th><td>{v}</td></tr>" for k, v in rows)

@@ -141,6 +141,6 @@ def summary_without_record(final: m.ScanStatus, reason: str) -> m.ScanSummary:
         psi_tracking_error_deg=control.psi_tracking_error_deg if control else None,
         thickness=thickness_stats(()), screening=None, loop=control.loop if control else None,
         hosts=control.hosts if control else m.Hosts(), duration_s=control.duration_s if control else 0.0,
-        contact_force_n=final.contact_force_n, end_state=control.end_state if control else None,
-        fault_code=control.fault_code if control else None,
+        contact_force_n=final.contact_force_n, calibration=final.calibration,
+        end_state=control.end_state if control else None, fault_code=control.fault_code if control else None,
         control_status=(m.RecordStatus.COMPLETE if final.phase is m.ScanPhase.COMPLETE else m.RecordStatus.ABORTED))

@@ -32,6 +32,7 @@ from scipy.stats import siegelslopes
 from imaging_host.scan_summary import IndentationFrame
 from shared_schema.errors import ConfigError
 from shared_schema.messages import (
+    CalibrationRef,
     Leg,
     ScanRequest,
     Screening,
@@ -275,11 +276,13 @@ def software_version() -> str:
 
 def screen_anterior(frames: Iterable[IndentationFrame], sex: Sex, criterion: Criterion, *, force_ref_n: float,
                     target: Target = Target.THIGH, leg: Leg = Leg.UNKNOWN,
-                    mid_thigh_z_mm: float | None = None, requested: bool = True) -> Screening:
+                    mid_thigh_z_mm: float | None = None, requested: bool = True,
+                    calibration: CalibrationRef | None = None) -> Screening:
     """The screening line of a scan from its indentation frames (see the module docstring).
 
     ``force_ref_n``: the scan's F_ref (N); ``mid_thigh_z_mm``: the slice the indentation ran on;
-    ``requested`` False: a sweep-only scan (no indentation asked for), indentation frames or not.
+    ``requested`` False: a sweep-only scan (no indentation asked for), indentation frames or not;
+    ``calibration``: the rig calibration the scan used (None: uncalibrated).
     """
     tmt = anterior_tmt(frames, force_ref_n)
     cutoff = criterion.cutoff_mm(sex)
@@ -300,15 +303,16 @@ def screen_anterior(frames: Iterable[IndentationFrame], sex: Sex, criterion: Cri
     return Screening(criterion=criterion.key, cutoff_mm=cutoff, result=result, text=text, citation=criterion.citation,
                      reasons=reasons, tmt_0n_mm=tmt.tmt_0n_mm, tmt_fref_mm=tmt.tmt_fref_mm, force_ref_n=force_ref_n,
                      rf_mm=tmt.rf_mm, vi_mm=tmt.vi_mm, echo_intensity=tmt.echo_intensity, fit=tmt.fit, site=site,
-                     target=target, calibration=None, software_version=software_version(),
+                     target=target, calibration=calibration, software_version=software_version(),
                      protocol_differences=protocol_differences(target, force_ref_n))
 
 
-def screen_request(frames: Iterable[IndentationFrame], request: ScanRequest | None, criterion: Criterion) -> Screening:
+def screen_request(frames: Iterable[IndentationFrame], request: ScanRequest | None, criterion: Criterion,
+                   calibration: CalibrationRef | None = None) -> Screening:
     """:func:`screen_anterior` with the sex, F_ref, target, leg and mid-thigh Z of the scan's ``request``
-    (None: the request's defaults, sex unknown)."""
+    (None: the request's defaults, sex unknown) and the scan's ``calibration``."""
     if request is None:
         request = ScanRequest(rig_id="", sender="", z_mm=())
     return screen_anterior(frames, request.sex, criterion, force_ref_n=request.force_ref_n, target=request.target,
                            leg=request.leg, mid_thigh_z_mm=mid_thigh_z(request.z_mm, request.mid_thigh_z_mm),
-                           requested=request.screening)
+                           requested=request.screening, calibration=calibration)

@@ -29,7 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "scan": ("scan", "ask the running hosts for a scan"),
     "stiffness": ("stiffness", "measure the thigh stiffness (paper §3.1, Eq. 20)"),
     "estop": ("estop", "emergency stop: quick-stop the rig (--reset: clear the latch)"),
-    "calibrate": ("calibrate", "calibrate the probe mass and F/T bias in air (stored on the control host)"),
+    "calibrate": ("calibrate", "run a calibration routine on the rig (stored in the control host's calibration file)"),
     "release": ("release", "after a quick stop in contact: raise r slowly, force-watched"),
     "doctor": ("doctor", "check that every configured device answers"),
     "viewer": ("viewer", "bridge sarco/** to a Rerun viewer or file"),

@@ -138,6 +138,12 @@ class Target(enum.StrEnum):
     PHANTOM = "phantom"
 
 
+class CalibrationRoutine(enum.StrEnum):
+    """A calibration routine the control host runs on the rig (docs/calibration.md)."""
+
+    GRAVITY = "gravity"
+
+
 class Leg(enum.StrEnum):
     """Which leg is scanned (the operator says; the rig cannot tell)."""
 
@@ -469,6 +475,15 @@ class ScreeningSite:
 
 
 @dataclass(frozen=True, kw_only=True)
+class CalibrationRef:
+    """Which calibration a scan used: the calibration file's ``id`` (new at every write) and its
+    ``date`` (UTC, ISO 8601, of that write); the file itself stays on the control host."""
+
+    id: str
+    date: str
+
+
+@dataclass(frozen=True, kw_only=True)
 class Screening:
     """The screening line: the criterion's key, its cut-off for the subject's sex (mm), the verdict.
 
@@ -495,7 +510,7 @@ class Screening:
     fit: TmtForceFit | None = None
     site: ScreeningSite | None = None
     target: Target = Target.THIGH
-    calibration: str | None = None
+    calibration: CalibrationRef | None = None
     software_version: str = ""
     protocol_differences: tuple[str, ...] = ()
 
@@ -545,7 +560,8 @@ class ScanSummary:
     final status (the imaging host stopped, or the control host was lost). ``contact_force_n``
     is the "in contact" threshold (N) the thickness counts used: the control config's
     ``force_contact_n``. ``control_status`` is set only when no record exists (the control
-    host's own end, the summary's status then being aborted).
+    host's own end, the summary's status then being aborted). ``calibration``: the calibration file
+    the control host scanned with (None: uncalibrated, or no status said).
     """
 
     schema_version: int = RECORD_SCHEMA_VERSION
@@ -564,6 +580,7 @@ class ScanSummary:
     hosts: Hosts
     duration_s: float
     contact_force_n: float
+    calibration: CalibrationRef | None = None
     end_state: str | None = None
     fault_code: str | None = None
     control_status: RecordStatus | None = None
@@ -599,7 +616,8 @@ class RecordHeader:
 
     ``started_ns`` is the imaging host's epoch time (ns) at the first status of the scan;
     ``contact_force_n`` the control host's "in contact" threshold (N), so a replay counts frames
-    the way the live scan did.
+    the way the live scan did; ``calibration`` the control host's calibration file for the scan
+    (None: uncalibrated).
     """
 
     schema_version: int = RECORD_SCHEMA_VERSION
@@ -611,6 +629,7 @@ class RecordHeader:
     settings: ScanSettings | None
     hosts: Hosts
     contact_force_n: float
+    calibration: CalibrationRef | None = None
     status: RecordStatus = RecordStatus.RUNNING
     reason: str = ""
 
@@ -724,6 +743,8 @@ class ScanStatus(Message):
     contact_force_n: float
     # On the final status (complete/aborted): the control side of the summary.
     control: ControlSummary | None = None
+    # The calibration the control host took at the scan's start (None: uncalibrated).
+    calibration: CalibrationRef | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -824,10 +845,12 @@ class ResetRequest(Message):
 
 @dataclass(frozen=True, kw_only=True)
 class CalibrateRequest(Message):
-    """``sarcoscan calibrate``: the probe-mass and sensor-bias calibration in air (docs/control.md),
-    stored in the control host's calibration file. The answer is an :class:`Ack` (the fit in ``text``)."""
+    """``sarcoscan calibrate ROUTINE``: run a calibration routine on the rig (docs/calibration.md),
+    stored in the control host's calibration file. The answer is an :class:`Ack` (the fit and its
+    residuals in ``text``)."""
 
     TYPE: ClassVar[str] = "CalibrateRequest"
+    routine: CalibrationRoutine = CalibrationRoutine.GRAVITY
 
 
 @dataclass(frozen=True, kw_only=True)

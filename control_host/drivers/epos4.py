@@ -48,6 +48,7 @@ from control_host.loop_timer import READER_PRIORITY_OFFSET, realtime_thread
 from shared_schema.devices.cia402 import (
     DEVICE_TYPE_CIA402_PROFILE,
     HEARTBEAT_COB_BASE,
+    IDENTITY_SERIAL_SUB,
     N_PDO,
     TRANS_EVENT,
     TRANS_EVERY_SYNC,
@@ -157,7 +158,8 @@ class Epos4Axis:
         self.node.emcy.add_callback(self._on_emcy)
 
     def identify(self) -> dict[str, Any]:
-        """Check the node answers SDO and is a CiA 402 drive; returns its identity strings."""
+        """Check the node answers SDO and is a CiA 402 drive; returns its identity (0x1008–0x100A
+        strings and the 0x1018 serial number)."""
         device_type = self._sdo_read(Obj.DEVICE_TYPE)
         if device_type & 0xFFFF != DEVICE_TYPE_CIA402_PROFILE:
             raise DeviceConnectionError(
@@ -165,7 +167,9 @@ class Epos4Axis:
                 f"(0x1000 = 0x{device_type:08X}); check the node id")
         self.identity = {"device_type": device_type, "name": self._sdo_read(Obj.DEVICE_NAME),
                          "hardware_version": self._sdo_read(Obj.HARDWARE_VERSION),
-                         "software_version": self._sdo_read(Obj.SOFTWARE_VERSION)}
+                         "software_version": self._sdo_read(Obj.SOFTWARE_VERSION),
+                         # 0x1018 sub 4: the drive's serial number, what a calibration file is bound to
+                         "serial_number": int(self._sdo_read(Obj.IDENTITY, IDENTITY_SERIAL_SUB))}
         return self.identity
 
     def configure(self, consumer_ms: int) -> None:

@@ -68,6 +68,7 @@ class NetFtConfig:
     rdt_buffer_size: int | None
     max_rated: tuple[float, ...]  # Fx Fy Fz (N) Tx Ty Tz (N·m); empty if not given
     bias_counts: tuple[int, ...] = ()   # the box's bias (setbias), counts; empty if not given
+    calibration_serial: str = ""        # ``cfgcalsn``: the transducer calibration's serial ("FT12345"); "" if not given
 
 
 @dataclass(frozen=True)
@@ -152,7 +153,8 @@ def parse_config_xml(text: str) -> NetFtConfig:
                        torque_unit=tags[ConfigTag.TORQUE_UNIT],
                        rdt_enabled=tags[ConfigTag.RDT_ENABLED] == RDT_ENABLED_TEXT,
                        rdt_rate_hz=rate, rdt_buffer_size=bsiz, max_rated=rated,
-                       bias_counts=bias if len(bias) == N_AXES else ())
+                       bias_counts=bias if len(bias) == N_AXES else (),
+                       calibration_serial=tags.get(ConfigTag.CALIBRATION_SERIAL, ""))
 
 
 def fetch_config(host: str, http_port: int = HTTP_PORT, timeout_s: float = 2.0) -> NetFtConfig:

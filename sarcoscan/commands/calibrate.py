@@ -1,8 +1,9 @@
-"""``sarcoscan calibrate``: the probe-mass and sensor-bias calibration in air on the running control
-host, stored in its calibration file (docs/control.md).
+"""``sarcoscan calibrate ROUTINE``: a calibration routine run by the control host on the rig as it
+stands, stored in the control host's calibration file (docs/calibration.md).
 
-Exit 0 when stored; 1 when the control host refused it by its state (latched, busy) or a trip
-stopped it, with the reason; 2 when no control host answers or it has no calibration file.
+Exit 0 when stored; 1 when it was refused — residuals out of their bounds, the control host's state
+(latched, busy), or a trip that stopped it — with the reason; 2 on bad usage, when no control host
+answers or it has no calibration file.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ TIMEOUT_S = 180.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("routine", choices=[r.value for r in m.CalibrationRoutine],
+                   help="gravity: probe mass, centre of mass and the six F/T biases, probe in air at 8 poses")
     add_connection_arguments(p)
     p.add_argument("--json", action="store_true",
                    help='print {"ok": …, "text": …} (the control host\'s answer) on stdout, whatever the outcome')
@@ -28,8 +31,8 @@ def run(args: argparse.Namespace) -> int:
     conn = resolve(args)
     with session_for(conn) as session:
         require_hosts(session, conn, ("control",))
-        ack = call(session, conn.keys.calibrate, m.CalibrateRequest(rig_id=conn.rig_id, sender="cli"), m.Ack,
-                   TIMEOUT_S)
+        request = m.CalibrateRequest(rig_id=conn.rig_id, sender="cli", routine=m.CalibrationRoutine(args.routine))
+        ack = call(session, conn.keys.calibrate, request, m.Ack, TIMEOUT_S)
     if args.json:
         print_json({"ok": ack.ok, "text": ack.text})
     if not ack.ok:

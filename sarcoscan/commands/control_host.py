@@ -6,6 +6,7 @@ import argparse
 import logging
 import threading
 from dataclasses import replace
+from pathlib import Path
 
 from control_host.hardware import HardwareRig
 from control_host.host_config import load_control_host_config
@@ -24,12 +25,21 @@ REAL_CAN = "socketcan"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_host_arguments(p, "control")
+    p.add_argument("--calibration", metavar="FILE",
+                   help="the rig's calibration file (overrides the config's calibration_file); it must exist — "
+                        "to create one, name it in the config and run sarcoscan calibrate")
     p.add_argument("--insecure-lab", action="store_true",
                    help="drive real hardware (socketcan) without TLS and the access-control list (a closed lab only)")
 
 
 def run(args: argparse.Namespace) -> int:
     config = load_host_config(load_control_host_config, args)
+    if args.calibration is not None:
+        path = Path(args.calibration).resolve()
+        if not path.is_file():
+            raise ConfigError(f"--calibration {args.calibration}: no such file (omit it to use the config's "
+                              "calibration_file, or to run uncalibrated)")
+        config = replace(config, control=replace(config.control, calibration_file=str(path)))
     if args.endpoints:
         zid = load_endpoints(args.endpoints).extra.get("zid")
         if isinstance(zid, str) and zid:

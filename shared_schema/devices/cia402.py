@@ -153,6 +153,8 @@ ERROR_HISTORY_LENGTH = 8
 
 DEVICE_TYPE_CIA402_PROFILE = 0x0192
 """Low 16 bits of 0x1000 for any CiA 402 drive (402 = 0x192)."""
+IDENTITY_SERIAL_SUB = 4
+"""0x1018 sub 4: the device's serial number (CiA 301 identity object)."""
 
 
 class Obj(enum.IntEnum):

@@ -36,6 +36,7 @@ from shared_schema.devices.cia402 import (
     COMM_AREA,
     FUNCTION_MASK,
     HEARTBEAT_COB_BASE,
+    IDENTITY_SERIAL_SUB,
     NMT_COB_ID,
     NODE_ID_MASK,
     PDO_AREA,
@@ -88,7 +89,8 @@ def drive_od(spec: JointSpec, can_spec: CanSpec, serial_number: int | None = Non
     od = rig_od(spec, can_spec)
     set_default(od, Obj.DEVICE_NAME, 0, SIM_DEVICE_NAME)
     set_default(od, Obj.SOFTWARE_VERSION, 0, SIM_SOFTWARE_VERSION)
-    set_default(od, Obj.IDENTITY, 4, SIM_SERIAL_BASE + spec.node_id if serial_number is None else serial_number)
+    serial = SIM_SERIAL_BASE + spec.node_id if serial_number is None else serial_number
+    set_default(od, Obj.IDENTITY, IDENTITY_SERIAL_SUB, serial)
     return od
 
 

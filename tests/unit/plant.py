@@ -20,7 +20,7 @@ import numpy as np
 
 from control_host.clock import ManualClock
 from control_host.gravity import STANDARD_GRAVITY_M_S2
-from control_host.rig_io import DriveHealth, JointSpeeds, Measurements
+from control_host.rig_io import DriveHealth, JointSpeeds, Measurements, RigIdentity
 from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError
 from shared_schema.messages import Arc, JointPose
 from shared_schema.robot import JOINT_NAMES, Robot
@@ -42,6 +42,7 @@ class PlantParams:
     stiffness_n_per_mm: float = 0.676
     probe_mass_kg: float = 0.15
     ft_offset_n: float = 0.3            # sensor offset before any tare
+    ft_lateral_offset_n: float = -0.1   # the in-plane lateral axis's offset (never tared here)
     ft_noise_n: float = 0.004
     cable_offset_deg: float = 1.0       # true roll − ψ motor
     lag_s: float = 0.02                 # joint time constant
@@ -188,8 +189,13 @@ class Plant:
             drives[j] = DriveHealth(joint=j, enabled=self.enabled and j not in self.drive_faults,
                                     fault_code=self.drive_faults.get(j), heartbeat_age_s=hb_age)
         joints = self.pose()
+        # in air the lateral axis (sensor x, in the plane of α) feels −m·g·cos α and the centre of mass
+        # H/2 along the axis gives τ_y = m·g·(H/2)·cos α (the world's sensor frame, sim_devices/world/tissue.py)
+        weight_cos = self.params.probe_mass_kg * STANDARD_GRAVITY_M_S2 * math.cos(math.radians(ax))
+        fx = self.params.ft_lateral_offset_n - weight_cos
+        ty = weight_cos * 0.5 * self.robot.probe_offset_mm / 1000.0
         return Measurements(joints=joints, positions_valid=self.positions_valid,
-                            ft=(0.0, 0.0, fz, 0.0, 0.0, 0.0), ft_age_s=ft_age,
+                            ft=(fx, 0.0, fz, 0.0, ty, 0.0), ft_age_s=ft_age,
                             ahrs_roll_deg=roll, ahrs_age_s=ahrs_age, drives=drives)
 
     def _set_targets(self, pose: JointPose) -> None:
@@ -274,6 +280,10 @@ class Plant:
         self.quick_stopped = True
         self.enabled = False
         self.csp = False
+
+    def identity(self) -> RigIdentity:
+        """The plant's devices: fixed serial numbers."""
+        return RigIdentity(drive_serials={j: 0x5000 + i for i, j in enumerate(JOINT_NAMES)}, netft_serial="FT00001")
 
     def bias_force(self) -> tuple[float, ...] | None:
         """Tare the sensor at the present (noise-free) load; returns that load (untared)."""

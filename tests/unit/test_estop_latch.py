@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 import zenoh
 
+from control_host.calibration_file import load_calibration, store_section
 from control_host.clock import ManualClock
 from control_host.config import ControlConfig
 from control_host.gravity import FeedbackModel, GravityModel
@@ -18,6 +19,7 @@ from control_host.host_config import ControlHostConfig
 from control_host.node import ControlNode
 from control_host.plan_track import PlanLike
 from control_host.planner import PlanMethod
+from control_host.rig_io import RigIdentity
 from control_host.safety import ExternalSignals, FaultCode
 from control_host.scan_job import MAX_POSES, request_problems, resolve_stiffness, stiffness_problems
 from control_host.sequencer import ScanSequencer
@@ -389,7 +391,39 @@ def test_a_calibration_is_refused_while_latched_and_runs_after_the_reset(tmp_pat
         assert h.node._on_reset(m.ResetRequest(rig_id="rig0", sender="test")).ok
         done = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test"))
         assert done.ok, done.text
-        assert done.text.startswith("probe mass 0.14") and cal_file.exists()     # the plant: 0.15 kg, noisy
+        assert done.text.startswith("gravity: probe mass 0.1") and cal_file.exists()     # the plant: 0.15 kg
+        stored = load_calibration(cal_file, h.plant.identity(), "rig0")
+        assert stored is not None and h.node.calibration is not None and h.node.calibration.ref == stored.ref
+        section = stored.section("gravity")
+        assert section is not None and section["probe_mass_kg"] == pytest.approx(0.15, rel=0.02)
+        assert h.node.gravity.probe_mass_kg == section["probe_mass_kg"]   # in use at once, no restart
         assert h.plant.enable_count == 1 and len(h.plant.moves) >= 6
+    finally:
+        h.stop()
+
+
+@pytest.mark.timeout(60)
+def test_another_rigs_calibration_file_is_never_used_and_a_calibration_here_replaces_it(tmp_path: Path) -> None:
+    cal_file = tmp_path / "calibration.json"
+    plant = NodePlant(ManualClock())
+    theirs = RigIdentity(drive_serials={**plant.identity().drive_serials, "psi": 0x7777}, netft_serial="FT55555")
+    store_section(cal_file, theirs, "rig0", "gravity", {"probe_mass_kg": 0.3, "bias_n": 1.0})
+    h = Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
+                                                   control=ControlConfig(calibration_file=str(cal_file))))
+    try:
+        assert h.node.gravity.probe_mass_kg == ROBOT.probe_mass_kg      # not the foreign file's 0.3 kg
+        reply = h.scan()
+        assert not reply.accepted and reply.refused_by_state
+        assert "calibration refused" in reply.reasons[0] and "psi drive serial" in reply.reasons[0], reply
+        res = h.node._on_stiffness(m.StiffnessRequest(rig_id="rig0", sender="t", z_mm=105.4))
+        assert not res.ok and "calibration refused" in res.reason
+        assert h.plant.moves == []
+        done = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test"))
+        assert done.ok, done.text
+        assert len(list(tmp_path.glob("calibration.refused-*.json"))) == 1    # the foreign file is kept aside
+        reply = h.scan()
+        assert reply.accepted, reply
+        h.wait_idle()
+        assert h.final()[0] is m.ScanPhase.COMPLETE
     finally:
         h.stop()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -10,17 +11,14 @@ import numpy as np
 import pytest
 
 from control_host.calibration import (
-    GRAVITY_SECTION,
     MAX_RESIDUAL_RMS_N,
     CalibrationRejected,
     GravityCalibration,
-    calibrate_and_store,
+    WrenchSample,
     check_gravity_calibration,
     fit_gravity,
-    load_gravity_model,
-    read_calibration_file,
+    gravity_from_section,
     run_gravity_calibration,
-    write_gravity_calibration,
 )
 from control_host.clock import ManualClock
 from control_host.config import ControlConfig, HomingMode, load_control_config
@@ -61,32 +59,76 @@ def test_tare_in_air_then_compensate_at_another_orientation_reads_zero() -> None
     assert model.compensate(_reading(2.5, 0.15, 0.7, other_axis) - raw_at_tare, other_axis) == pytest.approx(2.5)
 
 
-def test_fit_gravity_recovers_mass_and_bias_from_noisy_samples() -> None:
+H_MM = ROBOT.probe_offset_mm
+
+
+def _wrench_in_air(alpha_deg: float, mass_kg: float, com_mm: tuple[float, float, float],
+                   bias: tuple[float, ...] = (0.0,) * 6) -> tuple[float, float, float, float, float, float]:
+    """What the six axes read in air: the weight (world −Y) in the sensor frame of the world
+    (x = (−sin α, cos α), z = (cos α, sin α), y out of the plane), its moment about the sensor for a
+    centre of mass at ``com_mm`` (sensor frame), plus the biases."""
+    a = math.radians(alpha_deg)
+    x_axis, z_axis = np.array([-math.sin(a), math.cos(a), 0.0]), np.array([math.cos(a), math.sin(a), 0.0])
+    y_axis = np.cross(z_axis, x_axis)
+    weight_world = np.array([0.0, -mass_kg * STANDARD_GRAVITY_M_S2, 0.0])
+    f = np.array([weight_world @ x_axis, weight_world @ y_axis, weight_world @ z_axis])
+    t = np.cross(np.array(com_mm) / 1000.0, f)
+    w = np.concatenate([f, t]) + np.array(bias)
+    return (float(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4]), float(w[5]))
+
+
+ALPHAS_DEG = (90.0, 35.0, 145.0, 45.0, 135.0, 120.0, 60.0, 90.0)
+BIAS = (0.12, -0.05, 0.1, 0.004, -0.003, 0.002)
+
+
+def _samples(mass_kg: float, com_mm: tuple[float, float, float], bias: tuple[float, ...] = BIAS,
+             drift_n_per_min: float = 0.0, step: tuple[int, float] | None = None) -> list[WrenchSample]:
+    out = []
+    for i, a in enumerate(ALPHAS_DEG):
+        t_s = 4.0 * i
+        w = list(_wrench_in_air(a, mass_kg, com_mm, bias))
+        w[2] += drift_n_per_min * t_s / 60.0 + (step[1] if step is not None and i >= step[0] else 0.0)
+        out.append(WrenchSample(a, t_s, (w[0], w[1], w[2], w[3], w[4], w[5])))
+    return out
+
+
+def test_the_six_axis_fit_recovers_mass_centre_of_mass_and_biases_through_a_linear_drift() -> None:
+    com = (2.0, -1.5, -(H_MM / 2 + 3.0))
+    cal = fit_gravity(_samples(0.171, com, drift_n_per_min=0.05))
+    assert cal.probe_mass_kg == pytest.approx(0.171, rel=1e-9)
+    assert cal.com_mm == pytest.approx(com, abs=1e-6)
+    assert cal.force_bias_n == pytest.approx(BIAS[:3], abs=1e-9) and cal.torque_bias_nm == pytest.approx(BIAS[3:])
+    assert cal.bias_n == pytest.approx(BIAS[2]) and cal.drift_n_per_min == pytest.approx(0.05)
+    assert cal.residual_rms_n < 1e-9 and cal.axis_misalignment_deg == pytest.approx(0.0, abs=1e-6)
+    check_gravity_calibration(dataclasses.replace(cal, probe_mass_kg=ROBOT.probe_mass_kg), ROBOT)   # passes
+    # the same readings with the axial axis named the other way round are refused, not fitted
+    flipped = fit_gravity(_samples(0.171, com), ft_axis=2, ft_axis_sign=-1.0)
+    assert abs(flipped.axis_misalignment_deg) == pytest.approx(180.0)
+    with pytest.raises(CalibrationRejected, match="ft_axis"):
+        check_gravity_calibration(flipped, ROBOT)
+    lateral = fit_gravity(_samples(0.171, com), ft_axis=0)     # the lateral axis is 90° off the probe's
+    assert abs(lateral.axis_misalignment_deg) == pytest.approx(90.0)
+
+
+def test_fit_gravity_recovers_the_mass_from_noisy_samples() -> None:
+    # σ 3 mN on each averaged force axis, 0.02 N·mm on torques: the mass to well within the 2 % goal
     rng = np.random.default_rng(7)
-    alphas = [35.0, 45.0, 60.0, 90.0, 120.0, 145.0]
-    samples = [(a, _reading(0.0, 0.173, -0.42, a) + float(rng.normal(0, 0.003))) for a in alphas]
-    cal = fit_gravity(samples)
-    assert cal.probe_mass_kg == pytest.approx(0.173, abs=0.003)
+    noisy = [WrenchSample(s.alpha_deg, s.t_s, tuple(float(v + rng.normal(0.0, 0.003 if k < 3 else 2e-5))
+                                                    for k, v in enumerate(s.wrench)))  # type: ignore[arg-type]
+             for s in _samples(0.173, (1.0, 0.0, -H_MM / 2), bias=(0.0, 0.0, -0.42, 0.0, 0.0, 0.0))]
+    cal = fit_gravity(noisy)
+    assert cal.probe_mass_kg == pytest.approx(0.173, rel=0.02)
     assert cal.bias_n == pytest.approx(-0.42, abs=0.01)
-    assert cal.residual_rms_n < 0.01
-    assert cal.n_orientations == len(alphas)
+    assert cal.residual_rms_n < 0.01 and cal.n_orientations == len(ALPHAS_DEG)
 
 
-def test_fit_gravity_rejects_too_few_or_too_alike_orientations() -> None:
-    with pytest.raises(InputError, match="at least 2"):
-        fit_gravity([(90.0, 1.0)])
-    with pytest.raises(InputError, match="too alike"):
-        fit_gravity([(88.0, 1.0), (90.0, 1.0), (92.0, 1.0)])
-
-
-def test_a_fit_that_follows_no_single_mass_and_bias_or_an_implausible_mass_is_not_stored(tmp_path: Path) -> None:
+def test_a_fit_that_follows_no_single_mass_and_bias_or_an_implausible_mass_is_not_stored() -> None:
     """Fault-matrix finding: a bias step between the routine's orientations was fitted and stored."""
-    alphas = [35.0, 45.0, 60.0, 90.0, 120.0, 145.0]
     nominal = ROBOT.probe_mass_kg
-    good = fit_gravity([(a, _reading(0.0, nominal, 0.1, a)) for a in alphas])
+    com = (0.0, 0.0, -H_MM / 2)
+    good = fit_gravity(_samples(nominal, com))
     check_gravity_calibration(good, ROBOT)   # passes
-    stepped = fit_gravity([(a, _reading(0.0, nominal, 0.1 + (3.0 if i >= 3 else 0.0), a))
-                           for i, a in enumerate(alphas)])
+    stepped = fit_gravity(_samples(nominal, com, step=(3, 3.0)))
     assert stepped.residual_rms_n > MAX_RESIDUAL_RMS_N
     with pytest.raises(CalibrationRejected, match="do not fit one mass and bias"):
         check_gravity_calibration(stepped, ROBOT)
@@ -96,18 +138,11 @@ def test_a_fit_that_follows_no_single_mass_and_bias_or_an_implausible_mass_is_no
     with pytest.raises(CalibrationRejected, match="residual"):
         check_gravity_calibration(GravityCalibration(probe_mass_kg=nominal, bias_n=0.0, residual_rms_n=math.nan),
                                   ROBOT)
-
-
-@pytest.mark.timeout(60)
-def test_calibrate_and_store_writes_the_file_the_host_reads_at_start_up(tmp_path: Path) -> None:
-    clock = ManualClock()
-    plant = Plant(clock, ROBOT, PlantParams(probe_mass_kg=0.14, ft_offset_n=-0.2))
-    cfg = ControlConfig(calibration_file=str(tmp_path / "cal.json"))
-    cal = calibrate_and_store(plant, clock, cfg, ROBOT)
-    model = load_gravity_model(cfg, ROBOT)
-    assert model == cal.model() and model.probe_mass_kg == pytest.approx(0.14, abs=0.003)
-    with pytest.raises(ConfigError, match="no calibration file"):
-        calibrate_and_store(plant, clock, ControlConfig(), ROBOT)
+    with pytest.raises(InputError, match="too alike"):     # all near the vertical: cos α barely moves
+        fit_gravity([WrenchSample(a, float(i), _wrench_in_air(a, nominal, com)) for i, a in
+                     enumerate((80.0, 85.0, 90.0, 95.0, 100.0))])
+    with pytest.raises(InputError, match="at least 5"):
+        fit_gravity(_samples(nominal, com)[:4])
 
 
 @pytest.mark.timeout(60)
@@ -115,30 +150,21 @@ def test_calibration_routine_on_the_plant_finds_its_mass_and_offset() -> None:
     clock = ManualClock()
     plant = Plant(clock, ROBOT, PlantParams(probe_mass_kg=0.162, ft_offset_n=0.31, ft_noise_n=0.004))
     cal = run_gravity_calibration(plant, clock, ControlConfig(), ROBOT, settle_s=0.2, average_s=0.3)
-    assert cal.probe_mass_kg == pytest.approx(0.162, abs=0.003)
+    assert cal.probe_mass_kg == pytest.approx(0.162, rel=0.02)
     assert cal.bias_n == pytest.approx(0.31, abs=0.02)
+    assert cal.com_mm is not None and cal.com_mm[2] == pytest.approx(-H_MM / 2, abs=1.0)
+    check_gravity_calibration(cal, ROBOT)
     assert plant.indentation_mm() == 0.0  # all in air
     assert all(p.r_mm == ROBOT.joint("r").max for _, p in plant.moves)
 
 
-def test_calibration_file_round_trip_keeps_other_sections(tmp_path: Path) -> None:
-    path = tmp_path / "rig0-calibration.json"
-    path.write_text(json.dumps({"camera": {"extrinsics": [1, 2, 3]}}), encoding="utf-8")
-    write_gravity_calibration(path, GravityCalibration(0.155, 0.12, 0.004, 6))
-    data = read_calibration_file(path)
-    assert data["camera"] == {"extrinsics": [1, 2, 3]}
-    assert data[GRAVITY_SECTION]["probe_mass_kg"] == 0.155
-    model = load_gravity_model(ControlConfig(calibration_file=str(path)), ROBOT)
-    assert model == GravityModel(0.155, 0.12)
-
-
-def test_without_a_calibration_the_robot_description_mass_is_used(tmp_path: Path) -> None:
-    model = load_gravity_model(ControlConfig(calibration_file=str(tmp_path / "missing.json")), ROBOT)
-    assert model == GravityModel(ROBOT.probe_mass_kg, 0.0)
-    bad = tmp_path / "bad.json"
-    bad.write_text('{"gravity": {"probe_mass_kg": "heavy"}}', encoding="utf-8")
+def test_the_gravity_section_or_else_the_robot_description_mass_is_used() -> None:
+    assert gravity_from_section(None, ROBOT, "x") == GravityModel(ROBOT.probe_mass_kg, 0.0)
+    cal = fit_gravity(_samples(0.155, (0.0, 0.0, -H_MM / 2)))
+    assert gravity_from_section(json.loads(json.dumps(cal.to_section())), ROBOT, "f") == cal.model()
+    assert gravity_from_section({"probe_mass_kg": 0.155, "bias_n": 0.12}, ROBOT, "f") == GravityModel(0.155, 0.12)
     with pytest.raises(ConfigError, match="bad gravity section"):
-        load_gravity_model(ControlConfig(calibration_file=str(bad)), ROBOT)
+        gravity_from_section({"probe_mass_kg": "heavy", "bias_n": 0.0}, ROBOT, "f")
 
 
 def _meas(ft_age_s: float, ahrs_age_s: float, roll_deg: float = -5.0) -> Measurements:

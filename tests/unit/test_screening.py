@@ -243,7 +243,8 @@ def test_the_report_shows_what_the_verdict_rests_on(tmp_path: Path) -> None:
     writer.write_summary(dataclasses.replace(_summary(header), screening=sc))
     page = render_report(read_record(path))
     for text in ("Anterior TMT against force", "Indentation frames with the detected boundaries",
-                 "anterior TMT at 0 N (mm)</th><td>28.00", "posture: supine on the rig", "none (uncalibrated)",
+                 "anterior TMT at 0 N (mm)</th><td>28.00", "posture: supine on the rig",
+                 "none (uncalibrated: the robot description&#x27;s nominal values)",
                  "right; anterior, Z 105.4 mm", sc.software_version):
         assert text in page, text
     assert page.count("<img src='data:image/png;base64,") == 3    # the two screening figures and the arcs

@@ -170,7 +170,7 @@ def _start(system: System, phase: str) -> subprocess.Popen[str]:
     if phase == "stiffness":
         argv = ["stiffness", "--z", "105.4"]
     elif phase == "calibration":
-        argv = ["calibrate"]
+        argv = ["calibrate", "gravity"]
     elif phase == "indentation":
         argv = ["scan", *SCAN]
     else:
@@ -402,10 +402,8 @@ def test_a_fault_in_a_phase_ends_safe(cell_rig: System, matrix_results: list[Cel
         assert result.reason, result
     if phase == "calibration":
         assert not touched, f"the calibration touched something: {result}"   # r retracted throughout
-        if proc.returncode == 0:   # a fit was stored and is in use: back to the nominal model for the next cells
+        if proc.returncode == 0:   # a fit was stored: the next cells' scans take its removal (nominal model)
             system.calibration_file.unlink()
-            system.start("control")
-            system.wait_ready()
     if in_contact_at_end:
         # only a quick stop in place may leave the probe on the patient; release must free it
         assert end_state is None or "quick-stopped" in str(end_state), result

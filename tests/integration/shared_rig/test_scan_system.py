@@ -65,6 +65,9 @@ def test_scan_completes_with_a_record(paper_scan: dict[str, Any]) -> None:
     assert s["thickness"]["mean_mm"] < PHANTOM_MUSCLE_MM
     assert s["screening"]["result"] == ScreeningResult.BELOW_CUTOFF, screening_detail(s)
     assert len({s["hosts"][h]["pid"] for h in ("rig", "imaging", "control")}) == 3
+    # no calibration file stored yet on this rig: said, not hidden (the report says it too)
+    assert "calibration" in s and s["calibration"] is None and s["screening"]["calibration"] is None
+    assert "uncalibrated" in (record / "report.html").read_text(encoding="utf-8")
 
 
 def test_force_normal_and_theta_from_the_truth(system: System, paper_scan: dict[str, Any]) -> None:

@@ -29,6 +29,23 @@ Z_MM = 105.4
 
 
 def test_given_arcs_are_the_arcs_recorded_and_the_contact_threshold_is_the_control_config_s(system: System) -> None:
+    """… and the calibration: one stored just before the scan (no restart) is the one the summary,
+    the record's header and scan.json name; removed afterwards, so the package's other scans run
+    uncalibrated (test_scan_system: ``calibration: null``)."""
+    try:
+        _scan_calibrated_on_given_arcs(system)
+    finally:
+        system.calibration_file.unlink(missing_ok=True)
+
+
+def _scan_calibrated_on_given_arcs(system: System) -> None:
+    calibrated = system.cli("calibrate", "gravity", "--json")
+    assert calibrated.returncode == 0, calibrated.stderr
+    answer = json.loads(calibrated.stdout)
+    assert answer["ok"] and answer["text"].startswith("gravity: probe mass ")
+    stored = json.loads(system.calibration_file.read_text(encoding="utf-8"))
+    assert stored["id"] in answer["text"]
+    ref = m.CalibrationRef(id=stored["id"], date=stored["date"])
     ep = load_endpoints(system.endpoints)
     conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
     statuses: list[m.ScanStatus] = []
@@ -63,6 +80,7 @@ def test_given_arcs_are_the_arcs_recorded_and_the_contact_threshold_is_the_contr
     # every status of the scan carries the planned arcs and the threshold; the last one the control summary
     mine = [st for st in statuses if st.scan_id == result.scan_id]
     assert mine and all(st.contact_force_n == contact_n for st in mine)
+    assert all(st.calibration == ref for st in mine)
     assert all(st.arcs == given for st in mine if st.slice_z_mm is not None)
     final = mine[-1]
     assert final.phase is m.ScanPhase.COMPLETE and final.control is not None
@@ -73,12 +91,14 @@ def test_given_arcs_are_the_arcs_recorded_and_the_contact_threshold_is_the_contr
     assert s.slices[0].arcs == given and s.slices[0].arcs != fit.arcs
     assert s.slices[0].status is m.SliceStatus.COMPLETE
     assert s.contact_force_n == contact_n and s.schema_version == m.RECORD_SCHEMA_VERSION
+    assert s.calibration == ref
 
     record = read_record(result.record_dir)
-    assert record.header.contact_force_n == contact_n
+    assert record.header.contact_force_n == contact_n and record.header.calibration == ref
     assert record.summary == s
     on_disk = json.loads((Path(result.record_dir) / "scan.json").read_text())
     assert on_disk["slices"][0]["arcs"] == [dataclasses.asdict(a) for a in given]
+    assert on_disk["calibration"] == {"id": ref.id, "date": ref.date}
 
     # the counts follow that threshold, frame by frame
     sweep = [f for f in record.frames if f.phase is m.ScanPhase.SWEEP]
