@@ -119,9 +119,12 @@ def _skew(v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign: float = 1.0) -> GravityCalibration:
+def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign: float = 1.0,
+                tared_wrench: Sequence[float] = (0.0,) * 6) -> GravityCalibration:
     """Least-squares mass (kg), centre of mass (mm), six biases and drifts from wrenches taken in air
-    (see the module docstring); ``ft_axis``/``ft_axis_sign`` name the probe's axis in the sensor frame."""
+    (see the module docstring); ``ft_axis``/``ft_axis_sign`` name the probe's axis in the sensor frame;
+    ``tared_wrench`` the load the sensor's tare took away before the samples (N, N·m), added back so
+    that the biases are the sensor's own."""
     if len(samples) < 5:
         raise InputError(f"gravity calibration needs at least 5 orientations, got {len(samples)}")
     alpha = np.radians(np.array([s.alpha_deg for s in samples], dtype=np.float64))
@@ -137,7 +140,8 @@ def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign:
     design = np.column_stack([np.ones_like(alpha), t_min, cos_a, sin_a])
     coef, *_ = np.linalg.lstsq(design, w, rcond=None)          # (4, 6): b, d, p, q per axis
     residual = w - design @ coef
-    bias, drift, p, q = coef
+    bias_tared, drift, p, q = coef
+    bias = bias_tared + np.asarray(tared_wrench, dtype=np.float64)
     pf, qf, pt, qt = p[:3], q[:3], p[3:], q[3:]
     weight_n = 0.5 * (float(np.linalg.norm(pf)) + float(np.linalg.norm(qf)))
     mismatch = abs(float(np.linalg.norm(pf)) - float(np.linalg.norm(qf))) / weight_n if weight_n > 0 else math.inf
@@ -155,6 +159,20 @@ def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign:
         drift_n_per_min=float(np.max(np.abs(drift[:3]))),
         axis_misalignment_deg=float(math.degrees(math.atan2(p_ax, -q_ax))), phasor_mismatch=mismatch,
         samples=tuple((s.alpha_deg, s.t_s, *s.wrench) for s in samples))
+
+
+def _settle(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float, watch: MoveWatch | None) -> None:
+    """Let the probe settle for ``duration_s`` s while reading the rig every loop cycle: each read feeds
+    the drives' master-heartbeat watchdog (a plain sleep of more than a few cycles after a scan has
+    armed it lets the drives fault on 0x8130) and ``watch`` sees every cycle (an EStop acts at once)."""
+    t_end = clock.now_s() + duration_s
+    t_next = clock.now_s()
+    while clock.now_s() < t_end:
+        meas = rig.read()
+        if watch is not None:
+            watch(meas)
+        t_next += config.period_s
+        clock.sleep_until(t_next)
 
 
 def _average_in_air(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
@@ -207,17 +225,24 @@ def run_gravity_calibration(rig: RigIO, clock: Clock, config: ControlConfig, rob
     r_air = robot.joint("r").max
     pose = watched_move(rig, clock, config.period_s, pose_with(meas.joints, r_mm=r_air), speeds,
                         config.move_timeout_s, watch)
+    # tare once before the first sample, keeping what was tared away: the fit is relative to this tare,
+    # the biases stored are the sensor's own (untared) ones, which the scan's tare check compares with
+    _settle(rig, clock, config, settle_s, watch)
+    tared = rig.bias_force()
+    if tared is None or len(tared) != 6 or not all(math.isfinite(v) for v in tared):
+        raise DeviceTimeoutError(f"the F/T sensor did not say what it tared ({tared}): cannot calibrate its biases")
+    _settle(rig, clock, config, config.bias_settle_s, watch)
     t0_s = clock.now_s()
     samples: list[WrenchSample] = []
     for theta_deg, psi_deg in orientations_deg:
         target = pose_with(pose, theta_deg=robot.joint("theta").clamp(theta_deg),
                            psi_deg=robot.joint("psi").clamp(psi_deg))
         pose = watched_move(rig, clock, config.period_s, target, speeds, config.move_timeout_s, watch)
-        clock.sleep_until(clock.now_s() + settle_s)
+        _settle(rig, clock, config, settle_s, watch)
         t_mid_s = clock.now_s() + 0.5 * average_s - t0_s
         alpha_deg, wrench = _average_in_air(rig, clock, config, average_s, watch)
         samples.append(WrenchSample(alpha_deg, t_mid_s, wrench))
-    return fit_gravity(samples, config.ft_axis, config.ft_axis_sign)
+    return fit_gravity(samples, config.ft_axis, config.ft_axis_sign, tared_wrench=tuple(tared))
 
 
 class CalibrationRejected(InputError):

@@ -7,7 +7,9 @@ value; tuples as arrays. Any MessagePack reader can therefore read the wire with
 
 The same codec gives the JSON form of the scan summary and the record's lines
 (:func:`to_json_object`, :func:`from_json_object`): the same maps, except that an optional field
-left at its default None is omitted, so a JSON object carries only what is known.
+left at its default None is omitted, so a JSON object carries only what is known — unless the field
+is declared with ``metadata=SAY_NULL``: then None is itself the news (``calibration: null`` says
+"uncalibrated") and the JSON object says it.
 
 Anything undecodable — garbage, truncation, a wrong type tag or version, a missing, extra or
 mistyped field, a non-finite float where a finite one is required — raises :class:`SchemaError`.
@@ -82,12 +84,18 @@ def _to_wire(value: Any) -> Any:
     return value
 
 
+KEEP_NULL = "sarcoscan.keep_null"
+"""Field metadata: write None as null in the JSON form instead of leaving the key out
+(``field(default=None, metadata=SAY_NULL)``)."""
+SAY_NULL: Mapping[str, bool] = types.MappingProxyType({KEEP_NULL: True})
+
+
 def _to_json(value: Any) -> Any:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         out: dict[str, Any] = {}
         for f in dataclasses.fields(value):
             v = getattr(value, f.name)
-            if v is None and f.default is None:
+            if v is None and f.default is None and not f.metadata.get(KEEP_NULL):
                 continue  # an optional field nobody set: absent from the JSON object
             out[f.name] = _to_json(v)
         return out

@@ -22,6 +22,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
+from shared_schema.codec import SAY_NULL
 from shared_schema.errors import SchemaError
 
 
@@ -510,7 +511,7 @@ class Screening:
     fit: TmtForceFit | None = None
     site: ScreeningSite | None = None
     target: Target = Target.THIGH
-    calibration: CalibrationRef | None = None
+    calibration: CalibrationRef | None = field(default=None, metadata=SAY_NULL)
     software_version: str = ""
     protocol_differences: tuple[str, ...] = ()
 
@@ -580,7 +581,7 @@ class ScanSummary:
     hosts: Hosts
     duration_s: float
     contact_force_n: float
-    calibration: CalibrationRef | None = None
+    calibration: CalibrationRef | None = field(default=None, metadata=SAY_NULL)
     end_state: str | None = None
     fault_code: str | None = None
     control_status: RecordStatus | None = None
@@ -629,7 +630,7 @@ class RecordHeader:
     settings: ScanSettings | None
     hosts: Hosts
     contact_force_n: float
-    calibration: CalibrationRef | None = None
+    calibration: CalibrationRef | None = field(default=None, metadata=SAY_NULL)
     status: RecordStatus = RecordStatus.RUNNING
     reason: str = ""
 
@@ -744,7 +745,7 @@ class ScanStatus(Message):
     # On the final status (complete/aborted): the control side of the summary.
     control: ControlSummary | None = None
     # The calibration the control host took at the scan's start (None: uncalibrated).
-    calibration: CalibrationRef | None = None
+    calibration: CalibrationRef | None = field(default=None, metadata=SAY_NULL)
 
 
 @dataclass(frozen=True, kw_only=True)
