@@ -25,8 +25,8 @@ import bench
 
 NOT_BENCHES = frozenset({"common", "__main__"})
 
-ORDER = ("planner", "arcfit", "imaging", "ultrasound", "thickness", "sensors", "can", "rig", "control", "system",
-         "fuzz")
+ORDER = ("planner", "arcfit", "imaging", "ultrasound", "thickness", "sensors", "can", "rig", "control", "calibration",
+         "system", "fuzz")
 """Run order: quick in-process benches first, the ones that start whole rigs last."""
 
 SHORT_ARGS: dict[str, tuple[str, ...]] = {
@@ -38,6 +38,7 @@ SHORT_ARGS: dict[str, tuple[str, ...]] = {
     "can": ("--samples", "200", "--seconds", "2"),
     "rig": ("--seconds", "4"),
     "control": ("--cycles", "300"),
+    "calibration": ("--seeds", "1000,1001,1002"),
     "system": ("--pings", "300", "--frames", "100"),
     "fuzz": ("--per-key", "1000"),
 }

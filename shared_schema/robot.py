@@ -88,7 +88,7 @@ class CameraSpec:
     vfov_deg: Annotated[float, Range(gt=0, lt=180)]
     min_range_mm: Positive
     max_range_mm: Positive
-    # calibrated intrinsics (docs/camera-calibration.md); unset = derived from the FOV
+    # calibrated intrinsics (docs/calibration.md, The camera); unset = derived from the FOV
     calibrated_fx_px: Positive | None = None
     calibrated_fy_px: Positive | None = None
     calibrated_cx_px: float | None = None

@@ -2,7 +2,7 @@
 
 Depth is read as ``DEPTH_1_MM`` at 640×480 (uint16 mm along the optical axis, 0 = no data),
 the format the rest of sarcoscan assumes. The camera model — intrinsics and the camera-to-robot
-transform — is not read from the device: it is the rig's calibration (``docs/camera-calibration.md``),
+transform — is not read from the device: it is the rig's calibration (``docs/calibration.md, The camera``),
 normally the robot description's ``[camera]`` table, passed in as a :class:`CameraModel`.
 
 ``openni`` is imported only when a camera is opened, so nothing else needs it installed. Every
