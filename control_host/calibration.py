@@ -38,6 +38,7 @@ from shared_schema.errors import DeviceTimeoutError, InputError
 from shared_schema.robot import Robot
 
 GRAVITY_SECTION = m.CalibrationRoutine.GRAVITY.value
+AHRS_SECTION = m.CalibrationRoutine.AHRS.value
 MIN_SIN_SPREAD = 0.3       # the orientations must span at least this much of sin(α) …
 MIN_COS_SPREAD = 0.6       # … and of cos(α), so both phasors and the drift term are determined
 MAX_RESIDUAL_RMS_N = 0.1
@@ -276,3 +277,65 @@ def gravity_from_section(section: Mapping[str, Any] | None, robot: Robot, where:
         return GravityModel(probe_mass_kg=robot.probe_mass_kg, bias_n=0.0)
     return load_dataclass(GravityCalibration, dict(section), f"{where}: bad gravity section",
                           prefix=f"{GRAVITY_SECTION}.").model()
+
+
+# --------------------------------------------------------------------------- the AHRS roll bias
+
+MAX_AHRS_BIAS_DEG = 3.0
+"""An AHRS roll bias beyond this is not stored: the myAHRS+ is a few tenths of a degree off at most
+when level-mounted; more means it is mounted turned, or the F/T sensor is (docs/calibration.md)."""
+MAX_AHRS_RESIDUAL_DEG = 0.3
+"""The readings' angular scatter about one bias above this: the AHRS and the sensor disagree pose to
+pose (a loose mount, a lagging filter), and one bias does not describe it."""
+
+
+@dataclass(frozen=True)
+class AhrsCalibration:
+    """The ahrs section: the AHRS's roll bias (deg: reading − true tilt of the probe axis), the
+    fit's angular residual (deg) and how many orientations it rests on."""
+
+    roll_bias_deg: float
+    residual_deg: NonNegative = 0.0
+    n_orientations: NonNegativeInt = 0
+
+    def to_section(self) -> dict[str, Any]:
+        """As the calibration file stores it."""
+        return asdict(self)
+
+    def text(self) -> str:
+        """One line for the operator."""
+        return (f"AHRS roll bias {self.roll_bias_deg:+.2f}° (residual {self.residual_deg:.3f}° over "
+                f"{self.n_orientations} orientations)")
+
+
+def ahrs_from_gravity_fit(cal: GravityCalibration) -> AhrsCalibration:
+    """The AHRS roll bias from a gravity fit whose α came from the AHRS (:func:`run_gravity_calibration`).
+
+    The weight on the probe axis is −m·g·sin α_true. With α = α_true + β read from an AHRS biased by
+    β, the fitted phasor is (m·g·sin β, −m·g·cos β), so the fit's ``axis_misalignment_deg`` is β
+    itself: the probe axis's true direction comes from gravity as the F/T sensor sees it, which the
+    encoders' zeros do not touch — so the bias is observable on its own, whatever the encoders read
+    (docs/calibration.md). The residual is the force residual as an angle of the weight."""
+    weight_n = cal.probe_mass_kg * STANDARD_GRAVITY_M_S2
+    residual_deg = math.degrees(cal.residual_rms_n / weight_n) if weight_n > 0 else math.inf
+    return AhrsCalibration(roll_bias_deg=cal.axis_misalignment_deg, residual_deg=residual_deg,
+                           n_orientations=cal.n_orientations)
+
+
+def check_ahrs_calibration(cal: AhrsCalibration) -> None:
+    """CalibrationRejected unless the bias and its residual are within their bounds (NaN fails)."""
+    if not abs(cal.roll_bias_deg) <= MAX_AHRS_BIAS_DEG:
+        raise CalibrationRejected(f"AHRS roll bias {cal.roll_bias_deg:+.2f}° is beyond ±{MAX_AHRS_BIAS_DEG}°: is the "
+                                  "AHRS (or the F/T sensor) mounted turned? Nothing stored")
+    if not cal.residual_deg <= MAX_AHRS_RESIDUAL_DEG:
+        raise CalibrationRejected(f"the AHRS and the weight's direction disagree by {cal.residual_deg:.2f}° RMS pose "
+                                  f"to pose (> {MAX_AHRS_RESIDUAL_DEG}°): one bias does not describe it; "
+                                  "nothing stored")
+
+
+def ahrs_bias_from_section(section: Mapping[str, Any] | None, where: str) -> float:
+    """The AHRS roll bias (deg) of a calibration file's ahrs section; 0 when there is none."""
+    if section is None:
+        return 0.0
+    return load_dataclass(AhrsCalibration, dict(section), f"{where}: bad ahrs section",
+                          prefix=f"{AHRS_SECTION}.").roll_bias_deg

@@ -101,11 +101,14 @@ class FeedbackModel:
     ft_axis_sign: float
     ft_stale_s: float
     ahrs_stale_s: float
+    ahrs_roll_bias_deg: float = 0.0   # what the AHRS reads beyond the true tilt (the ahrs calibration), deg
 
     @staticmethod
-    def from_config(config: ControlConfig, gravity: GravityModel) -> FeedbackModel:
-        """The model of ``config``'s F/T axis, sign and staleness limits with ``gravity``."""
-        return FeedbackModel(gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s, config.ahrs_stale_s)
+    def from_config(config: ControlConfig, gravity: GravityModel, ahrs_roll_bias_deg: float = 0.0) -> FeedbackModel:
+        """The model of ``config``'s F/T axis, sign and staleness limits with ``gravity`` and the AHRS's
+        calibrated roll bias (deg, subtracted from every roll reading)."""
+        return FeedbackModel(gravity, config.ft_axis, config.ft_axis_sign, config.ft_stale_s, config.ahrs_stale_s,
+                             ahrs_roll_bias_deg)
 
     def tared_at(self, axis_deg: float) -> FeedbackModel:
         """The model after the sensor was tared in air with the probe axis at α (deg)."""
@@ -114,8 +117,8 @@ class FeedbackModel:
     def derive(self, meas: Measurements) -> Feedback:
         """F_r (N) and ψ_ahrs (deg) from one cycle's measurements; stale streams give None.
 
-        The probe-axis angle for gravity is the AHRS's (the true frame tilt, after the ψ cable)
-        when it is fresh, else the encoders' θ + ψ. A non-finite value counts as missing (never
+        The probe-axis angle for gravity is the AHRS's (the true frame tilt, after the ψ cable, less
+        its calibrated bias) when it is fresh, else the encoders' θ + ψ. A non-finite value counts as missing (never
         raises, never yields NaN): the safety supervisor trips on the missing stream.
         """
         joints = meas.joints
@@ -124,7 +127,7 @@ class FeedbackModel:
         axis: float | None = None
         roll = meas.ahrs_roll_deg
         if roll is not None and math.isfinite(roll) and meas.ahrs_age_s <= self.ahrs_stale_s:
-            axis = roll + AHRS_LEVEL_OFFSET_DEG
+            axis = roll - self.ahrs_roll_bias_deg + AHRS_LEVEL_OFFSET_DEG
             if theta_deg is not None:
                 psi_ahrs = axis - theta_deg
         if axis is None and joints is not None:

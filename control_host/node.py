@@ -31,8 +31,12 @@ from typing import Protocol
 import zenoh
 
 from control_host.calibration import (
+    AHRS_SECTION,
     GRAVITY_SECTION,
     CalibrationRejected,
+    ahrs_bias_from_section,
+    ahrs_from_gravity_fit,
+    check_ahrs_calibration,
     check_gravity_calibration,
     gravity_from_section,
     run_gravity_calibration,
@@ -212,6 +216,7 @@ class ControlNode:
         self.states_dropped = 0
         self._stream_ages: dict[str, float] = {}
         self.gravity = gravity_from_section(None, robot, "")
+        self.ahrs_roll_bias_deg = 0.0
         self.calibration: CalibrationFile | None = None
         self.calibration_problem: str | None = None   # why the configured file is refused (scans refused too)
 
@@ -300,23 +305,26 @@ class ControlNode:
         replaced (by a calibration routine) or removed; it is never used."""
         path = self.config.control.calibration_file
         rig = self.rig
+        nominal = gravity_from_section(None, self.robot, "")
         if path is None or rig is None:
             self.calibration, self.calibration_problem = None, None
-            self.gravity = gravity_from_section(None, self.robot, "")
+            self.gravity, self.ahrs_roll_bias_deg = nominal, 0.0
             return
         try:
             cal = load_calibration(path, rig.identity(), self.config.rig_id)
-            gravity = gravity_from_section(cal.section(GRAVITY_SECTION) if cal else None, self.robot,
-                                           f"calibration file {path}")
+            where = f"calibration file {path}"
+            gravity = gravity_from_section(cal.section(GRAVITY_SECTION) if cal else None, self.robot, where)
+            ahrs_bias = ahrs_bias_from_section(cal.section(AHRS_SECTION) if cal else None, where)
         except (CalibrationFileError, ConfigError) as exc:
             if self.calibration_problem != str(exc):
                 log.error("calibration refused: %s", exc)
             self.calibration, self.calibration_problem = None, str(exc)
-            self.gravity = gravity_from_section(None, self.robot, "")
+            self.gravity, self.ahrs_roll_bias_deg = nominal, 0.0
             return
         if cal is not None and (self.calibration is None or self.calibration.ref != cal.ref):
             log.info("calibration %s of %s (%s)", cal.ref.id, cal.ref.date, ", ".join(sorted(cal.sections)))
-        self.calibration, self.calibration_problem, self.gravity = cal, None, gravity
+        self.calibration, self.calibration_problem = cal, None
+        self.gravity, self.ahrs_roll_bias_deg = gravity, ahrs_bias
 
     def _calibration_refusal(self) -> str | None:
         """Why a scan or the stiffness routine must not run on the configured calibration (None: it may)."""
@@ -629,7 +637,7 @@ class ControlNode:
         return planner
 
     def _feedback(self) -> FeedbackModel:
-        return FeedbackModel.from_config(self.config.control, self.gravity)
+        return FeedbackModel.from_config(self.config.control, self.gravity, self.ahrs_roll_bias_deg)
 
     def _on_scan(self, req: m.ScanRequest) -> m.ScanReply:
         """Resolve, validate and plan every slice before answering: the accepted job carries the plans.
@@ -893,6 +901,12 @@ class ControlNode:
             try:
                 cal = run_gravity_calibration(rig, self.clock, cfg, self.robot, watch=watch)
                 check_gravity_calibration(cal, self.robot)
+                if req.routine is m.CalibrationRoutine.AHRS:
+                    ahrs = ahrs_from_gravity_fit(cal)
+                    check_ahrs_calibration(ahrs)
+                    section, text, name = ahrs.to_section(), ahrs.text(), AHRS_SECTION
+                else:
+                    section, text, name = cal.to_section(), cal.text(), GRAVITY_SECTION
             except CalibrationStopped as exc:
                 self._latch_after(exc.code, "quick-stopped", exc.reason)
                 return self._ack(False, f"calibration stopped: {exc.reason}")
@@ -904,10 +918,11 @@ class ControlNode:
                 return self._ack(False, f"calibration failed: {exc}")
             finally:
                 self._loop_running = False
-            written = store_section(path, rig.identity(), self.config.rig_id, GRAVITY_SECTION, cal.to_section())
-            self.calibration, self.calibration_problem, self.gravity = written, None, cal.model()
-            return self._ack(True, f"{req.routine.value}: {cal.text()}; written to {path} as calibration "
-                                   f"{written.ref.id}")
+            store_section(path, rig.identity(), self.config.rig_id, name, section)
+            self._take_calibration()   # in use from now on, as read back from the file
+            ref = self.calibration.ref if self.calibration is not None else None
+            return self._ack(True, f"{req.routine.value}: {text}; written to {path} as calibration "
+                                   f"{ref.id if ref else '?'}")
         finally:
             self._busy.release()
 

@@ -143,6 +143,7 @@ class CalibrationRoutine(enum.StrEnum):
     """A calibration routine the control host runs on the rig (docs/calibration.md)."""
 
     GRAVITY = "gravity"
+    AHRS = "ahrs"
 
 
 class Leg(enum.StrEnum):

@@ -18,6 +18,8 @@ import pytest
 from control_host.calibration import (
     MAX_RESIDUAL_RMS_N,
     CalibrationRejected,
+    ahrs_from_gravity_fit,
+    check_ahrs_calibration,
     check_gravity_calibration,
     run_gravity_calibration,
 )
@@ -73,6 +75,12 @@ def test_the_gravity_calibration_finds_the_drawn_mass_and_centre_of_mass(built_r
                 -(float(build["probe_offset_mm"]) / 2 + float(build["com_axial_offset_mm"])))  # type: ignore[arg-type]
     assert cal.com_mm is not None and cal.com_mm == pytest.approx(true_com, abs=0.5)
     assert cal.residual_rms_n < 0.01 and cal.n_orientations == 8
+    # the AHRS roll bias from the same poses: the weight's phase against the AHRS (issue goal: 0.1°)
+    ahrs = ahrs_from_gravity_fit(cal)
+    check_ahrs_calibration(ahrs)
+    drawn = build["ahrs"]
+    assert isinstance(drawn, dict) and abs(drawn["roll_bias_deg"]) >= 0.3    # a real bias to find
+    assert ahrs.roll_bias_deg == pytest.approx(drawn["roll_bias_deg"], abs=0.1)
 
 
 @pytest.mark.timeout(180)

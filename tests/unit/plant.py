@@ -45,6 +45,7 @@ class PlantParams:
     ft_lateral_offset_n: float = -0.1   # the in-plane lateral axis's offset (never tared here)
     ft_noise_n: float = 0.004
     cable_offset_deg: float = 1.0       # true roll − ψ motor
+    ahrs_bias_deg: float = 0.0          # AHRS roll reading − true roll
     lag_s: float = 0.02                 # joint time constant
     seed: int = 1
 
@@ -182,7 +183,7 @@ class Plant:
                 self._frozen_roll = ax - 90.0
             roll, ahrs_age = self._frozen_roll, t - self.ahrs_stall_at_s
         else:
-            roll, ahrs_age = ax - 90.0, math.fmod(t, AHRS_PERIOD_S)
+            roll, ahrs_age = ax - 90.0 + self.params.ahrs_bias_deg, math.fmod(t, AHRS_PERIOD_S)
         drives = {}
         for j in JOINT_NAMES:
             hb_age = t - self.heartbeat_lost[j] if j in self.heartbeat_lost else math.fmod(t, HEARTBEAT_PERIOD_S)

@@ -427,3 +427,28 @@ def test_another_rigs_calibration_file_is_never_used_and_a_calibration_here_repl
         assert h.final()[0] is m.ScanPhase.COMPLETE
     finally:
         h.stop()
+
+
+@pytest.mark.timeout(60)
+def test_the_ahrs_calibration_finds_the_bias_and_the_feedback_takes_it_out(tmp_path: Path) -> None:
+    cal_file = tmp_path / "calibration.json"
+    plant = NodePlant(ManualClock(), params=PlantParams(ahrs_bias_deg=0.7))
+    h = Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
+                                                   control=ControlConfig(calibration_file=str(cal_file))))
+    try:
+        before = h.node._feedback().derive(h.plant.read())
+        assert before.axis_deg == pytest.approx(h.plant.probe_point()[2] + 0.7, abs=1e-6)   # biased
+        done = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test", routine=m.CalibrationRoutine.AHRS))
+        assert done.ok and done.text.startswith("ahrs: AHRS roll bias +0."), done.text
+        stored = load_calibration(cal_file, h.plant.identity(), "rig0")
+        assert stored is not None and set(stored.sections) == {"ahrs"}
+        assert stored.sections["ahrs"]["roll_bias_deg"] == pytest.approx(0.7, abs=0.03)
+        after = h.node._feedback().derive(h.plant.read())
+        assert after.axis_deg == pytest.approx(h.plant.probe_point()[2], abs=0.02)   # the true axis now
+        gravity = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test"))
+        assert gravity.ok, gravity.text
+        both = load_calibration(cal_file, h.plant.identity(), "rig0")
+        assert both is not None and set(both.sections) == {"ahrs", "gravity"}    # a routine keeps the others
+        assert h.node.ahrs_roll_bias_deg == pytest.approx(0.7, abs=0.02)
+    finally:
+        h.stop()

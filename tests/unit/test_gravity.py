@@ -11,10 +11,14 @@ import numpy as np
 import pytest
 
 from control_host.calibration import (
+    MAX_AHRS_BIAS_DEG,
     MAX_RESIDUAL_RMS_N,
     CalibrationRejected,
     GravityCalibration,
     WrenchSample,
+    ahrs_bias_from_section,
+    ahrs_from_gravity_fit,
+    check_ahrs_calibration,
     check_gravity_calibration,
     fit_gravity,
     gravity_from_section,
@@ -120,6 +124,26 @@ def test_fit_gravity_recovers_the_mass_from_noisy_samples() -> None:
     assert cal.probe_mass_kg == pytest.approx(0.173, rel=0.02)
     assert cal.bias_n == pytest.approx(-0.42, abs=0.01)
     assert cal.residual_rms_n < 0.01 and cal.n_orientations == len(ALPHAS_DEG)
+
+
+@pytest.mark.parametrize("bias_deg", [-0.9, 0.0, 0.35, 4.0])
+def test_the_ahrs_bias_is_the_phase_of_the_weight_on_the_probe_axis(bias_deg: float) -> None:
+    # the AHRS reads every α bias_deg too high; the sensor feels the weight at the true α
+    com = (1.0, 0.0, -H_MM / 2)
+    samples = [WrenchSample(s.alpha_deg + bias_deg, s.t_s, s.wrench) for s in _samples(0.16, com)]
+    cal = fit_gravity(samples)
+    assert cal.probe_mass_kg == pytest.approx(0.16, rel=1e-9)   # a common shift of α leaves the mass alone
+    ahrs = ahrs_from_gravity_fit(cal)
+    assert ahrs.roll_bias_deg == pytest.approx(bias_deg, abs=1e-9) and ahrs.residual_deg < 1e-6
+    if abs(bias_deg) <= MAX_AHRS_BIAS_DEG:
+        check_ahrs_calibration(ahrs)
+        with pytest.raises(CalibrationRejected, match="disagree"):
+            check_ahrs_calibration(dataclasses.replace(ahrs, residual_deg=1.0))
+    else:
+        with pytest.raises(CalibrationRejected, match="mounted turned"):
+            check_ahrs_calibration(ahrs)
+    assert ahrs_bias_from_section(json.loads(json.dumps(ahrs.to_section())), "f") == ahrs.roll_bias_deg
+    assert ahrs_bias_from_section(None, "f") == 0.0
 
 
 def test_a_fit_that_follows_no_single_mass_and_bias_or_an_implausible_mass_is_not_stored() -> None:
