@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -112,9 +113,14 @@ class HardwareRig:
             drives[joint] = DriveHealth(joint=joint, enabled=ax.state is DriveState.OPERATION_ENABLED,
                                         fault_code=faults.get(joint), heartbeat_age_s=ax.heartbeat_age_s(),
                                         operational=ax.nmt_operational, tpdo_age_s=ax.tpdo_age_s())
+        # the positions' own time: the drives sample at one SYNC and their TPDOs arrive together;
+        # stamping with the read (up to a loop period later) made every pose tag lag
+        ages_s = [h.tpdo_age_s for h in drives.values() if math.isfinite(h.tpdo_age_s)]
+        joints_epoch_ns = time.time_ns() - int(1e9 * sum(ages_s) / len(ages_s)) if ages_s else None
         return Measurements(
             joints=JointPose.from_joints(positions),
             positions_valid=True,
+            joints_epoch_ns=joints_epoch_ns,
             ft=ft_sample.wrench if ft_sample else None,
             ft_age_s=(now_ns - ft_sample.recv_monotonic_ns) / 1e9 if ft_sample else NEVER_S,
             ahrs_roll_deg=ahrs_sample.roll_deg if ahrs_sample else None,

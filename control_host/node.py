@@ -785,7 +785,9 @@ class ControlNode:
         fb = r.feedback
         planned = r.command.planned
         state = m.ControlState(
-            rig_id=self.config.rig_id, sender=SENDER, stamp_ns=_epoch_ns(), scan_id=scan_id, cycle=r.cycle,
+            # stamped when the positions were measured (the TPDOs' arrival): what the pose tags interpolate
+            rig_id=self.config.rig_id, sender=SENDER, stamp_ns=r.measurements.joints_epoch_ns or _epoch_ns(),
+            scan_id=scan_id, cycle=r.cycle,
             phase=c.phase, commanded=r.sent or r.command.pose, measured=meas, planned=planned,
             psi_ahrs_deg=fb.psi_ahrs_deg, force_raw_n=fb.force_axial_n, force_comp_n=fb.force_comp_n,
             force_ref_n=c.force_ref_n, loop_period_ms=r.period_s * 1000.0, overruns=r.overruns,

@@ -91,6 +91,9 @@ class Measurements:
     ahrs_age_s: float
     drives: Mapping[str, DriveHealth] = field(default_factory=dict)
     ft_problem: str | None = None                # what the F/T driver saw wrong (status word, saturation)
+    # when the positions were received (the drives' TPDOs, sampled at the SYNC before), Unix ns;
+    # None: unknown (the cycle's own clock stands in). Pose tags are stamped with it.
+    joints_epoch_ns: int | None = None
 
     def drive(self, joint: str) -> DriveHealth | None:
         """The health of ``joint``'s drive, or None if the rig did not report it."""

@@ -1,0 +1,113 @@
+"""The paper scan on a rig built with tolerances, before and after the calibrations that exist.
+
+For each variation seed (≥ 1000) one rig process (``--variation SEED``, truth log on), an imaging
+host and a control host (with a calibration file of its own) run on loopback. The paper scan
+(θ 45°→127°, 2.5 N, Z 105.4 mm, ham phantom) runs uncalibrated; then ``calibrate gravity`` and
+``calibrate ahrs`` run on the same rig and the same scan runs again. Both scans are judged by the
+truth log (``bench.variation.quality``): true force mean and SD over the sweep in contact, |normal
+error| p95, the fitted arc against the phantom. H, the encoder zeros and the camera are not
+calibrated (no routine yet), so what remains after is theirs.
+
+Usage: ``python -m bench.calibrated_scan [--seeds 1000,1001,1002]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from bench.common import report, work_folder
+from bench.variation import quality
+from sarcoscan.client import Connection, require_hosts, session_for
+from sarcoscan.output import summary_json
+from sarcoscan.procs import Child
+from sarcoscan.scanning import execute_scan
+from shared_schema import messages as m
+from shared_schema.node import call
+from sim_devices.launch import RigProcess
+
+DEFAULT_SEEDS = (1000, 1001, 1002)
+HOSTS_START_S = 120.0
+Z_MM = 105.4
+
+
+def _scan(session: Any, conn: Connection, rig: RigProcess) -> dict[str, Any]:
+    req = m.ScanRequest(rig_id=conn.rig_id, sender="bench", z_mm=(Z_MM,), target=m.Target.PHANTOM)
+    result = execute_scan(session, conn, req)
+    if result is None:
+        return {"status": "no result"}
+    summary = summary_json(result.summary)
+    files = {"record": result.record_dir, "truth_log": str(rig.truth_log_path)}
+    return {**quality({**summary, "files": files}), "calibration": summary.get("calibration")}
+
+
+def run_seed(seed: int) -> dict[str, Any]:
+    """Scan, calibrate gravity and ahrs, scan again on a fresh rig of build ``seed``."""
+    with work_folder(f"bench-calscan-{seed}-") as tmp:
+        rig = RigProcess(tmp, rig_id=f"calscan{seed}", speed_scale=5.0, extra_args=("--variation", str(seed)))
+        children: list[Child] = []
+        with rig:
+            try:
+                config = tmp / "control-host.toml"
+                config.write_text(f'[control]\ncalibration_file = "{tmp / "calibration.json"}"\n', encoding="utf-8")
+                children.append(Child("imaging", ["imaging-host", "--endpoints", str(rig.endpoints_path),
+                                                  "--records", str(tmp / "scans"), "--phantom", "ham_gelatin"],
+                                      tmp / "logs"))
+                children.append(Child("control", ["control-host", "--endpoints", str(rig.endpoints_path),
+                                                  "--config", str(config)], tmp / "logs"))
+                ep = rig.endpoints
+                conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
+                with session_for(conn) as session:
+                    require_hosts(session, conn, ("control", "imaging"), HOSTS_START_S)
+                    before = _scan(session, conn, rig)
+                    texts = []
+                    for routine in (m.CalibrationRoutine.GRAVITY, m.CalibrationRoutine.AHRS):
+                        ack = call(session, conn.keys.calibrate,
+                                   m.CalibrateRequest(rig_id=ep.rig_id, sender="bench", routine=routine), m.Ack, 180.0)
+                        texts.append(ack.text)
+                        if not ack.ok:
+                            return {"seed": seed, "before": before, "calibration": texts}
+                    after = _scan(session, conn, rig)
+            finally:
+                for c in reversed(children):
+                    c.stop()
+    return {"seed": seed, "before": before, "after": after, "calibration": texts}
+
+
+def _row(seed: int, when: str, q: dict[str, Any]) -> list[Any]:
+    def r(key: str, nd: int) -> Any:
+        v = q.get(key)
+        return round(v, nd) if isinstance(v, float) else v
+    return [seed, when, q.get("status"), r("force_mean_n", 3), r("force_sd_n", 3), r("normal_p95_deg", 2),
+            r("arc_centre_error_mm", 2), r("arc_radius_error_mm", 2)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run each seed; print the table, write bench/results/calibrated_scan.json."""
+    ap = argparse.ArgumentParser(prog="python -m bench.calibrated_scan", description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default=",".join(str(s) for s in DEFAULT_SEEDS), help="comma-separated variation seeds")
+    args = ap.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        print(f"bench.calibrated_scan: --seeds must be integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    results, rows = [], []
+    for seed in seeds:
+        print(f"bench.calibrated_scan: variation {seed}", file=sys.stderr, flush=True)
+        res = run_seed(seed)
+        results.append(res)
+        rows.append(_row(seed, "uncalibrated", res["before"]))
+        if "after" in res:
+            rows.append(_row(seed, "gravity + ahrs", res["after"]))
+        else:
+            rows.append([seed, "calibration refused", "; ".join(res["calibration"]), None, None, None, None, None])
+    report("calibrated_scan", ["variation", "calibration", "status", "true force mean N", "true force SD N",
+                               "|normal err| p95 °", "arc centre err mm", "arc radius err mm"], rows,
+           {"results": results})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
