@@ -10,11 +10,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import threading
+import time
 from pathlib import Path
 
 import pytest
 
+from control_host.calibration_file import store_section
 from control_host.config import ControlConfig
+from control_host.rig_io import RigIdentity
 from imaging_host.record import read_record
 from sarcoscan.client import Connection, require_hosts, session_for
 from sarcoscan.commands.scan import execute_scan
@@ -109,3 +112,27 @@ def _scan_calibrated_on_given_arcs(system: System) -> None:
     # frames enough to count (a 40° sweep gave 25 measured frames; under load the rig's probe renders
     # fewer: its render process runs below the hosts)
     assert s.thickness.n_frames_measured == sum(1 for f in sweep if f.thickness.accepted) >= 15
+
+
+def test_another_rigs_calibration_file_refuses_scans_with_the_reason_until_it_is_removed(system: System) -> None:
+    """A file measured on other devices (here: those a variation build's serials would be) is never
+    used: the running control host refuses scans and the stiffness routine with the reason, nothing
+    moves, and the next scan after it is removed is accepted again — no restart either way."""
+    theirs = RigIdentity(drive_serials={"z": 11, "theta": 12, "r": 13, "psi": 14}, netft_serial="FT00000")
+    store_section(system.calibration_file, theirs, load_endpoints(system.endpoints).rig_id, "gravity",
+                  {"probe_mass_kg": 0.3, "bias_n": 0.0})
+    try:
+        t0 = time.time()
+        scan = system.cli("scan", "--z", "105.4", "--theta", "80:100", "--no-screening")
+        stiff = system.cli("stiffness", "--z", "105.4")
+        t1 = time.time()
+    finally:
+        system.calibration_file.unlink(missing_ok=True)
+    for proc in (scan, stiff):
+        assert proc.returncode == 1, proc.stderr
+        assert "calibration refused" in proc.stderr and "other devices" in proc.stderr, proc.stderr
+        assert "z drive serial" in proc.stderr and "Traceback" not in proc.stderr
+    rows = system.truth(t0, t1)
+    assert rows and all(not r["contact"] for r in rows)
+    moved = {round(r["theta_deg"], 3) for r in rows}
+    assert len(moved) == 1, "the rig moved although the request was refused"
