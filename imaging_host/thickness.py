@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
@@ -41,7 +41,10 @@ from imaging_host.thickness_profile import (
     fit_track,
     follow,
     levels_of,
-    make_bands,
+    make_band_pair,
+    median,
+    percentile,
+    row_means_f32,
     window_median,
 )
 from shared_schema.errors import InputError
@@ -49,6 +52,7 @@ from shared_schema.messages import Target
 
 _MIN_ROWS: Final = 16
 _MIN_COLS: Final = 3
+_WIDE_FRACTION: Final = 0.9  # of the image width the septum is followed across
 
 
 class Reject(enum.StrEnum):
@@ -146,21 +150,25 @@ class _Frame:
     dz: float
     p: ThicknessParams
     soft: Followed                     # every ridge followed with the soft-tissue step
-    img: npt.NDArray[np.uint8]
-    dx: float
+    wide: Bands                        # bands over nearly the whole width (the septum runs across the field)
+    soft_wide: Followed | None         # the same following over ``wide`` (None: not computed)
 
-    def wide_bands(self) -> Bands:
-        """Bands over nearly the whole width (for the septum, which runs across the field)."""
-        q = self.p
-        return make_bands(self.img, self.dz, self.dx, central_fraction=0.9, max_half_width_mm=math.inf,
-                          band_width_mm=q.band_width_mm, smooth_sigma_mm=q.smooth_sigma_mm, echo_floor=q.echo_floor)
+    # fit_track() results by (ridge, bands found): the fascia and septum searches ask for the same ones
+    _tracks: dict[tuple[int, bytes], Track | None] = field(default_factory=dict, compare=False, repr=False)
 
     def track(self, i: int, min_rise: float, min_fraction: float) -> Track | None:
         """The fitted track of ridge ``i`` (soft-tissue following), bands rising ≥ ``min_rise``; None
         when it holds in fewer than ``min_fraction`` of the bands."""
-        return fit_track(self.bands, self.soft.rows[i], self.soft.rises[i], self.dz, min_rise=min_rise,
-                         outlier_mm=self.p.outlier_mm, fit_half_width_mm=self.p.fit_half_width_mm,
-                         min_fraction=min_fraction)
+        rows, rises = self.soft.rows[i], self.soft.rises[i]
+        # fit_track's own first test, here: the fit depends on the bands found only (not on min_rise itself)
+        found = ~np.isnan(rows) & (rises >= min_rise)
+        if np.count_nonzero(found) / len(rows) < min_fraction:
+            return None
+        key = (i, found.tobytes())
+        if key not in self._tracks:
+            self._tracks[key] = fit_track(self.bands, rows, rises, self.dz, min_rise=min_rise,
+                                          outlier_mm=self.p.outlier_mm, fit_half_width_mm=self.p.fit_half_width_mm)
+        return self._tracks[key]
 
 
 @dataclass(frozen=True)
@@ -175,10 +183,12 @@ def _structure(img: npt.NDArray[np.uint8], bands: Bands) -> float:
     """How far the central lines' mean profile rises above its own median, in units of the noise
     left after averaging those lines (scale-free: any gain). A frame of noise alone (probe in air:
     speckle or electronic noise, no interface) scores about 3; tissue with any interface tens."""
-    cols = img[:, bands.first_col:bands.last_col].astype(np.float32)
-    mean_line = cols.mean(axis=1)
-    noise = float(np.std(cols - mean_line[:, None])) / math.sqrt(max(1, cols.shape[1]))
-    rise = float(np.percentile(mean_line, 99.0) - np.median(mean_line))
+    used = img[:, bands.first_col:bands.last_col]
+    cols = used.astype(np.float32)
+    mean_line = row_means_f32(used)
+    cols -= mean_line[:, None]   # in place: each line's deviation from the mean line
+    noise = float(np.std(cols)) / math.sqrt(max(1, cols.shape[1]))
+    rise = float(percentile(mean_line, 99.0) - np.float32(median(mean_line)))  # in float32, as it always was
     return rise / max(noise, 1e-3)
 
 
@@ -199,8 +209,11 @@ def measure_thickness(image_u8: npt.NDArray[np.uint8], axial_spacing_mm: float, 
     except ValueError as exc:
         raise InputError(f"unknown thickness target {target!r} (thigh or phantom)") from exc
     dz, dx = float(axial_spacing_mm), float(lateral_spacing_mm)
-    bands = make_bands(img, dz, dx, central_fraction=p.central_fraction, max_half_width_mm=p.max_half_width_mm,
-                       band_width_mm=p.band_width_mm, smooth_sigma_mm=p.smooth_sigma_mm, echo_floor=p.echo_floor)
+    # the central bands and the septum's wide ones at once: the central ones are part of the wide ones
+    bands, wide = make_band_pair(img, dz, dx, central_fraction=p.central_fraction,
+                                 max_half_width_mm=p.max_half_width_mm, wide_fraction=_WIDE_FRACTION,
+                                 wide_half_width_mm=math.inf, band_width_mm=p.band_width_mm,
+                                 smooth_sigma_mm=p.smooth_sigma_mm, echo_floor=p.echo_floor)
     if bands.coupled_fraction < p.min_coupled_fraction or _structure(img, bands) < p.min_structure:
         return ThicknessEstimate.rejected(Reject.NO_CONTACT)
     lv = levels_of(bands.values)
@@ -210,7 +223,8 @@ def measure_thickness(image_u8: npt.NDArray[np.uint8], axial_spacing_mm: float, 
     ridges = candidates(profile, dz, p.prominence * lv.span, p.gap_mm, p.context_mm)
     skin_row = _skin_row(profile, lv, dz)
 
-    fr = _Frame(profile, ridges, bands, lv, skin_row, dz, p, _follow_soft(bands, ridges, lv, dz, p), img, dx)
+    soft, soft_wide = _follow_soft(bands, wide, ridges, lv, dz, p)
+    fr = _Frame(profile, ridges, bands, lv, skin_row, dz, p, soft, wide, soft_wide)
     deep = _femur(fr) if tgt is Target.THIGH else _phantom_deep(fr)
     if deep is None:
         if tgt is Target.PHANTOM:
@@ -250,16 +264,34 @@ def _validate(image: npt.NDArray[np.uint8], dz: float, dx: float) -> npt.NDArray
     return arr
 
 
-def _follow_soft(bands: Bands, ridges: list[Ridge], lv: Levels, dz: float, p: ThicknessParams) -> Followed:
+def _follow_soft(bands: Bands, wide: Bands, ridges: list[Ridge], lv: Levels, dz: float,
+                 p: ThicknessParams) -> tuple[Followed, Followed | None]:
     """Follow across the bands every ridge that could be a fascia or septum (rising ≥ the septum's minimum
-    over its surroundings); the others stay unfollowed (NaN), which is most of the speckle peaks."""
+    over its surroundings); the others stay unfollowed (NaN), which is most of the speckle peaks. Returns
+    the following over ``bands`` and, when ``bands`` are part of ``wide``, over ``wide`` (else None)."""
     min_rise = p.septum_min_rise * lv.span
     keep = [i for i, r in enumerate(ridges)
             if r.peak - 0.5 * ((r.below if math.isnan(r.above) else r.above)
                                + (r.above if math.isnan(r.below) else r.below)) >= min_rise]
-    sub = follow(bands, [ridges[i].row for i in keep], dz, step_mm=p.track_step_mm, gap_mm=p.gap_mm,
-                 context_mm=p.context_mm, min_rise=0.5 * min_rise)
-    rows = np.full((len(ridges), len(bands.x_mm)), np.nan)
+    seeds = [ridges[i].row for i in keep]
+    kw = {"step_mm": p.track_step_mm, "gap_mm": p.gap_mm, "context_mm": p.context_mm, "min_rise": 0.5 * min_rise}
+    on_wide: Followed | None = None
+    if bands.outer is wide and wide.centre == bands.outer_band + bands.centre:
+        # Following runs band by band outward from the centre line, so on the wide bands it gives the very
+        # result of the central bands in their columns and goes on beyond them: the septum's test (the same
+        # following over the wide bands) reads it from there instead of following again.
+        sub_wide = follow(wide, seeds, dz, **kw)
+        cols = slice(bands.outer_band, bands.outer_band + len(bands.x_mm))
+        sub = Followed(sub_wide.rows[:, cols], sub_wide.rises[:, cols])
+        on_wide = _all_ridges(len(ridges), keep, sub_wide)
+    else:
+        sub = follow(bands, seeds, dz, **kw)
+    return _all_ridges(len(ridges), keep, sub), on_wide
+
+
+def _all_ridges(n_ridges: int, keep: list[int], sub: Followed) -> Followed:
+    """``sub`` (the ridges ``keep``, in order) spread over all ``n_ridges`` ridges, NaN for the others."""
+    rows = np.full((n_ridges, sub.rows.shape[1]), np.nan)
     rises = np.full_like(rows, np.nan)
     rows[keep], rises[keep] = sub.rows, sub.rises
     return Followed(rows, rises)
@@ -418,21 +450,26 @@ def _septum(fr: _Frame, fascia: _Boundary, deep: _Boundary) -> tuple[float | Non
     muscle = window_median(profile, round(fascia.edge_mm / dz) + gap, round(deep.edge_mm / dz) - gap)
     min_rise = p.septum_min_rise * lv.span
     found: list[tuple[Ridge, Track, float]] = []
+    found_index: list[int] = []
     for i, r in enumerate(fr.ridges):
         if not lo <= r.row <= hi or r.peak - muscle < min_rise:
             continue
         t = fr.track(i, 0.5 * min_rise, p.septum_fraction)
         if t is not None:
             found.append((r, t, r.peak - muscle))
+            found_index.append(i)
     if not found:
         return None, None
     # The septum runs across the whole field; the RF's central aponeurosis is a shorter sheet inside the RF:
-    # follow the candidates over nearly the full width, and take the deepest that holds.
-    wide_bands = fr.wide_bands()
-    followed = follow(wide_bands, [f[0].row for f in found], dz, step_mm=p.track_step_mm, gap_mm=p.gap_mm,
-                      context_mm=p.context_mm, min_rise=0.5 * min_rise)
+    # follow the candidates over nearly the full width (done already with the soft-tissue following when
+    # the central bands are part of the wide ones), and take the deepest that holds.
+    if fr.soft_wide is not None:
+        wide_rows = fr.soft_wide.rows[found_index]
+    else:
+        wide_rows = follow(fr.wide, [f[0].row for f in found], dz, step_mm=p.track_step_mm, gap_mm=p.gap_mm,
+                           context_mm=p.context_mm, min_rise=0.5 * min_rise).rows
     held = [f for j, f in enumerate(found)
-            if float(np.mean(~np.isnan(followed.rows[j]))) >= p.septum_fraction]
+            if float(np.mean(~np.isnan(wide_rows[j]))) >= p.septum_fraction]
     if not held:
         return None, None
     found = sorted(held, key=lambda f: -f[0].row)
