@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench fault-matrix clean
+.PHONY: demo test lint bench fault-matrix subjects clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -29,6 +29,10 @@ test: lint
 fault-matrix: $(STAMP)
 	SARCOSCAN_FAULT_MATRIX_JSON=bench/results/fault_matrix.json \
 		$(VENV)/bin/pytest -q -s -m "fault_matrix or not fault_matrix" tests/integration/shared_rig/test_fault_matrix.py
+
+# Drawn subjects near the screening cut-off, each on its own rig (tests/integration/test_subject_scans.py): ~6 min.
+subjects: $(STAMP)
+	$(VENV)/bin/pytest -q -m subjects tests/integration/test_subject_scans.py
 
 bench: $(STAMP)
 	$(PY) -m bench

@@ -102,6 +102,9 @@ class ThicknessParams:
     min_fraction: float = 0.7          # of the bands a fascia / septum must be followed across
     double_line_mm: float = 3.0        # a second line this close below the fascia is the RF epimysium
     double_line_ratio: float = 0.4     # … when it rises at least this fraction of the fascia
+    # a thigh's fascia's muscle-side edge: where its echo has fallen to this fraction of its rise, below the
+    # peak (chosen on subject seeds 0–149: frame SD 0.30 → 0.12 mm against the peak, bias +0.24 → −0.25 mm)
+    fascia_edge_fraction: float = 0.75
     ambiguity_ratio: float = 0.65      # ridges rising this fraction of the brightest rival it (fascia: shallowest)
     septum_min_rise: float = 0.06      # (× span)
     septum_margin_mm: float = 3.0      # the septum lies this far inside the muscle at least
@@ -231,7 +234,8 @@ def measure_thickness(image_u8: npt.NDArray[np.uint8], axial_spacing_mm: float, 
             return ThicknessEstimate.rejected(Reject.NO_BOUNDARIES)
         return ThicknessEstimate.rejected(_why_no_bone(profile, lv, skin_row, dz))
 
-    fascia = _fascia(fr, deep)
+    # a thigh's fascia is a layer: measured from its muscle-side edge; a phantom's top is one interface
+    fascia = _fascia(fr, deep, edge_fraction=p.fascia_edge_fraction if tgt is Target.THIGH else None)
     if isinstance(fascia, Reject):
         return ThicknessEstimate.rejected(fascia, 0.0, None, deep.edge_mm)
     thickness = deep.edge_mm - fascia.edge_mm
@@ -402,10 +406,12 @@ def _why_no_bone(profile: npt.NDArray[np.float32], lv: Levels, skin_row: int, dz
     return Reject.OUT_OF_VIEW if bottom - lv.floor >= 0.5 * (tissue - lv.floor) else Reject.NO_BONE
 
 
-def _fascia(fr: _Frame, deep: _Boundary) -> _Boundary | Reject:
+def _fascia(fr: _Frame, deep: _Boundary, edge_fraction: float | None) -> _Boundary | Reject:
     """The shallowest of the laterally continuous ridges between the skin and the bone (a muscle's worth
     above it) that rival the brightest, with the deeper line of a fascia/epimysium double line;
-    ``ambiguous_fascia`` when a bright (even broken) echo above it could be the fascia instead."""
+    ``ambiguous_fascia`` when a bright (even broken) echo above it could be the fascia instead. The edge is
+    where the echo has fallen to ``edge_fraction`` of its rise below the peak (a layer's muscle side), or the
+    peak itself (None: a single interface, a phantom's top)."""
     p, lv, dz, profile = fr.p, fr.lv, fr.dz, fr.profile
     deep_row = deep.ridge.row
     lo = fr.skin_row + max(1, round(0.3 / dz))  # fat squeezed under the probe can be a fraction of a mm
@@ -437,7 +443,23 @@ def _fascia(fr: _Frame, deep: _Boundary) -> _Boundary | Reject:
         if lo <= r.row < best[0].row - double and r.peak - muscle >= p.ambiguity_ratio * best[2]:
             return Reject.AMBIGUOUS_FASCIA
     r, t, rise = line
-    return _Boundary(ridge=r, track=t, edge_mm=t.depth_mm, rise=rise)
+    edge_mm = t.depth_mm + (_fall_below_mm(profile, r.row, muscle, edge_fraction, dz) if edge_fraction else 0.0)
+    return _Boundary(ridge=r, track=t, edge_mm=edge_mm, rise=rise)
+
+
+def _fall_below_mm(profile: npt.NDArray[np.float32], row: int, base: float, fraction: float, dz: float) -> float:
+    """How far below the peak at ``row`` the echo has fallen to ``fraction`` of its rise over ``base``
+    (mm, interpolated between samples): the muscle-side edge of a layer of finite thickness (the fascia,
+    often a double line), which the convention measures from — its peak lies inside the layer."""
+    peak = float(profile[row])
+    half = base + fraction * (peak - base)
+    for k in range(row + 1, len(profile)):
+        v = float(profile[k])
+        if v <= half:
+            prev = float(profile[k - 1])
+            frac = (prev - half) / (prev - v) if prev > v else 0.0
+            return (k - 1 + frac - row) * dz
+    return 0.0
 
 
 def _septum(fr: _Frame, fascia: _Boundary, deep: _Boundary) -> tuple[float | None, float | None]:
@@ -475,3 +497,4 @@ def _septum(fr: _Frame, fascia: _Boundary, deep: _Boundary) -> tuple[float | Non
     found = sorted(held, key=lambda f: -f[0].row)
     septum_mm = found[0][1].depth_mm
     return septum_mm - fascia.edge_mm, deep.edge_mm - septum_mm
+

@@ -159,7 +159,8 @@ def test_the_screening_carries_site_protocol_and_versions_and_survives_json() ->
     assert sc.protocol_differences[0].startswith("posture: supine") and "sitting" in sc.protocol_differences[0]
     assert any("phantom" in d for d in sc.protocol_differences)
     obj = to_json_object(sc)
-    assert "calibration" not in obj and "rf_mm" not in obj     # null: left out, as every unset optional field
+    assert "rf_mm" not in obj                # an unset optional field is left out …
+    assert obj["calibration"] is None        # … but "uncalibrated" is said (SAY_NULL)
     assert from_json_object(m.Screening, obj) == sc
     # a schema-1 screening line (no indentation fields) still reads
     old = {"criterion": "hida2018_tmt", "cutoff_mm": None, "result": "indeterminate", "text": "…", "citation": "…"}
