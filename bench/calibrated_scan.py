@@ -17,18 +17,16 @@ import argparse
 import sys
 from typing import Any
 
-from bench.common import report, work_folder
+from bench.common import report, rig_and_hosts, work_folder
 from bench.variation import quality
-from sarcoscan.client import Connection, require_hosts, session_for
+from sarcoscan.client import Connection
 from sarcoscan.output import summary_json
-from sarcoscan.procs import Child
 from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
 from shared_schema.node import call
 from sim_devices.launch import RigProcess
 
 DEFAULT_SEEDS = (1000, 1001, 1002)
-HOSTS_START_S = 120.0
 Z_MM = 105.4
 
 
@@ -45,33 +43,18 @@ def _scan(session: Any, conn: Connection, rig: RigProcess) -> dict[str, Any]:
 def run_seed(seed: int) -> dict[str, Any]:
     """Scan, calibrate gravity and ahrs, scan again on a fresh rig of build ``seed``."""
     with work_folder(f"bench-calscan-{seed}-") as tmp:
-        rig = RigProcess(tmp, rig_id=f"calscan{seed}", speed_scale=5.0, extra_args=("--variation", str(seed)))
-        children: list[Child] = []
-        with rig:
-            try:
-                config = tmp / "control-host.toml"
-                config.write_text(f'[control]\ncalibration_file = "{tmp / "calibration.json"}"\n', encoding="utf-8")
-                children.append(Child("imaging", ["imaging-host", "--endpoints", str(rig.endpoints_path),
-                                                  "--records", str(tmp / "scans"), "--phantom", "ham_gelatin"],
-                                      tmp / "logs"))
-                children.append(Child("control", ["control-host", "--endpoints", str(rig.endpoints_path),
-                                                  "--config", str(config)], tmp / "logs"))
-                ep = rig.endpoints
-                conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
-                with session_for(conn) as session:
-                    require_hosts(session, conn, ("control", "imaging"), HOSTS_START_S)
-                    before = _scan(session, conn, rig)
-                    texts = []
-                    for routine in (m.CalibrationRoutine.GRAVITY, m.CalibrationRoutine.AHRS):
-                        ack = call(session, conn.keys.calibrate,
-                                   m.CalibrateRequest(rig_id=ep.rig_id, sender="bench", routine=routine), m.Ack, 180.0)
-                        texts.append(ack.text)
-                        if not ack.ok:
-                            return {"seed": seed, "before": before, "calibration": texts}
-                    after = _scan(session, conn, rig)
-            finally:
-                for c in reversed(children):
-                    c.stop()
+        config = tmp / "control-host.toml"
+        config.write_text(f'[control]\ncalibration_file = "{tmp / "calibration.json"}"\n', encoding="utf-8")
+        with rig_and_hosts(tmp, f"calscan{seed}", ("--variation", str(seed)), config) as (rig, session, conn):
+            before = _scan(session, conn, rig)
+            texts = []
+            for routine in (m.CalibrationRoutine.GRAVITY, m.CalibrationRoutine.AHRS):
+                ack = call(session, conn.keys.calibrate,
+                           m.CalibrateRequest(rig_id=conn.rig_id, sender="bench", routine=routine), m.Ack, 180.0)
+                texts.append(ack.text)
+                if not ack.ok:
+                    return {"seed": seed, "before": before, "calibration": texts}
+            after = _scan(session, conn, rig)
     return {"seed": seed, "before": before, "after": after, "calibration": texts}
 
 

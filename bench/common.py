@@ -78,6 +78,34 @@ def work_folder(prefix: str, keep: bool = False) -> Iterator[Path]:
             shutil.rmtree(work, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def rig_and_hosts(tmp: Path, rig_id: str, rig_args: Sequence[str], control_config: Path | None = None,
+                  hosts_start_s: float = 120.0) -> Iterator[tuple[Any, Any, Any]]:
+    """A simulated rig (``sarcoscan rig`` with ``rig_args``, 5× profile speed, truth log) and both hosts as
+    processes of ours, records under ``tmp/scans``; yields (rig, Zenoh session, connection) once both hosts'
+    tokens are seen. Every process is ended on the way out."""
+    from sarcoscan.client import Connection, require_hosts, session_for
+    from sarcoscan.procs import Child
+    from sim_devices.launch import RigProcess
+
+    rig = RigProcess(tmp, rig_id=rig_id, speed_scale=5.0, extra_args=tuple(rig_args))
+    with rig:
+        children = [Child("imaging", ["imaging-host", "--endpoints", str(rig.endpoints_path), "--records",
+                                      str(tmp / "scans")], tmp / "logs")]
+        try:
+            control = ["control-host", "--endpoints", str(rig.endpoints_path)]
+            children.append(Child("control", control + (["--config", str(control_config)] if control_config else []),
+                                  tmp / "logs"))
+            ep = rig.endpoints
+            conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
+            with session_for(conn) as session:
+                require_hosts(session, conn, ("control", "imaging"), hosts_start_s)
+                yield rig, session, conn
+        finally:
+            for c in reversed(children):
+                c.stop()
+
+
 BENCH_SCAN_ID = "20261212T000000Z-bench0"
 """The scan id of the benches' synthetic messages."""
 

@@ -1,0 +1,108 @@
+"""Force, normal alignment and the screening TMT across drawn subjects, by the truth log.
+
+For each subject seed (≥ 1000: judging seeds, docs/world.md) a rig with ``--subject-seed SEED``
+(nominal build) and both hosts run on loopback, and one thigh scan with the defaults (θ 45°→127°,
+2.5 N, one arc, the mid-thigh screening indentation) and the subject's sex. The truth log gives, over
+the sweep in contact: the true force mean and SD, and the |normal error| p95; and the screening's
+zero-force TMT against the header's ``tmt_uncompressed_mm``. Goals (issue "honest rig", item 4): force
+mean within 0.02 N of F_ref, SD ≤ 0.03 N, normal p95 ≤ 1°.
+
+Usage: ``python -m bench.subjects [--seeds 1000,1001,…]`` (default: 20 seeds from 1000).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import report, rig_and_hosts, work_folder
+from sarcoscan.output import summary_json
+from sarcoscan.scanning import execute_scan
+from shared_schema import messages as m
+from shared_schema.jsonl import read_jsonl
+from sim_devices.truth import read_truth
+
+DEFAULT_SEEDS = tuple(range(1000, 1020))
+F_REF_N = 2.5
+
+
+def sweep_quality(record: Path, truth_log: Path) -> dict[str, Any]:
+    """True force mean/SD (N) and |normal error| p95 (deg) over the sweep's steps in contact."""
+    sweep = [c["stamp_ns"] for c in read_jsonl(record / "control.jsonl") if c["phase"] == "sweep"]
+    if not sweep:
+        return {}
+    t0, t1 = min(sweep) / 1e9, max(sweep) / 1e9
+    rows = [r for r in read_truth(truth_log).steps if t0 <= r["t_s"] <= t1 and r["contact"]]
+    force = [r["force_n"] for r in rows]
+    normal = [abs(r["normal_error_deg"]) for r in rows if r["normal_error_deg"] is not None]
+    return {"force_mean_n": statistics.fmean(force) if force else None,
+            "force_sd_n": statistics.pstdev(force) if len(force) > 1 else None,
+            "normal_p95_deg": float(np.percentile(normal, 95)) if normal else None}
+
+
+def run_seed(seed: int) -> dict[str, Any]:
+    """One thigh scan of subject ``seed`` on a fresh rig; its quality by the truth log."""
+    with (work_folder(f"bench-subject-{seed}-") as tmp,
+          rig_and_hosts(tmp, f"subject{seed}", ("--subject-seed", str(seed))) as (rig, session, conn)):
+        assert rig.truth_log_path is not None
+        drawn = read_truth(rig.truth_log_path).header["subject"]
+        req = m.ScanRequest(rig_id=conn.rig_id, sender="bench", z_mm=(105.4,), target=m.Target.THIGH,
+                            sex=m.Sex(drawn["sex"]))
+        result = execute_scan(session, conn, req)
+        if result is None:
+            return {"seed": seed, "status": "no result"}
+        s = summary_json(result.summary)
+        out = {"seed": seed, "status": s["status"], "sex": drawn["sex"],
+               "stiffness_n_per_mm": drawn["stiffness_n_per_mm"], "fat_mm": drawn["fat_mm"],
+               "truth_tmt_mm": drawn["tmt_uncompressed_mm"],
+               "tmt_0n_mm": (s.get("screening") or {}).get("tmt_0n_mm"),
+               "verdict": (s.get("screening") or {}).get("result")}
+        out.update(sweep_quality(Path(result.record_dir), rig.truth_log_path))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run each subject; print the table, write bench/results/subjects.json."""
+    ap = argparse.ArgumentParser(prog="python -m bench.subjects", description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default=",".join(str(s) for s in DEFAULT_SEEDS), help="comma-separated subject seeds")
+    args = ap.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        print(f"bench.subjects: --seeds must be integers, got {args.seeds!r}", file=sys.stderr)
+        return 2
+    results, rows = [], []
+    for seed in seeds:
+        print(f"bench.subjects: subject {seed}", file=sys.stderr, flush=True)
+        r = run_seed(seed)
+        results.append(r)
+
+        def g(key: str, nd: int, r: dict[str, Any] = r) -> Any:
+            v = r.get(key)
+            return round(v, nd) if isinstance(v, float) else v
+        tmt_err = (r["tmt_0n_mm"] - r["truth_tmt_mm"]) if r.get("tmt_0n_mm") is not None else None
+        rows.append([seed, r.get("status"), g("stiffness_n_per_mm", 2), g("fat_mm", 1), g("force_mean_n", 3),
+                     g("force_sd_n", 3), g("normal_p95_deg", 2), round(tmt_err, 2) if tmt_err is not None else None,
+                     r.get("verdict")])
+    done = [r for r in results if r.get("force_mean_n") is not None]
+    summary = {
+        "n": len(done),
+        "force_mean_within_0_02": sum(abs(r["force_mean_n"] - F_REF_N) <= 0.02 for r in done),
+        "force_sd_within_0_03": sum(r["force_sd_n"] is not None and r["force_sd_n"] <= 0.03 for r in done),
+        "normal_p95_within_1": sum(r["normal_p95_deg"] is not None and r["normal_p95_deg"] <= 1.0 for r in done),
+    }
+    report("subjects", ["subject", "status", "stiffness N/mm", "fat mm", "true force mean N", "true force SD N",
+                        "|normal err| p95 °", "TMT 0 N − truth mm", "verdict"], rows,
+           {"results": results, "summary": summary})
+    print(f"of {summary['n']} subjects: force mean within 0.02 N {summary['force_mean_within_0_02']}, SD ≤ 0.03 N "
+          f"{summary['force_sd_within_0_03']}, normal p95 ≤ 1° {summary['normal_p95_within_1']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
