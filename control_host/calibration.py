@@ -21,7 +21,7 @@ A fit is stored only if it is tight and plausible (:func:`check_gravity_calibrat
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -31,7 +31,7 @@ import numpy.typing as npt
 from control_host.clock import Clock
 from control_host.config import ControlConfig
 from control_host.gravity import AHRS_LEVEL_OFFSET_DEG, STANDARD_GRAVITY_M_S2, GravityModel
-from control_host.rig_io import JointSpeeds, MoveWatch, RigIO, pose_with, watched_move
+from control_host.rig_io import JointSpeeds, Measurements, MoveWatch, RigIO, pose_with, watched_move
 from shared_schema import messages as m
 from shared_schema.config import NonNegative, NonNegativeInt, load_dataclass
 from shared_schema.errors import DeviceTimeoutError, InputError
@@ -162,18 +162,26 @@ def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign:
         samples=tuple((s.alpha_deg, s.t_s, *s.wrench) for s in samples))
 
 
-def _settle(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float, watch: MoveWatch | None) -> None:
-    """Let the probe settle for ``duration_s`` s while reading the rig every loop cycle: each read feeds
-    the drives' master-heartbeat watchdog (a plain sleep of more than a few cycles after a scan has
-    armed it lets the drives fault on 0x8130) and ``watch`` sees every cycle (an EStop acts at once)."""
+def _watched_cycles(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
+                    watch: MoveWatch | None) -> Iterator[Measurements]:
+    """Read the rig every loop cycle for ``duration_s`` s, ``watch`` seeing each cycle's measurements first
+    (an EStop acts at once), and yield them. Each read also feeds the drives' master-heartbeat watchdog: a
+    plain sleep of more than a few cycles after a scan has armed it lets the drives fault on 0x8130."""
     t_end = clock.now_s() + duration_s
     t_next = clock.now_s()
     while clock.now_s() < t_end:
         meas = rig.read()
         if watch is not None:
             watch(meas)
+        yield meas
         t_next += config.period_s
         clock.sleep_until(t_next)
+
+
+def _settle(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float, watch: MoveWatch | None) -> None:
+    """Let the probe settle for ``duration_s`` s, the rig read and watched every cycle meanwhile."""
+    for _ in _watched_cycles(rig, clock, config, duration_s, watch):
+        pass
 
 
 def _average_in_air(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
@@ -187,20 +195,13 @@ def _average_in_air(rig: RigIO, clock: Clock, config: ControlConfig, duration_s:
     mass and the centre of mass unchanged (module docstring)."""
     values: list[tuple[float, ...]] = []
     rolls: list[float] = []
-    t_end = clock.now_s() + duration_s
-    t_next = clock.now_s()
-    while clock.now_s() < t_end:
-        meas = rig.read()
-        if watch is not None:
-            watch(meas)
+    for meas in _watched_cycles(rig, clock, config, duration_s, watch):
         if meas.ft is None or meas.ft_age_s > config.ft_stale_s:
             raise DeviceTimeoutError(f"F/T data stale ({meas.ft_age_s * 1e3:.0f} ms) during calibration")
         if meas.ahrs_roll_deg is None or meas.ahrs_age_s > config.ahrs_stale_s:
             raise DeviceTimeoutError(f"AHRS data stale ({meas.ahrs_age_s * 1e3:.0f} ms) during calibration")
         values.append(tuple(meas.ft))
         rolls.append(meas.ahrs_roll_deg)
-        t_next += config.period_s
-        clock.sleep_until(t_next)
     if not values:
         raise DeviceTimeoutError("no F/T data during calibration")
     mean = np.mean(np.array(values, dtype=np.float64), axis=0)

@@ -107,10 +107,6 @@ def load_calibration(path: str | Path, rig: RigIdentity, rig_id: str) -> Calibra
     return cal
 
 
-def _now_utc() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-
-
 def _set_aside(path: Path, why: str) -> None:
     """Keep a refused file beside the new one (nothing lost): ``<name>.refused-<UTC>.json``."""
     aside = path.with_name(f"{path.stem}.refused-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}{path.suffix}")
@@ -135,8 +131,9 @@ def store_section(path: str | Path, rig: RigIdentity, rig_id: str, name: str,
     if old is not None:
         sections.update(old.sections)
     sections[name] = dict(section)
-    date = _now_utc()
-    cal_id = f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{uuid.uuid4().hex[:8]}"
+    now = time.gmtime()   # one instant for the date and the id
+    date = time.strftime("%Y-%m-%dT%H:%M:%SZ", now)
+    cal_id = f"{time.strftime('%Y%m%dT%H%M%SZ', now)}-{uuid.uuid4().hex[:8]}"
     write_json_atomic(p, {"calibration_version": CALIBRATION_VERSION, "id": cal_id, "date": date, "rig_id": rig_id,
                           "devices": rig.to_json(), "sections": sections})
     return CalibrationFile(path=p, ref=m.CalibrationRef(id=cal_id, date=date), rig_id=rig_id, devices=rig,
