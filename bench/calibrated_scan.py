@@ -17,7 +17,7 @@ import argparse
 import sys
 from typing import Any
 
-from bench.common import report, rig_and_hosts, work_folder
+from bench.common import report, rig_and_hosts, rounded, seed_list, work_folder
 from bench.variation import quality
 from sarcoscan.client import Connection
 from sarcoscan.output import summary_json
@@ -59,25 +59,17 @@ def run_seed(seed: int) -> dict[str, Any]:
 
 
 def _row(seed: int, when: str, q: dict[str, Any]) -> list[Any]:
-    def r(key: str, nd: int) -> Any:
-        v = q.get(key)
-        return round(v, nd) if isinstance(v, float) else v
-    return [seed, when, q.get("status"), r("force_mean_n", 3), r("force_sd_n", 3), r("normal_p95_deg", 2),
-            r("arc_centre_error_mm", 2), r("arc_radius_error_mm", 2)]
+    return [seed, when, q.get("status"), rounded(q, "force_mean_n", 3), rounded(q, "force_sd_n", 3),
+            rounded(q, "normal_p95_deg", 2), rounded(q, "arc_centre_error_mm", 2), rounded(q, "arc_radius_error_mm", 2)]
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run each seed; print the table, write bench/results/calibrated_scan.json."""
     ap = argparse.ArgumentParser(prog="python -m bench.calibrated_scan", description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default=",".join(str(s) for s in DEFAULT_SEEDS), help="comma-separated variation seeds")
+    ap.add_argument("--seeds", type=seed_list, default=list(DEFAULT_SEEDS), help="comma-separated variation seeds")
     args = ap.parse_args(argv)
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        print(f"bench.calibrated_scan: --seeds must be integers, got {args.seeds!r}", file=sys.stderr)
-        return 2
     results, rows = [], []
-    for seed in seeds:
+    for seed in args.seeds:
         print(f"bench.calibrated_scan: variation {seed}", file=sys.stderr, flush=True)
         res = run_seed(seed)
         results.append(res)

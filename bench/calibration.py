@@ -23,7 +23,7 @@ import sys
 import time
 from typing import Any
 
-from bench.common import report, work_folder
+from bench.common import report, seed_list, work_folder
 from control_host.calibration import ahrs_from_gravity_fit, check_gravity_calibration, run_gravity_calibration
 from control_host.clock import MonotonicClock
 from control_host.hardware import open_hardware_rig
@@ -58,6 +58,7 @@ def gravity_on(seed: int) -> dict[str, Any]:
         verdict = f"refused: {exc}"
     true_com = (build["com_lateral_mm"], 0.0, -(build["probe_offset_mm"] / 2 + build["com_axial_offset_mm"]))
     com = cal.com_mm or (math.nan,) * 3
+    ahrs_bias_deg = ahrs_from_gravity_fit(cal).roll_bias_deg
     return {
         "seed": seed, "verdict": verdict, "took_s": took_s,
         "mass_true_kg": build["probe_mass_kg"], "mass_kg": cal.probe_mass_kg,
@@ -68,8 +69,8 @@ def gravity_on(seed: int) -> dict[str, Any]:
         "drift_fit_n_per_min": cal.drift_n_per_min,
         "drift_true_n_per_min": max(abs(v) for v in build["ft"]["drift_force_n_per_min"]),
         "ahrs_bias_true_deg": build["ahrs"]["roll_bias_deg"],
-        "ahrs_bias_deg": ahrs_from_gravity_fit(cal).roll_bias_deg,
-        "ahrs_bias_err_deg": ahrs_from_gravity_fit(cal).roll_bias_deg - build["ahrs"]["roll_bias_deg"],
+        "ahrs_bias_deg": ahrs_bias_deg,
+        "ahrs_bias_err_deg": ahrs_bias_deg - build["ahrs"]["roll_bias_deg"],
         "identity_matches": (dict(identity.drive_serials) == build["serials"]["epos4"]
                              and identity.netft_serial == build["serials"]["netft"]),
     }
@@ -78,16 +79,11 @@ def gravity_on(seed: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Run the gravity routine on each seed's rig; print the table, write bench/results/calibration.json."""
     ap = argparse.ArgumentParser(prog="python -m bench.calibration", description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default=",".join(str(s) for s in DEFAULT_SEEDS),
+    ap.add_argument("--seeds", type=seed_list, default=list(DEFAULT_SEEDS),
                     help="comma-separated variation seeds (≥ 1000 to judge)")
     args = ap.parse_args(argv)
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        print(f"bench.calibration: --seeds must be integers, got {args.seeds!r}", file=sys.stderr)
-        return 2
     rows, results = [], []
-    for seed in seeds:
+    for seed in args.seeds:
         print(f"bench.calibration: variation {seed}", file=sys.stderr, flush=True)
         r = gravity_on(seed)
         results.append(r)

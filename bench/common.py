@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import platform
@@ -42,6 +43,20 @@ def report(name: str, columns: Sequence[str], rows: Sequence[Sequence[Any]],
     }
     path.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return path
+
+
+def seed_list(text: str) -> list[int]:
+    """An argparse ``type``: comma-separated integer seeds ("1000,1001"); a bad one is a usage error (exit 2)."""
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds must be comma-separated integers, got {text!r}") from None
+
+
+def rounded(values: Mapping[str, Any], key: str, digits: int) -> Any:
+    """``values[key]`` rounded to ``digits`` when it is a float, else as it is (None when absent): a table cell."""
+    v = values.get(key)
+    return round(v, digits) if isinstance(v, float) else v
 
 
 def _fmt(v: Any) -> str:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import report, rig_and_hosts, work_folder
+from bench.common import report, rig_and_hosts, rounded, seed_list, work_folder
 from sarcoscan.output import summary_json
 from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
@@ -69,26 +69,17 @@ def run_seed(seed: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """Run each subject; print the table, write bench/results/subjects.json."""
     ap = argparse.ArgumentParser(prog="python -m bench.subjects", description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", default=",".join(str(s) for s in DEFAULT_SEEDS), help="comma-separated subject seeds")
+    ap.add_argument("--seeds", type=seed_list, default=list(DEFAULT_SEEDS), help="comma-separated subject seeds")
     args = ap.parse_args(argv)
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        print(f"bench.subjects: --seeds must be integers, got {args.seeds!r}", file=sys.stderr)
-        return 2
     results, rows = [], []
-    for seed in seeds:
+    for seed in args.seeds:
         print(f"bench.subjects: subject {seed}", file=sys.stderr, flush=True)
         r = run_seed(seed)
         results.append(r)
-
-        def g(key: str, nd: int, r: dict[str, Any] = r) -> Any:
-            v = r.get(key)
-            return round(v, nd) if isinstance(v, float) else v
         tmt_err = (r["tmt_0n_mm"] - r["truth_tmt_mm"]) if r.get("tmt_0n_mm") is not None else None
-        rows.append([seed, r.get("status"), g("stiffness_n_per_mm", 2), g("fat_mm", 1), g("force_mean_n", 3),
-                     g("force_sd_n", 3), g("normal_p95_deg", 2), round(tmt_err, 2) if tmt_err is not None else None,
-                     r.get("verdict")])
+        rows.append([seed, r.get("status"), rounded(r, "stiffness_n_per_mm", 2), rounded(r, "fat_mm", 1),
+                     rounded(r, "force_mean_n", 3), rounded(r, "force_sd_n", 3), rounded(r, "normal_p95_deg", 2),
+                     round(tmt_err, 2) if tmt_err is not None else None, r.get("verdict")])
     done = [r for r in results if r.get("force_mean_n") is not None]
     summary = {
         "n": len(done),
