@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import pytest
 import zenoh
@@ -64,13 +65,15 @@ def test_service_replies_and_errors(pair: tuple[zenoh.Session, zenoh.Session], t
     q = (serve_in_thread if threaded else serve)(a, "test/node/svc", m.ScanAbort, handler)
     try:
         assert wait_for_tokens(b, [], 1.0) == []
+        # until the queryable's declaration has reached the other session: a query before that finds nobody
+        # and fails at once, so this waits by the clock (a loaded machine took longer than 50 quick tries)
         reply = None
-        for _ in range(50):
+        deadline = time.monotonic() + 30.0
+        while reply is None and time.monotonic() < deadline:
             try:
                 reply = call(b, "test/node/svc", m.ScanAbort(rig_id="r", sender="c", reason="hi"), m.Ack, 2.0)
-                break
             except DeviceTimeoutError:
-                continue
+                time.sleep(0.1)
         assert reply is not None and reply.ok and reply.text == "hi"
         with pytest.raises(ServiceError, match="boom"):
             call(b, "test/node/svc", m.ScanAbort(rig_id="r", sender="c", reason="boom"), m.Ack, 2.0)
