@@ -3,10 +3,9 @@
 For each variation seed (≥ 1000) one rig process (``--variation SEED``, truth log on), an imaging
 host and a control host (with a calibration file of its own) run on loopback. The paper scan
 (θ 45°→127°, 2.5 N, Z 105.4 mm, ham phantom) runs uncalibrated; then ``calibrate gravity`` and
-``calibrate ahrs`` run on the same rig and the same scan runs again. Both scans are judged by the
-truth log (``bench.variation.quality``): true force mean and SD over the sweep in contact, |normal
-error| p95, the fitted arc against the phantom. H, the encoder zeros and the camera are not
-calibrated (no routine yet), so what remains after is theirs.
+``calibrate all`` (gravity, ahrs, camera, probe-offset) runs on the same rig and the same scan runs
+again. Both scans are judged by the truth log (``bench.variation.quality``): true force mean and SD
+over the sweep in contact, |normal error| p95, the fitted arc against the phantom, the thickness.
 
 Usage: ``python -m bench.calibrated_scan [--seeds 1000,1001,1002]``.
 """
@@ -48,7 +47,7 @@ def run_seed(seed: int) -> dict[str, Any]:
         with rig_and_hosts(tmp, f"calscan{seed}", ("--variation", str(seed)), config) as (rig, session, conn):
             before = _scan(session, conn, rig)
             texts = []
-            for routine in (m.CalibrationRoutine.GRAVITY, m.CalibrationRoutine.AHRS):
+            for routine in (m.CalibrationRoutine.ALL,):
                 ack = call(session, conn.keys.calibrate,
                            m.CalibrateRequest(rig_id=conn.rig_id, sender="bench", routine=routine), m.Ack, 180.0)
                 texts.append(ack.text)
@@ -60,7 +59,8 @@ def run_seed(seed: int) -> dict[str, Any]:
 
 def _row(seed: int, when: str, q: dict[str, Any]) -> list[Any]:
     return [seed, when, q.get("status"), rounded(q, "force_mean_n", 3), rounded(q, "force_sd_n", 3),
-            rounded(q, "normal_p95_deg", 2), rounded(q, "arc_centre_error_mm", 2), rounded(q, "arc_radius_error_mm", 2)]
+            rounded(q, "normal_p95_deg", 2), rounded(q, "arc_centre_error_mm", 2), rounded(q, "arc_radius_error_mm", 2),
+            rounded(q, "thickness_mean_mm", 2), rounded(q, "true_thickness_mean_mm", 2)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,11 +75,12 @@ def main(argv: list[str] | None = None) -> int:
         results.append(res)
         rows.append(_row(seed, "uncalibrated", res["before"]))
         if "after" in res:
-            rows.append(_row(seed, "gravity + ahrs", res["after"]))
+            rows.append(_row(seed, "calibrate all", res["after"]))
         else:
-            rows.append([seed, "calibration refused", "; ".join(res["calibration"]), None, None, None, None, None])
+            rows.append([seed, "calibration refused", "; ".join(res["calibration"]), *([None] * 7)])
     report("calibrated_scan", ["variation", "calibration", "status", "true force mean N", "true force SD N",
-                               "|normal err| p95 °", "arc centre err mm", "arc radius err mm"], rows,
+                               "|normal err| p95 °", "arc centre err mm", "arc radius err mm", "thickness mean mm",
+                               "true thickness mean mm"], rows,
            {"results": results})
     return 0
 

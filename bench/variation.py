@@ -60,6 +60,8 @@ def quality(summary: dict[str, Any]) -> dict[str, Any]:
         rows = [r for r in truth.steps if t0 <= r["t_s"] <= t1 and r["contact"]]
         force = [r["force_n"] for r in rows]
         normal = [abs(r["normal_error_deg"]) for r in rows if r["normal_error_deg"] is not None]
+        tmt = [r["muscle_thickness_mm"] for r in rows if r.get("muscle_thickness_mm") is not None]
+        out["true_thickness_mean_mm"] = statistics.fmean(tmt) if tmt else None
         out.update(force_mean_n=statistics.fmean(force) if force else None,
                    force_sd_n=statistics.pstdev(force) if len(force) > 1 else None,
                    normal_p95_deg=float(np.percentile(normal, 95)) if normal else None, n_truth=len(rows))

@@ -162,7 +162,7 @@ def fit_gravity(samples: Sequence[WrenchSample], ft_axis: int = 2, ft_axis_sign:
         samples=tuple((s.alpha_deg, s.t_s, *s.wrench) for s in samples))
 
 
-def _watched_cycles(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
+def watched_cycles(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float,
                     watch: MoveWatch | None) -> Iterator[Measurements]:
     """Read the rig every loop cycle for ``duration_s`` s, ``watch`` seeing each cycle's measurements first
     (an EStop acts at once), and yield them. Each read also feeds the drives' master-heartbeat watchdog: a
@@ -180,7 +180,7 @@ def _watched_cycles(rig: RigIO, clock: Clock, config: ControlConfig, duration_s:
 
 def _settle(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float, watch: MoveWatch | None) -> None:
     """Let the probe settle for ``duration_s`` s, the rig read and watched every cycle meanwhile."""
-    for _ in _watched_cycles(rig, clock, config, duration_s, watch):
+    for _ in watched_cycles(rig, clock, config, duration_s, watch):
         pass
 
 
@@ -195,7 +195,7 @@ def _average_in_air(rig: RigIO, clock: Clock, config: ControlConfig, duration_s:
     mass and the centre of mass unchanged (module docstring)."""
     values: list[tuple[float, ...]] = []
     rolls: list[float] = []
-    for meas in _watched_cycles(rig, clock, config, duration_s, watch):
+    for meas in watched_cycles(rig, clock, config, duration_s, watch):
         if meas.ft is None or meas.ft_age_s > config.ft_stale_s:
             raise DeviceTimeoutError(f"F/T data stale ({meas.ft_age_s * 1e3:.0f} ms) during calibration")
         if meas.ahrs_roll_deg is None or meas.ahrs_age_s > config.ahrs_stale_s:

@@ -32,7 +32,7 @@ from shared_schema.errors import ConfigError
 log = logging.getLogger(__name__)
 
 CALIBRATION_VERSION = 1
-KNOWN_SECTIONS = frozenset(r.value for r in m.CalibrationRoutine)
+KNOWN_SECTIONS = frozenset(r.value for r in m.CalibrationRoutine if r is not m.CalibrationRoutine.ALL)
 
 
 class CalibrationFileError(ConfigError):
@@ -116,11 +116,19 @@ def _set_aside(path: Path, why: str) -> None:
 
 def store_section(path: str | Path, rig: RigIdentity, rig_id: str, name: str,
                   section: Mapping[str, Any]) -> CalibrationFile:
-    """Write routine ``name``'s ``section`` into the rig's calibration file, atomically, with a new id
-    and date; the other sections of a valid file for this rig are kept. A file this rig must not use
-    (another rig's, malformed) is set aside first, not overwritten. Returns the file as written."""
-    if name not in KNOWN_SECTIONS:
-        raise ValueError(f"unknown calibration section {name!r}")
+    """Write routine ``name``'s ``section`` into the rig's calibration file (:func:`store_sections`)."""
+    return store_sections(path, rig, rig_id, {name: section})
+
+
+def store_sections(path: str | Path, rig: RigIdentity, rig_id: str,
+                   new: Mapping[str, Mapping[str, Any]]) -> CalibrationFile:
+    """Write the routines' sections ``new`` (name → section) into the rig's calibration file, atomically
+    and together, with a new id and date; the other sections of a valid file for this rig are kept. A
+    file this rig must not use (another rig's, malformed) is set aside first, not overwritten. Returns
+    the file as written."""
+    unknown = sorted(set(new) - KNOWN_SECTIONS)
+    if unknown or not new:
+        raise ValueError(f"unknown calibration sections {unknown}" if unknown else "no section to store")
     p = Path(path)
     sections: dict[str, Mapping[str, Any]] = {}
     try:
@@ -130,7 +138,7 @@ def store_section(path: str | Path, rig: RigIdentity, rig_id: str, name: str,
         old = None
     if old is not None:
         sections.update(old.sections)
-    sections[name] = dict(section)
+    sections.update({name: dict(section) for name, section in new.items()})
     now = time.gmtime()   # one instant for the date and the id
     date = time.strftime("%Y-%m-%dT%H:%M:%SZ", now)
     cal_id = f"{time.strftime('%Y%m%dT%H%M%SZ', now)}-{uuid.uuid4().hex[:8]}"

@@ -26,7 +26,7 @@ import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import zenoh
 
@@ -41,14 +41,25 @@ from control_host.calibration import (
     gravity_from_section,
     run_gravity_calibration,
 )
-from control_host.calibration_file import CalibrationFile, CalibrationFileError, load_calibration, store_section
+from control_host.calibration_file import CalibrationFile, CalibrationFileError, load_calibration, store_sections
+from control_host.camera_calibration import (
+    CAMERA_SECTION,
+    PROBE_OFFSET_SECTION,
+    TARGET_TIMEOUT_S,
+    CameraCalibration,
+    camera_from_section,
+    check_sphere_fit,
+    fit_camera_and_probe_offset,
+    probe_offset_from_section,
+    run_target_poses,
+)
 from control_host.clock import Clock, MonotonicClock
 from control_host.gravity import FeedbackModel, axial_reading_n
 from control_host.host_config import ControlHostConfig
 from control_host.in_air import RETRACTED_TOL_MM
 from control_host.plan_track import PlanLike
 from control_host.planner import PlanMethod, plan_sweep
-from control_host.rig_io import JointSpeeds, Measurements, Move, RigIO, pose_with
+from control_host.rig_io import JointSpeeds, Measurements, Move, MoveWatch, RigIO, pose_with
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from control_host.scan_job import (
     PlannedScan,
@@ -193,7 +204,9 @@ class ControlNode:
     def __init__(self, config: ControlHostConfig, robot: Robot, rig_factory: Callable[[], ClosableRig],
                  clock: Clock | None = None) -> None:
         self.config = config
+        self._nominal_robot = robot    # the description; ``robot`` is it with the calibrated H
         self.robot = robot
+        self.camera_calibration: CameraCalibration | None = None
         self.keys = Keys(config.rig_id)
         self._rig_factory = rig_factory
         self.clock = clock or MonotonicClock(timer_slack_ns=config.control.timer_slack_ns)
@@ -305,26 +318,32 @@ class ControlNode:
         replaced (by a calibration routine) or removed; it is never used."""
         path = self.config.control.calibration_file
         rig = self.rig
-        nominal = gravity_from_section(None, self.robot, "")
+        nominal = gravity_from_section(None, self._nominal_robot, "")
         if path is None or rig is None:
             self.calibration, self.calibration_problem = None, None
             self.gravity, self.ahrs_roll_bias_deg = nominal, 0.0
+            self.robot, self.camera_calibration = self._nominal_robot, None
             return
         try:
             cal = load_calibration(path, rig.identity(), self.config.rig_id)
             where = f"calibration file {path}"
-            gravity = gravity_from_section(cal.section(GRAVITY_SECTION) if cal else None, self.robot, where)
+            gravity = gravity_from_section(cal.section(GRAVITY_SECTION) if cal else None, self._nominal_robot, where)
             ahrs_bias = ahrs_bias_from_section(cal.section(AHRS_SECTION) if cal else None, where)
+            camera = camera_from_section(cal.section(CAMERA_SECTION) if cal else None, where)
+            h_mm = probe_offset_from_section(cal.section(PROBE_OFFSET_SECTION) if cal else None, where)
+            robot = self._nominal_robot if h_mm is None else self._nominal_robot.with_probe_offset(h_mm)
         except (CalibrationFileError, ConfigError) as exc:
             if self.calibration_problem != str(exc):
                 log.error("calibration refused: %s", exc)
             self.calibration, self.calibration_problem = None, str(exc)
             self.gravity, self.ahrs_roll_bias_deg = nominal, 0.0
+            self.robot, self.camera_calibration = self._nominal_robot, None
             return
         if cal is not None and (self.calibration is None or self.calibration.ref != cal.ref):
             log.info("calibration %s of %s (%s)", cal.ref.id, cal.ref.date, ", ".join(sorted(cal.sections)))
         self.calibration, self.calibration_problem = cal, None
         self.gravity, self.ahrs_roll_bias_deg = gravity, ahrs_bias
+        self.robot, self.camera_calibration = robot, camera
 
     def _calibration_refusal(self) -> str | None:
         """Why a scan or the stiffness routine must not run on the configured calibration (None: it may)."""
@@ -625,9 +644,13 @@ class ControlNode:
             return req.given_arcs
         if self._session is None:
             raise InputError("not connected")
+        cam = self.camera_calibration   # the imaging host gets the rig's camera calibration with each request
         fit = call(self._session, self.keys.arcfit,
                    m.ArcFitRequest(rig_id=self.config.rig_id, sender=SENDER, z_mm=z_mm, arcs=req.arcs,
-                                   method=req.fit_method), m.ArcFit, ARCFIT_TIMEOUT_S)
+                                   method=req.fit_method,
+                                   camera_robot_from_camera=cam.robot_from_camera if cam is not None else (),
+                                   camera_focal_scale=cam.focal_scale if cam is not None else 1.0),
+                   m.ArcFit, ARCFIT_TIMEOUT_S)
         return fit.arcs
 
     def _planner(self, method: PlanMethod) -> Planner:
@@ -901,14 +924,7 @@ class ControlNode:
 
             self._loop_running = True
             try:
-                cal = run_gravity_calibration(rig, self.clock, cfg, self.robot, watch=watch)
-                check_gravity_calibration(cal, self.robot)
-                if req.routine is m.CalibrationRoutine.AHRS:
-                    ahrs = ahrs_from_gravity_fit(cal)
-                    check_ahrs_calibration(ahrs)
-                    section, text, name = ahrs.to_section(), ahrs.text(), AHRS_SECTION
-                else:
-                    section, text, name = cal.to_section(), cal.text(), GRAVITY_SECTION
+                sections, texts = self._run_routines(req.routine, rig, watch)
             except CalibrationStopped as exc:
                 self._latch_after(exc.code, "quick-stopped", exc.reason)
                 return self._ack(False, f"calibration stopped: {exc.reason}")
@@ -920,13 +936,62 @@ class ControlNode:
                 return self._ack(False, f"calibration failed: {exc}")
             finally:
                 self._loop_running = False
-            store_section(path, rig.identity(), self.config.rig_id, name, section)
+            store_sections(path, rig.identity(), self.config.rig_id, sections)
             self._take_calibration()   # in use from now on, as read back from the file
             ref = self.calibration.ref if self.calibration is not None else None
-            return self._ack(True, f"{req.routine.value}: {text}; written to {path} as calibration "
+            said = texts[0][1] if len(texts) == 1 else "; ".join(f"{name}: {text}" for name, text in texts)
+            return self._ack(True, f"{req.routine.value}: {said}; written to {path} as calibration "
                                    f"{ref.id if ref else '?'}")
         finally:
             self._busy.release()
+
+    def _run_routines(self, routine: m.CalibrationRoutine, rig: RigIO,
+                      watch: MoveWatch) -> tuple[dict[str, dict[str, Any]], list[tuple[str, str]]]:
+        """Run ``routine`` (``all``: gravity and ahrs from one set of poses, then camera and probe-offset from
+        another, the AHRS bias just measured in use) and check each fit; the sections to store (only when
+        every one passed) and (name, line) for each. CalibrationRejected, CalibrationStopped or DeviceError stop it."""
+        cfg, R = self.config.control, m.CalibrationRoutine
+        nominal = self._nominal_robot
+        sections: dict[str, dict[str, Any]] = {}
+        texts: list[tuple[str, str]] = []
+        ahrs_bias_deg = self.ahrs_roll_bias_deg
+        if routine in (R.GRAVITY, R.AHRS, R.ALL):
+            cal = run_gravity_calibration(rig, self.clock, cfg, nominal, watch=watch)
+            check_gravity_calibration(cal, nominal)
+            if routine is not R.AHRS:
+                sections[GRAVITY_SECTION] = cal.to_section()
+                texts.append((GRAVITY_SECTION, cal.text()))
+            if routine is not R.GRAVITY:
+                ahrs = ahrs_from_gravity_fit(cal)
+                check_ahrs_calibration(ahrs)
+                sections[AHRS_SECTION], ahrs_bias_deg = ahrs.to_section(), ahrs.roll_bias_deg
+                texts.append((AHRS_SECTION, ahrs.text()))
+        if routine in (R.CAMERA, R.PROBE_OFFSET, R.ALL):
+            if not self.signals.snapshot().imaging_alive:
+                raise CalibrationRejected("the imaging host is not running (no liveliness token): it locates the "
+                                          "target")
+            samples = run_target_poses(rig, self.clock, cfg, nominal, self._locate_target, ahrs_bias_deg, watch=watch)
+            fit = fit_camera_and_probe_offset(samples, nominal)
+            check_sphere_fit(fit, nominal)
+            if routine is not R.PROBE_OFFSET:
+                sections[CAMERA_SECTION] = fit.camera.to_section()
+                texts.append((CAMERA_SECTION, fit.camera.text()))
+            if routine is not R.CAMERA:
+                sections[PROBE_OFFSET_SECTION] = fit.probe_offset.to_section()
+                texts.append((PROBE_OFFSET_SECTION, fit.probe_offset.text()))
+        if routine is R.ALL:
+            texts.append(("temporal", "not built, the ultrasound frames' latency is not corrected"))
+        return sections, texts
+
+    def _locate_target(self, expected_mm: tuple[float, float, float]) -> m.TargetFix:
+        """Ask the imaging host where the calibration sphere is (expected at ``expected_mm``, robot mm)."""
+        if self._session is None:
+            raise InputError("not connected")
+        x, y, z = expected_mm
+        return call(self._session, self.keys.target,
+                    m.TargetRequest(rig_id=self.config.rig_id, sender=SENDER, predicted_x_mm=x, predicted_y_mm=y,
+                                    predicted_z_mm=z, radius_mm=self._nominal_robot.target.radius_mm),
+                    m.TargetFix, TARGET_TIMEOUT_S)
 
     def _publish_fault(self, code: str, text: str, scan_id: str = "") -> None:
         self._pub_fault.put(m.Fault(rig_id=self.config.rig_id, sender=SENDER, source="control", code=code,

@@ -46,6 +46,7 @@ from imaging_host.scan_summary import (
 )
 from imaging_host.screening import load_criteria, screen_request
 from imaging_host.surface import extract_surface
+from imaging_host.target import locate_sphere
 from imaging_host.thickness import measure_thickness
 from shared_schema import messages as m
 from shared_schema.errors import ConfigError, DeviceConnectionError, InputError
@@ -153,6 +154,7 @@ class ImagingNode:
         self._pub_fault = d.add(TypedPublisher(s, k.fault))
         d.extend([
             serve_in_thread(s, k.arcfit, m.ArcFitRequest, self._on_arcfit, self.decode_errors, name="arcfit"),
+            serve_in_thread(s, k.target, m.TargetRequest, self._on_target, self.decode_errors, name="target"),
             subscribe(s, k.state, m.ControlState, self._on_state, self.decode_errors),
             subscribe(s, k.scan_status, m.ScanStatus, self._on_status, self.decode_errors),
             s.liveliness().declare_subscriber(k.alive("control"), self._on_control_alive),
@@ -215,6 +217,10 @@ class ImagingNode:
             raise InputError("the camera is not open")
         arcs = parse_arc_count(req.arcs)
         frames = read_frames(self.camera, max(1, req.n_frames or self.config.camera_frames_per_fit))
+        if req.camera_robot_from_camera or req.camera_focal_scale != 1.0:
+            # the rig's camera calibration, sent with the request by the control host that owns the file
+            model = frames[0].camera.calibrated(req.camera_robot_from_camera, req.camera_focal_scale)
+            frames = [dataclasses.replace(f, camera=model) for f in frames]
         surface = extract_surface(frames, req.z_mm, band_mm=req.band_mm or self.config.band_mm)
         result = fit_arcs(surface.points_mm(), arcs=arcs, method=req.method or self.config.fit_method)
         fit = m.ArcFit(rig_id=self.config.rig_id, sender=SENDER, z_mm=req.z_mm, method=str(result.method),
@@ -224,6 +230,20 @@ class ImagingNode:
         self._pub_surface.put(m.SurfaceSlice(rig_id=self.config.rig_id, sender=SENDER, z_mm=req.z_mm,
                                              x_mm=surface.x_mm, y_mm=surface.y_mm))
         return fit
+
+    def _on_target(self, req: m.TargetRequest) -> m.TargetFix:
+        """Where the calibration sphere is, in the camera frame with the factory intrinsics (mm)."""
+        if self.camera is None:
+            raise InputError("the camera is not open")
+        frames = read_frames(self.camera, max(1, req.n_frames or self.config.camera_frames_per_fit))
+        cam = frames[0].camera
+        predicted = np.linalg.solve(cam.matrix(), np.array([req.predicted_x_mm, req.predicted_y_mm,
+                                                             req.predicted_z_mm, 1.0]))[:3]
+        fix = locate_sphere(frames, tuple(float(v) for v in predicted), req.radius_mm, req.search_mm)
+        x, y, z = fix.centre_mm
+        return m.TargetFix(rig_id=self.config.rig_id, sender=SENDER, x_mm=x, y_mm=y, z_mm=z,
+                           residual_mm=fix.residual_mm, n_points=fix.n_points, n_frames=len(frames),
+                           fx_px=cam.fx_px, fy_px=cam.fy_px, cx_px=cam.cx_px, cy_px=cam.cy_px)
 
     def _preview_worker(self) -> None:
         period = 1.0 / self.config.depth_preview_hz

@@ -51,6 +51,11 @@ class Keys:
         return f"sarco/{self.rig}/imaging/arcfit"
 
     @property
+    def target(self) -> str:
+        """Where the calibration sphere is (TargetRequest → TargetFix)."""
+        return f"sarco/{self.rig}/imaging/target"
+
+    @property
     def surface(self) -> str:
         return f"sarco/{self.rig}/imaging/surface"
 

@@ -144,6 +144,9 @@ class CalibrationRoutine(enum.StrEnum):
 
     GRAVITY = "gravity"
     AHRS = "ahrs"
+    CAMERA = "camera"
+    PROBE_OFFSET = "probe-offset"
+    ALL = "all"
 
 
 class Leg(enum.StrEnum):
@@ -216,9 +219,13 @@ class ArcFitRequest(Message):
     method: str = "fast"  # "fast" | "paper"
     n_frames: int = 5
     band_mm: float = 2.0
+    # the rig's camera calibration (the control host's file, docs/calibration.md): the camera-to-robot
+    # transform (16 floats, row-major 4×4, mm) and true / factory focal length; () and 1: the host's own
+    camera_robot_from_camera: tuple[float, ...] = ()
+    camera_focal_scale: float = 1.0
 
     def __post_init__(self) -> None:
-        _require_finite(self, "z_mm", "band_mm")
+        _require_finite(self, "z_mm", "band_mm", "camera_focal_scale")
         # bounded: the arc-fit worker reads this many depth frames before it can answer anyone
         if not 0 <= self.n_frames <= MAX_ARCFIT_FRAMES:
             raise SchemaError(f"ArcFitRequest.n_frames must be 0 (the host's default) to {MAX_ARCFIT_FRAMES}, "
@@ -226,6 +233,61 @@ class ArcFitRequest(Message):
         if not 0.0 <= self.band_mm <= MAX_ARCFIT_BAND_MM:
             raise SchemaError(f"ArcFitRequest.band_mm must be 0 (the host's default) to {MAX_ARCFIT_BAND_MM:g} mm, "
                               f"got {self.band_mm}")
+        check_camera_calibration(self, self.camera_robot_from_camera, self.camera_focal_scale)
+
+
+def check_camera_calibration(obj: object, transform: tuple[float, ...], focal_scale: float) -> None:
+    """SchemaError unless ``transform`` is empty or 16 finite floats, and ``focal_scale`` within ±10 % of 1."""
+    name = type(obj).__name__
+    if len(transform) not in (0, 16) or not all(isinstance(v, float) and math.isfinite(v) for v in transform):
+        raise SchemaError(f"{name}.camera_robot_from_camera must be empty or 16 finite floats (a row-major 4×4)")
+    if not 0.9 <= focal_scale <= 1.1:
+        raise SchemaError(f"{name}.camera_focal_scale must be within 0.9-1.1, got {focal_scale}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TargetRequest(Message):
+    """Ask the imaging host where the calibration sphere is (the camera routine, docs/calibration.md).
+
+    ``predicted_*_mm`` where the control host expects it (robot mm, from the nominal kinematics): the
+    sphere is searched within ``search_mm`` of it in the imaging host's camera model; ``radius_mm`` the
+    sphere's radius; ``n_frames`` depth frames averaged (0: the host's default)."""
+
+    TYPE: ClassVar[str] = "TargetRequest"
+    predicted_x_mm: float
+    predicted_y_mm: float
+    predicted_z_mm: float
+    radius_mm: float
+    search_mm: float = 40.0
+    n_frames: int = 10
+
+    def __post_init__(self) -> None:
+        _require_finite(self, "predicted_x_mm", "predicted_y_mm", "predicted_z_mm", "radius_mm", "search_mm")
+        if not 0 <= self.n_frames <= MAX_ARCFIT_FRAMES:
+            raise SchemaError(f"TargetRequest.n_frames must be 0 to {MAX_ARCFIT_FRAMES}, got {self.n_frames}")
+        if not 1.0 <= self.radius_mm <= 50.0:
+            raise SchemaError(f"TargetRequest.radius_mm must be 1-50 mm, got {self.radius_mm}")
+        if not 5.0 <= self.search_mm <= 100.0:
+            raise SchemaError(f"TargetRequest.search_mm must be 5-100 mm, got {self.search_mm}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TargetFix(Message):
+    """The sphere's centre in the camera frame as the camera reports it (mm: back-projected with the
+    frames' factory intrinsics ``fx_px``… — no pose, no calibration applied), the RMS distance of its
+    surface points from the fitted sphere (mm) and how many points and frames it rests on."""
+
+    TYPE: ClassVar[str] = "TargetFix"
+    x_mm: float
+    y_mm: float
+    z_mm: float
+    residual_mm: float
+    n_points: int
+    n_frames: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
 
 
 MAX_ARCFIT_FRAMES = 90

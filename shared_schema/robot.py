@@ -167,6 +167,31 @@ class AhrsSpec:
 
 
 @dataclass(frozen=True)
+class TargetSpec:
+    """The calibration sphere on the probe holder (docs/calibration.md, ``camera``).
+
+    A matte sphere of ``radius_mm`` on a post of the probe clip: its centre sits ``behind_face_mm``
+    from the probe face along the probe axis (towards O') and ``z_offset_mm`` along robot Z from the
+    scan plane, out of the arc fit's band and clear of the skin when the probe presses.
+    """
+
+    radius_mm: Positive = 8.0
+    behind_face_mm: float = 20.0
+    z_offset_mm: float = -30.0
+
+    def centre_mm(self, z_mm: float, theta_deg: float, r_mm: float, axis_deg: float,
+                  probe_offset_mm: float) -> tuple[float, float, float]:
+        """The sphere's centre (robot mm) for the joints ``z_mm``, ``theta_deg``, ``r_mm``, the probe
+        axis angle ``axis_deg`` (θ + ψ, deg) and H ``probe_offset_mm``: O' = (r + H)·(cos θ, sin θ),
+        the face P = O' − H·u(axis) (paper Eq. 3), the centre ``behind_face_mm`` back from P along u."""
+        t, a = math.radians(theta_deg), math.radians(axis_deg)
+        along = probe_offset_mm - self.behind_face_mm   # from O' towards the face
+        x = (r_mm + probe_offset_mm) * math.cos(t) - along * math.cos(a)
+        y = (r_mm + probe_offset_mm) * math.sin(t) - along * math.sin(a)
+        return x, y, z_mm + self.z_offset_mm
+
+
+@dataclass(frozen=True)
 class Robot:
     """The whole rig description."""
 
@@ -180,6 +205,7 @@ class Robot:
     can: CanSpec
     netft: NetFtSpec
     ahrs: AhrsSpec
+    target: TargetSpec = TargetSpec()
     source: str = field(default="", compare=False)
 
     def joint(self, name: str) -> JointSpec:
@@ -206,6 +232,7 @@ class _RobotFile:
     can: CanSpec
     netft: NetFtSpec
     ahrs: AhrsSpec
+    calibration_target: TargetSpec = TargetSpec()
     name: str = "rig"
 
 
@@ -231,7 +258,7 @@ def robot_from_mapping(data: Mapping[str, Any], source: str = "<mapping>") -> Ro
         joints[name] = spec
     return load_dataclass(Robot, layout.geometry, source, prefix="geometry.", name=layout.name, joints=joints,
                           camera=layout.camera, can=layout.can, netft=layout.netft, ahrs=layout.ahrs,
-                          source=source)
+                          target=layout.calibration_target, source=source)
 
 
 def load_robot(path: str | Path | None = None) -> Robot:

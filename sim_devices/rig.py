@@ -189,7 +189,8 @@ class Rig:
                                  on_frame=FrameTruthWriter(self.truth.push_line, self.world.phantom, o.imaging_depth_mm)
                                  if self.truth is not None else None)
         self.igtl.start()
-        self.astra = AstraEmulator(o.robot, self.world.phantom, self.session, o.rig_id, fps=o.astra_fps, build=b)
+        self.astra = AstraEmulator(o.robot, self.world.phantom, self.session, o.rig_id, fps=o.astra_fps, build=b,
+                                   target=self.world.target_centre_mm)
         self.astra.start()
         self._decls.add(self.session.declare_queryable(self.keys.sim_fault, self._on_fault_query))
         listen = tuple(listen_endpoints(self.session))

@@ -88,6 +88,15 @@ class CameraModel:
                            fx_px=fx_px, fy_px=fy_px, cx_px=cx_px, cy_px=cy_px,
                            robot_from_camera=self.robot_from_camera)
 
+    def calibrated(self, robot_from_camera: Sequence[float], focal_scale: float) -> CameraModel:
+        """This camera as a calibration measured it: ``robot_from_camera`` (16 floats, row-major 4×4,
+        mm; empty: this model's) and the true focal length as ``focal_scale`` × the reported one."""
+        transform = (self.robot_from_camera if not robot_from_camera
+                     else as_matrix4(np.asarray(robot_from_camera, dtype=np.float64).reshape(4, 4), "calibration"))
+        return CameraModel(width_px=self.width_px, height_px=self.height_px, fx_px=self.fx_px * focal_scale,
+                           fy_px=self.fy_px * focal_scale, cx_px=self.cx_px, cy_px=self.cy_px,
+                           robot_from_camera=transform)
+
     def matrix(self) -> npt.NDArray[np.float64]:
         """``robot_from_camera`` as a 4×4 float64 array (mm)."""
         return np.array(self.robot_from_camera, dtype=np.float64)

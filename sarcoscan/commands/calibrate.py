@@ -22,7 +22,10 @@ TIMEOUT_S = 180.0
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("routine", choices=[r.value for r in m.CalibrationRoutine],
                    help="gravity: probe mass, centre of mass and the six F/T biases; ahrs: the AHRS roll bias "
-                        "against the weight's direction (both: probe in air at 8 poses, about 22 s)")
+                        "against the weight's direction (both: probe in air at 8 poses, about 22 s); camera: the "
+                        "depth camera's pose and focal length, probe-offset: H (both: the sphere on the probe "
+                        "clip at 12 poses, located by the imaging host); all: each in turn, written only if "
+                        "every one passed")
     add_connection_arguments(p)
     p.add_argument("--json", action="store_true",
                    help='print {"ok": …, "text": …} (the control host\'s answer) on stdout, whatever the outcome')

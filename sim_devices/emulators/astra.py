@@ -2,8 +2,10 @@
 
 Scene: the phantom as its cross-section extruded over its length (side surface plus the two flat
 end faces) resting on a table, the plane ``y = phantom.floor_y_mm`` that fills the rest of the
-view. The robot's own frame and the probe are not rendered (they sit beside the cut plane the
-imaging host uses, and a real rig masks them out too).
+view, and the calibration sphere on the probe clip (``[calibration_target]`` of the robot
+description, where the world's true joints and H put it), drawn over each frame. The robot's own
+frame and the probe are not rendered (they sit beside the cut plane the imaging host uses, and a
+real rig masks them out too).
 
 Pixels: pinhole intrinsics and pose of the camera *as built* (``Build.true_camera``: the
 description's pose moved by the drawn error, the focal length off by the drawn scale; the
@@ -39,7 +41,7 @@ import zenoh
 from shared_schema.codec import encode
 from shared_schema.keys import Keys
 from shared_schema.messages import CameraInfo, DepthFrame
-from shared_schema.robot import Robot
+from shared_schema.robot import CameraSpec, Robot
 from shared_schema.threads import Service, Workers, background_realtime
 from shared_schema.transport import ENCODING
 from sim_devices.world.build import Build
@@ -188,6 +190,41 @@ class DepthNoise:
         return out
 
 
+def draw_sphere(depth: DepthImage, camera: CameraSpec, centre_mm: tuple[float, float, float], radius_mm: float,
+                rng: np.random.Generator | None, error: StructuredLightError | None = None) -> int:
+    """Draw a sphere (robot mm) into ``depth`` (uint16 mm, in place) where it is nearer than the scene,
+    as ``camera`` (the camera as built: true pose and focal length) sees it, with the axial noise of
+    a fresh frame (``rng``; None: none) and the unit's static bias field; the pixels drawn."""
+    rot = np.asarray(camera.rotation, dtype=np.float64)        # columns: camera axes in robot coordinates
+    c = rot.T @ (np.asarray(centre_mm, dtype=np.float64) - np.asarray(camera.position_mm, dtype=np.float64))
+    if not c[2] > radius_mm:
+        return 0
+    # the sphere's image lies within f·R/(z − R) px of its centre's projection
+    u0, v0 = camera.fx_px * c[0] / c[2] + camera.cx_px, camera.fy_px * c[1] / c[2] + camera.cy_px
+    reach = max(camera.fx_px, camera.fy_px) * radius_mm / (c[2] - radius_mm) + 2.0
+    cols = slice(max(0, int(u0 - reach)), min(camera.width_px, int(u0 + reach) + 2))
+    rows = slice(max(0, int(v0 - reach)), min(camera.height_px, int(v0 + reach) + 2))
+    if cols.start >= cols.stop or rows.start >= rows.stop:
+        return 0
+    uu, vv = np.meshgrid((np.arange(cols.start, cols.stop) - camera.cx_px) / camera.fx_px,
+                         (np.arange(rows.start, rows.stop) - camera.cy_px) / camera.fy_px)
+    # ray t·(u, v, 1): |t·d − c|² = R²; t is the camera-frame depth since d_z = 1
+    dd = uu * uu + vv * vv + 1.0
+    dc = uu * c[0] + vv * c[1] + c[2]
+    disc = dc * dc - dd * (float(c @ c) - radius_mm * radius_mm)
+    hit = disc > 0.0
+    t = (dc - np.sqrt(np.where(hit, disc, 0.0))) / dd
+    if error is not None:
+        t = t + error.bias_at_mm(t, rows, cols)
+    if rng is not None:
+        t = t + rng.standard_normal(t.shape) * sigma_z_mm(t)
+    window = depth[rows, cols]
+    scene = window.astype(np.float64)
+    nearer = hit & ((scene == 0) | (t < scene)) & (t >= camera.min_range_mm) & (t <= camera.max_range_mm)
+    window[nearer] = np.rint(t[nearer]).astype(np.uint16)
+    return int(nearer.sum())
+
+
 def render_depth_mm(robot: Robot, phantom: Phantom, rng: np.random.Generator | None = None,
                     noise: bool = True, error: StructuredLightError | None = None) -> DepthImage:
     """One 640×480 depth frame (uint16 mm, 0 = no data) of ``phantom`` seen by ``robot.camera``.
@@ -223,7 +260,8 @@ class AstraEmulator(Service):
     """Publishes depth frames of the current scene on ``Keys(rig).sim_depth`` at ``fps``."""
 
     def __init__(self, robot: Robot, scene: Callable[[], Phantom], session: zenoh.Session, rig_id: str,
-                 fps: float = DEFAULT_FPS, seed: int | None = None, build: Build | None = None) -> None:
+                 fps: float = DEFAULT_FPS, seed: int | None = None, build: Build | None = None,
+                 target: Callable[[], tuple[float, float, float]] | None = None) -> None:
         if not fps > 0.0:
             raise ValueError(f"fps must be > 0, got {fps}")
         super().__init__("astra")
@@ -233,6 +271,7 @@ class AstraEmulator(Service):
         self._error = (None if build is None
                        else StructuredLightError(build.depth, robot.camera.width_px, robot.camera.height_px))
         self.scene = scene
+        self.target = target   # where the calibration sphere is now (robot mm), None: not drawn
         self.session = session
         self.keys = Keys(rig_id)
         self.rig_id = rig_id
@@ -321,8 +360,12 @@ class AstraEmulator(Service):
             return
         noise = self._refresh()
         cam = self.robot.camera
+        depth = noise.frame(self._rng)
+        if self.target is not None:
+            draw_sphere(depth, self._true_robot.camera, self.target(), self.robot.target.radius_mm, self._rng,
+                        self._error)
         frame = DepthFrame(rig_id=self.rig_id, sender=SENDER, seq=self.frames_published, stamp_ns=stamp_ns,
-                           frame_seq=self.frames_published, depth_mm=noise.frame(self._rng),
+                           frame_seq=self.frames_published, depth_mm=depth,
                            fx_px=cam.fx_px, fy_px=cam.fy_px, cx_px=cam.cx_px, cy_px=cam.cy_px)
         pub_depth.put(encode(frame))
         self.frames_published += 1

@@ -168,6 +168,13 @@ class World:
             snap, phantom = self._snapshot, self._phantom
         return snap, PhantomScene(phantom, snap.z_mm, snap.probe_x_mm, snap.probe_y_mm, snap.probe_axis_deg)
 
+    def target_centre_mm(self) -> tuple[float, float, float]:
+        """Where the calibration sphere on the probe clip is now (robot mm): the true joints after the
+        ψ cable and the true H (the build's), so a routine that locates it sees the rig as built."""
+        snap = self.snapshot()
+        return self.robot.target.centre_mm(snap.z_mm, snap.theta_deg, snap.r_mm, snap.theta_deg + snap.psi_deg,
+                                           self.robot.probe_offset_mm)
+
     def beam_profiles(self, n_lines: int, aperture_mm: float, depth_mm: float) -> tuple[BeamProfile, ...]:
         """Segments along ``n_lines`` scan lines across ``aperture_mm`` down to ``depth_mm``, now (mm)."""
         return self.scan_scene()[1].beam_profiles(n_lines, aperture_mm, depth_mm)

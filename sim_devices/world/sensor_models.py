@@ -141,6 +141,14 @@ class StructuredLightError:
         scale = self.depth.bias_sigma_at_500_mm * (depth_mm / DEPTH_REF_MM) ** 2
         return np.asarray(self.unit_field * scale, dtype=np.float64)
 
+    def bias_at_mm(self, depth_mm: FloatImage, rows: slice, cols: slice) -> FloatImage:
+        """The static depth bias (mm) of the pixels ``[rows, cols]`` at these depths (mm): the window's part
+        of :meth:`bias_mm`, for an object drawn over a render (the calibration sphere)."""
+        if self.unit_field is None:
+            return np.zeros_like(depth_mm)
+        scale = self.depth.bias_sigma_at_500_mm * (depth_mm / DEPTH_REF_MM) ** 2
+        return np.asarray(self.unit_field[rows, cols] * scale, dtype=np.float64)
+
     def shadow(self, depth_mm: FloatImage, fx_px: float) -> npt.NDArray[np.bool_]:
         """Pixels the projector cannot light (True), from the clean depth (mm, NaN = no surface).
 

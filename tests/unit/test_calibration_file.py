@@ -68,7 +68,7 @@ def test_a_file_for_another_rig_id_is_refused(tmp_path: Path) -> None:
     ('{"gravity": {"probe_mass_kg": 0.15}}', "calibration_version None"),      # no version: not this format
     (json.dumps({"calibration_version": 99}), "calibration_version 99"),
     (json.dumps({"calibration_version": 1, "id": "x", "date": "d", "rig_id": "rig0", "devices": RIG.to_json(),
-                 "sections": {"camera": {}}}), "unknown sections"),
+                 "sections": {"flux_capacitor": {}}}), "unknown sections"),
     (json.dumps({"calibration_version": 1, "id": "x", "date": "d", "rig_id": "rig0",
                  "devices": {"drive_serials": {"z": "one"}, "netft_serial": "FT1"}, "sections": {}}),
      "drive_serials"),
