@@ -2,7 +2,7 @@
 process (tests/integration/shared_rig/test_fuzz_hosts.py).
 
 Generating payloads costs 3.6 ms each on a quiet core and about 8 ms next to an idle rig and its
-hosts (the 6000 of ``make test``, 500 warm-up + 500 measured a key: about 50 s), too long to spend inside
+hosts (the 7000 of ``make test``, 500 warm-up + 500 measured a key: about 50 s), too long to spend inside
 the fuzz test. So the shared-rig package starts this module as a child at the lowest CPU priority
 (``nice 19``) when its first test starts: it takes the CPU the real-time rig and hosts leave over
 while the tests before the fuzz test run, and the fuzz test loads the result. Each payload is kept
@@ -59,6 +59,8 @@ def targets(keys: Keys) -> list[Target]:
         Target("stiffness", keys.stiffness, m.StiffnessRequest(**me), query=True),
         Target("abort", keys.scan_abort, m.ScanAbort(**me, scan_id="fuzz"), query=True),
         Target("arcfit", keys.arcfit, m.ArcFitRequest(**me, z_mm=100.0), query=True),
+        Target("target", keys.target, m.TargetRequest(**me, predicted_x_mm=0.0, predicted_y_mm=80.0,
+                                                      predicted_z_mm=-30.0, radius_mm=8.0), query=True),
         Target("state", keys.state, state, query=False),
         Target("status", keys.scan_status, m.ScanStatus(**me, scan_id="fuzz", phase=m.ScanPhase.SWEEP,
                                                         progress=0.5, slice_index=0, contact_force_n=0.2),

@@ -22,6 +22,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from control_host.camera_calibration import workspace_error_mm
+from imaging_host.record import read_record
 from shared_schema import messages as m
 from shared_schema.jsonl import read_jsonl
 from shared_schema.keys import Keys
@@ -75,7 +76,8 @@ def test_a_bias_step_during_calibrate_all_is_refused_and_nothing_is_written(buil
     finally:
         built.rig_fault("clear")
     assert proc.returncode == 1, proc.stdout + proc.stderr[-2000:]
-    assert "calibrate:" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    # refused by the fit's own residual (a 1 N step in air trips no supervisor limit), in one line
+    assert "do not fit one mass and bias" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not built.calibration_file.exists()
     built.reset()
 
@@ -118,12 +120,18 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     assert workspace_error_mm(fitted, true) < 0.5         # … the calibration is not
     assert np.degrees(Rotation.from_matrix(fitted[:3, :3] @ true[:3, :3].T).magnitude()) < 0.3
 
-    proc = built.cli("scan", "--z", str(Z_MM), "--target", "phantom", "--json", timeout_s=400.0)
+    # the paper's scan: its sweep (no screening indentation, which the paper has not)
+    proc = built.cli("scan", "--z", str(Z_MM), "--target", "phantom", "--no-screening", "--json", timeout_s=400.0)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary: dict[str, Any] = json.loads(proc.stdout)
     assert summary["status"] == "complete", summary["reason"]
-    assert summary["calibration"] == {"id": cal["id"], "date": cal["date"]}
-    stamps = [c["stamp_ns"] for c in read_jsonl(Path(summary["files"]["record"]) / "control.jsonl")
+    ref = {"id": cal["id"], "date": cal["date"]}
+    assert summary["calibration"] == ref     # taken at the scan, without a restart: summary, record, scan.json
+    record = Path(summary["files"]["record"])
+    assert json.loads((record / "scan.json").read_text(encoding="utf-8"))["calibration"] == ref
+    header = read_record(str(record)).header.calibration
+    assert header is not None and (header.id, header.date) == (ref["id"], ref["date"])
+    stamps = [c["stamp_ns"] for c in read_jsonl(record / "control.jsonl")
               if c["phase"] == "sweep"]
     rows = [r for r in built.truth(min(stamps) / 1e9, max(stamps) / 1e9) if r["contact"]]
     assert len(rows) > 100

@@ -43,7 +43,8 @@ from tests.fuzz.payloads import payloads
 GENERATION_S_PER_PAYLOAD = 0.02
 """Budget for the background generation (measured: 3.6 ms a payload on a quiet core, about 8 ms next
 to an idle rig), generous for a loaded machine."""
-pytestmark = pytest.mark.timeout(int(900 + 6 * (WARM_UP_PER_KEY + EXAMPLES_PER_KEY) * (1 / 200 + 0.02)))
+N_TARGETS = len(targets(Keys()))
+pytestmark = pytest.mark.timeout(int(900 + N_TARGETS * (WARM_UP_PER_KEY + EXAMPLES_PER_KEY) * (1 / 200 + 0.02)))
 
 SEND_RATE_HZ = 200.0
 """Hostile messages per second on one key: content, not volume, is what this test is about (a flood
@@ -190,7 +191,8 @@ def test_hostile_messages_on_every_key_leave_the_hosts_up_and_the_scans_complete
         system: System, client: tuple[zenoh.Session, Keys], fuzz_batches: BackgroundBatches) -> None:
     session, keys = client
     t0 = time.monotonic()
-    by_name = fuzz_batches.result(timeout_s=120.0 + GENERATION_S_PER_PAYLOAD * 6 * (WARM_UP_PER_KEY + EXAMPLES_PER_KEY))
+    by_name = fuzz_batches.result(
+        timeout_s=120.0 + GENERATION_S_PER_PAYLOAD * N_TARGETS * (WARM_UP_PER_KEY + EXAMPLES_PER_KEY))
     generated_ = [(target, by_name[target.name]) for target in targets(keys)]
     print(f"payloads generated (waited {time.monotonic() - t0:.1f} s)", flush=True)
     tallies: dict[str, Counter[str]] = {target.name: Counter() for target, _ in generated_}
