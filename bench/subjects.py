@@ -45,14 +45,15 @@ def sweep_quality(record: Path, truth_log: Path) -> dict[str, Any]:
             "normal_p95_deg": float(np.percentile(normal, 95)) if normal else None}
 
 
-def run_seed(seed: int) -> dict[str, Any]:
-    """One thigh scan of subject ``seed`` on a fresh rig; its quality by the truth log."""
+def run_seed(seed: int, arcs: str = "1") -> dict[str, Any]:
+    """One thigh scan of subject ``seed`` on a fresh rig (``arcs`` per slice: "N" or "auto"); its quality
+    by the truth log."""
     with (work_folder(f"bench-subject-{seed}-") as tmp,
           rig_and_hosts(tmp, f"subject{seed}", ("--subject-seed", str(seed))) as (rig, session, conn)):
         assert rig.truth_log_path is not None
         drawn = read_truth(rig.truth_log_path).header["subject"]
         req = m.ScanRequest(rig_id=conn.rig_id, sender="bench", z_mm=(105.4,), target=m.Target.THIGH,
-                            sex=m.Sex(drawn["sex"]))
+                            sex=m.Sex(drawn["sex"]), arcs=arcs)
         result = execute_scan(session, conn, req)
         if result is None:
             return {"seed": seed, "status": "no result"}
@@ -70,11 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     """Run each subject; print the table, write bench/results/subjects.json."""
     ap = argparse.ArgumentParser(prog="python -m bench.subjects", description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=seed_list, default=list(DEFAULT_SEEDS), help="comma-separated subject seeds")
+    ap.add_argument("--arcs", default="1", help='arcs per slice: "N" or "auto" (default 1, the scan\'s default)')
     args = ap.parse_args(argv)
     results, rows = [], []
     for seed in args.seeds:
         print(f"bench.subjects: subject {seed}", file=sys.stderr, flush=True)
-        r = run_seed(seed)
+        r = run_seed(seed, args.arcs)
         results.append(r)
         tmt_err = (r["tmt_0n_mm"] - r["truth_tmt_mm"]) if r.get("tmt_0n_mm") is not None else None
         rows.append([seed, r.get("status"), rounded(r, "stiffness_n_per_mm", 2), rounded(r, "fat_mm", 1),

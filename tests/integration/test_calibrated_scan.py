@@ -76,8 +76,9 @@ def test_a_bias_step_during_calibrate_all_is_refused_and_nothing_is_written(buil
     finally:
         built.rig_fault("clear")
     assert proc.returncode == 1, proc.stdout + proc.stderr[-2000:]
-    # refused by the fit's own residual (a 1 N step in air trips no supervisor limit), in one line
-    assert "do not fit one mass and bias" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    # refused by the fit's bounds (a 1 N step in air trips no supervisor limit; which bound depends on the
+    # orientation the step comes at: the residual, or the mass the step fakes), in one line
+    assert "calibration rejected" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not built.calibration_file.exists()
     built.reset()
 

@@ -452,3 +452,24 @@ def test_the_ahrs_calibration_finds_the_bias_and_the_feedback_takes_it_out(tmp_p
         assert h.node.ahrs_roll_bias_deg == pytest.approx(0.7, abs=0.02)
     finally:
         h.stop()
+
+
+@pytest.mark.timeout(60)
+def test_calibrate_all_writes_nothing_when_one_routine_cannot_run(tmp_path: Path) -> None:
+    # no imaging host to locate the sphere: gravity and ahrs pass, camera cannot run, so nothing is written
+    cal_file = tmp_path / "calibration.json"
+    plant = NodePlant(ManualClock(), params=PlantParams(ahrs_bias_deg=0.7))
+    h = Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
+                                                   control=ControlConfig(calibration_file=str(cal_file))))
+    try:
+        h.node.signals.set_imaging_alive(False)   # its liveliness token gone
+        done = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test", routine=m.CalibrationRoutine.ALL))
+        assert not done.ok and "imaging host is not running" in done.text, done.text
+        assert not cal_file.exists()
+        assert h.node.interlock.reason is None          # refused, not a fault: the rig is whole, r retracted
+        assert h.plant.read().joints is not None and h.plant.read().joints.r_mm == pytest.approx(60.0, abs=0.5)
+        alone = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test",
+                                                        routine=m.CalibrationRoutine.PROBE_OFFSET))
+        assert not alone.ok and "imaging host is not running" in alone.text and not cal_file.exists()
+    finally:
+        h.stop()
