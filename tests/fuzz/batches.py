@@ -33,8 +33,8 @@ from tests.fuzz.payloads import payloads
 EXAMPLES_PER_KEY = int(os.environ.get("SARCOSCAN_FUZZ_EXAMPLES", "300"))
 """Payloads sent to each key in the measured round (the bench: 16 667, 10⁵ in all)."""
 WARM_UP_PER_KEY = 300
-"""Payloads sent to each key, while scans run, before the fuzz test's memory baseline is taken: with
-the measured round 600 a key in ``make test``."""
+"""Payloads sent to each key, while scans run, before the fuzz test's memory baseline is taken (with the
+measured round, 600 a key in ``make test``)."""
 
 
 @dataclass(frozen=True)
