@@ -20,12 +20,10 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 # Unit and contract tests are CPU-bound and independent: one worker per core. Integration and
-# system tests run real rigs and hosts on two workers: the shared rig's package on one (its tests are
-# most of the time), every other module's own rig beside it (tests/conftest.py, xdist groups). Their
-# quality margins are meant to hold on a loaded machine; two rigs at once is such a machine.
+# system tests run real rigs and hosts, one rig at a time (two would compete for the cores).
 test: lint
 	$(VENV)/bin/pytest -q -n auto tests/unit tests/contract
-	$(VENV)/bin/pytest -q -n 2 --dist loadgroup tests/integration tests/system
+	$(VENV)/bin/pytest -q tests/integration tests/system
 
 # The full fault x phase cross product (docs/safety.md, "Fault matrix"): about 100 short scans, 20 min.
 fault-matrix: $(STAMP)

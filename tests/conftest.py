@@ -36,18 +36,6 @@ from shared_schema.transport import close_session, listen_endpoints, make_config
 from sim_devices.faults import FaultName, parse_fault
 from sim_devices.launch import RigProcess
 
-
-def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """One xdist group per set of rigs a test shares (``make test`` runs the integration and system tests
-    with ``-n 2 --dist loadgroup``): the shared-rig package is one group — its package-scoped rig and hosts
-    are started once, on one worker — and every other module its own, so a module's rig is not started
-    twice. The shared rig's tests take the longest by far; the other modules run beside them."""
-    for item in items:
-        parts = Path(str(item.path)).parts
-        group = "shared_rig" if "shared_rig" in parts else item.nodeid.split("::", 1)[0]
-        item.add_marker(pytest.mark.xdist_group(group))
-
-
 CLI_TIMEOUT_S = 240.0
 RIG_SPEED_SCALE = 5.0
 """The test rigs' drives run their profile moves 5× faster (velocity and acceleration limits): the
