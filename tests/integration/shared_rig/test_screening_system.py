@@ -32,7 +32,8 @@ def _uncompressed_truth_mm(rows: list[dict[str, Any]]) -> float:
 
 
 def test_scan_records_the_indentation_and_its_zero_force_tmt_is_the_truth_s(system: System) -> None:
-    proc = system.cli("scan", "--z", "105.4", "--theta", "70:110", "--mid-thigh-z", "105.4", "--target", "phantom",
+    # a short sweep: what is checked is the indentation that follows it
+    proc = system.cli("scan", "--z", "105.4", "--theta", "80:100", "--mid-thigh-z", "105.4", "--target", "phantom",
                       "--leg", "right", "--sex", "female", "--subject", "T010", "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     s = json.loads(proc.stdout)

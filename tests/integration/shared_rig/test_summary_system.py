@@ -32,23 +32,10 @@ Z_MM = 105.4
 
 
 def test_given_arcs_are_the_arcs_recorded_and_the_contact_threshold_is_the_control_config_s(system: System) -> None:
-    """… and the calibration: one stored just before the scan (no restart) is the one the summary,
-    the record's header and scan.json name; removed afterwards, so the package's other scans run
-    uncalibrated (test_scan_system: ``calibration: null``)."""
-    try:
-        _scan_calibrated_on_given_arcs(system)
-    finally:
-        system.calibration_file.unlink(missing_ok=True)
-
-
-def _scan_calibrated_on_given_arcs(system: System) -> None:
-    calibrated = system.cli("calibrate", "gravity", "--json")
-    assert calibrated.returncode == 0, calibrated.stderr
-    answer = json.loads(calibrated.stdout)
-    assert answer["ok"] and answer["text"].startswith("gravity: probe mass ")
-    stored = json.loads(system.calibration_file.read_text(encoding="utf-8"))
-    assert stored["id"] in answer["text"]
-    ref = m.CalibrationRef(id=stored["id"], date=stored["date"])
+    """… and every status, the summary, the record's header and scan.json say the scan was uncalibrated
+    (a calibration stored just before a scan, without a restart, named by all of them: test_calibrated_scan)."""
+    assert not system.calibration_file.exists()
+    ref = None
     ep = load_endpoints(system.endpoints)
     conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
     statuses: list[m.ScanStatus] = []
@@ -101,7 +88,7 @@ def _scan_calibrated_on_given_arcs(system: System) -> None:
     assert record.summary == s
     on_disk = json.loads((Path(result.record_dir) / "scan.json").read_text())
     assert on_disk["slices"][0]["arcs"] == [dataclasses.asdict(a) for a in given]
-    assert on_disk["calibration"] == {"id": ref.id, "date": ref.date}
+    assert on_disk["calibration"] is None
 
     # the counts follow that threshold, frame by frame
     sweep = [f for f in record.frames if f.phase is m.ScanPhase.SWEEP]
