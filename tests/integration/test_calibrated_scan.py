@@ -67,22 +67,6 @@ def _arc_error_mm(arc: dict[str, Any] | m.Arc) -> float:
     return math.hypot(x - HAM.center_x_mm, y - HAM.center_y_mm)
 
 
-def test_a_bias_step_during_calibrate_all_is_refused_and_nothing_is_written(built: System) -> None:
-    # the F/T bias jumps 1 N as the routine's first move starts: exit 1 with the reason, no file
-    assert not built.calibration_file.exists()
-    built.rig_fault("ft_bias_step:1", when="moving")
-    try:
-        proc = built.cli("calibrate", "all", timeout_s=300.0)
-    finally:
-        built.rig_fault("clear")
-    assert proc.returncode == 1, proc.stdout + proc.stderr[-2000:]
-    # refused by the fit's bounds (a 1 N step in air trips no supervisor limit; which bound depends on the
-    # orientation the step comes at: the residual, or the mass the step fakes), in one line
-    assert "calibration rejected" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
-    assert not built.calibration_file.exists()
-    built.reset()
-
-
 def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(built: System) -> None:
     build = _build(built)
     keys = Keys(built.rig.endpoints.rig_id)
@@ -90,6 +74,7 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     fit = call(built.session, keys.arcfit, m.ArcFitRequest(rig_id=keys.rig, sender="test", z_mm=Z_MM), m.ArcFit, 60.0)
     assert _arc_error_mm(fit.arcs[0]) > 1.5, "this build's camera is close to its drawing: pick another seed"
 
+    assert not built.calibration_file.exists()
     proc = built.cli("calibrate", "all", "--json", timeout_s=300.0)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
     answer = json.loads(proc.stdout)

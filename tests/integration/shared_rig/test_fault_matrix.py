@@ -404,6 +404,8 @@ def test_a_fault_in_a_phase_ends_safe(cell_rig: System, matrix_results: list[Cel
         assert not touched, f"the calibration touched something: {result}"   # r retracted throughout
         if proc.returncode == 0:   # a fit was stored: the next cells' scans take its removal (nominal model)
             system.calibration_file.unlink()
+        else:                      # stopped or refused: nothing written (the package's scans run uncalibrated)
+            assert not system.calibration_file.exists(), f"a calibration stopped by {fault} was written"
     if in_contact_at_end:
         # only a quick stop in place may leave the probe on the patient; release must free it
         assert end_state is None or "quick-stopped" in str(end_state), result
