@@ -184,15 +184,16 @@ def test_no_contact_frames_are_rejected(system: System, paper_scan: dict[str, An
 
 
 def test_several_slices_in_one_scan(system: System) -> None:
-    # 30° sweeps (61 steps each): the slices, their order and the screening of the mid-thigh one are checked
-    proc = system.cli("scan", "--z", "95,115", "--theta", "75:105", "--sex", "female", "--subject", "T002",
+    # 40° sweeps (81 steps each): the slices, their order and the screening of the mid-thigh one are checked
+    # (a 30° sweep measured 27 frames in a slice on a loaded machine: too few to count, ci29)
+    proc = system.cli("scan", "--z", "95,115", "--theta", "65:105", "--sex", "female", "--subject", "T002",
                       "--target", "phantom", "--json")
     assert proc.returncode == 0, proc.stderr[-3000:]
     s = json.loads(proc.stdout)
     assert s["status"] == "complete"
     assert [sl["z_mm"] for sl in s["slices"]] == [95.0, 115.0]
     for sl in s["slices"]:
-        assert sl["arcs"] and sl["n_steps"] == 61
+        assert sl["arcs"] and sl["n_steps"] == 81
         assert sl["thickness"]["n_frames_measured"] >= 30   # a second of frames (see test_thickness_against_the_truth)
     measured = sum(sl["thickness"]["n_frames_measured"] for sl in s["slices"])
     assert s["thickness"]["n_frames_measured"] == measured
