@@ -253,9 +253,9 @@ def run_target_poses(rig: RigIO, clock: Clock, config: ControlConfig, robot: Rob
             target = pose_with(pose, z_mm=robot.joint("z").clamp(z_mm), theta_deg=robot.joint("theta").clamp(theta_deg),
                                psi_deg=robot.joint("psi").clamp(psi_deg))
             pose = watched_move(rig, clock, config.period_s, target, speeds, config.move_timeout_s, watch)
-            for _ in watched_cycles(rig, clock, config, settle_s, watch):
-                pass
-            joints = rig.read().joints or pose
+            # where the drawing expects the sphere: from the settled pose's last reading (watched like every cycle)
+            settled = [meas.joints for meas in watched_cycles(rig, clock, config, settle_s, watch)]
+            joints = settled[-1] if settled and settled[-1] is not None else pose
             expected = robot.target.centre_mm(joints.z_mm, joints.theta_deg, joints.r_mm,
                                               joints.theta_deg + joints.psi_deg, robot.probe_offset_mm)
             future = pool.submit(locate, expected)

@@ -54,7 +54,7 @@ from control_host.camera_calibration import (
     run_target_poses,
 )
 from control_host.clock import Clock, MonotonicClock
-from control_host.gravity import FeedbackModel, axial_reading_n
+from control_host.gravity import FeedbackModel, GravityModel, axial_reading_n
 from control_host.host_config import ControlHostConfig
 from control_host.in_air import RETRACTED_TOL_MM
 from control_host.plan_track import PlanLike
@@ -320,9 +320,7 @@ class ControlNode:
         rig = self.rig
         nominal = gravity_from_section(None, self._nominal_robot, "")
         if path is None or rig is None:
-            self.calibration, self.calibration_problem = None, None
-            self.gravity, self.ahrs_roll_bias_deg = nominal, 0.0
-            self.robot, self.camera_calibration = self._nominal_robot, None
+            self._use_calibration(None, None, nominal, 0.0, self._nominal_robot, None)
             return
         try:
             cal = load_calibration(path, rig.identity(), self.config.rig_id)
@@ -335,14 +333,18 @@ class ControlNode:
         except (CalibrationFileError, ConfigError) as exc:
             if self.calibration_problem != str(exc):
                 log.error("calibration refused: %s", exc)
-            self.calibration, self.calibration_problem = None, str(exc)
-            self.gravity, self.ahrs_roll_bias_deg = nominal, 0.0
-            self.robot, self.camera_calibration = self._nominal_robot, None
+            self._use_calibration(None, str(exc), nominal, 0.0, self._nominal_robot, None)
             return
         if cal is not None and (self.calibration is None or self.calibration.ref != cal.ref):
             log.info("calibration %s of %s (%s)", cal.ref.id, cal.ref.date, ", ".join(sorted(cal.sections)))
-        self.calibration, self.calibration_problem = cal, None
-        self.gravity, self.ahrs_roll_bias_deg = gravity, ahrs_bias
+        self._use_calibration(cal, None, gravity, ahrs_bias, robot, camera)
+
+    def _use_calibration(self, cal: CalibrationFile | None, problem: str | None, gravity: GravityModel,
+                         ahrs_roll_bias_deg: float, robot: Robot, camera: CameraCalibration | None) -> None:
+        """What the host runs on from now: the file (None: uncalibrated or refused, ``problem`` why) and the
+        values taken from it or the description's nominal ones."""
+        self.calibration, self.calibration_problem = cal, problem
+        self.gravity, self.ahrs_roll_bias_deg = gravity, ahrs_roll_bias_deg
         self.robot, self.camera_calibration = robot, camera
 
     def _calibration_refusal(self) -> str | None:

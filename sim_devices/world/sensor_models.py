@@ -136,10 +136,7 @@ class StructuredLightError:
 
     def bias_mm(self, depth_mm: FloatImage) -> FloatImage:
         """The static depth bias (mm) at these depths (mm): the unit's field, σ ∝ z²; NaN stays NaN."""
-        if self.unit_field is None:
-            return np.zeros(self.shape)
-        scale = self.depth.bias_sigma_at_500_mm * (depth_mm / DEPTH_REF_MM) ** 2
-        return np.asarray(self.unit_field * scale, dtype=np.float64)
+        return self.bias_at_mm(depth_mm, slice(None), slice(None))
 
     def bias_at_mm(self, depth_mm: FloatImage, rows: slice, cols: slice) -> FloatImage:
         """The static depth bias (mm) of the pixels ``[rows, cols]`` at these depths (mm): the window's part

@@ -402,14 +402,19 @@ def test_a_calibration_is_refused_while_latched_and_runs_after_the_reset(tmp_pat
         h.stop()
 
 
+def _calibrating_host(cal_file: Path, plant: NodePlant) -> Host:
+    """A control host on ``plant`` that stores its calibrations in ``cal_file``."""
+    return Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
+                                                      control=ControlConfig(calibration_file=str(cal_file))))
+
+
 @pytest.mark.timeout(60)
 def test_another_rigs_calibration_file_is_never_used_and_a_calibration_here_replaces_it(tmp_path: Path) -> None:
     cal_file = tmp_path / "calibration.json"
     plant = NodePlant(ManualClock())
     theirs = RigIdentity(drive_serials={**plant.identity().drive_serials, "psi": 0x7777}, netft_serial="FT55555")
     store_section(cal_file, theirs, "rig0", "gravity", {"probe_mass_kg": 0.3, "bias_n": 1.0})
-    h = Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
-                                                   control=ControlConfig(calibration_file=str(cal_file))))
+    h = _calibrating_host(cal_file, plant)
     try:
         assert h.node.gravity.probe_mass_kg == ROBOT.probe_mass_kg      # not the foreign file's 0.3 kg
         reply = h.scan()
@@ -432,9 +437,7 @@ def test_another_rigs_calibration_file_is_never_used_and_a_calibration_here_repl
 @pytest.mark.timeout(60)
 def test_the_ahrs_calibration_finds_the_bias_and_the_feedback_takes_it_out(tmp_path: Path) -> None:
     cal_file = tmp_path / "calibration.json"
-    plant = NodePlant(ManualClock(), params=PlantParams(ahrs_bias_deg=0.7))
-    h = Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
-                                                   control=ControlConfig(calibration_file=str(cal_file))))
+    h = _calibrating_host(cal_file, NodePlant(ManualClock(), params=PlantParams(ahrs_bias_deg=0.7)))
     try:
         before = h.node._feedback().derive(h.plant.read())
         assert before.axis_deg == pytest.approx(h.plant.probe_point()[2] + 0.7, abs=1e-6)   # biased
@@ -458,9 +461,7 @@ def test_the_ahrs_calibration_finds_the_bias_and_the_feedback_takes_it_out(tmp_p
 def test_calibrate_all_writes_nothing_when_one_routine_cannot_run(tmp_path: Path) -> None:
     # no imaging host to locate the sphere: gravity and ahrs pass, camera cannot run, so nothing is written
     cal_file = tmp_path / "calibration.json"
-    plant = NodePlant(ManualClock(), params=PlantParams(ahrs_bias_deg=0.7))
-    h = Host(plant=plant, config=ControlHostConfig(allow_given_arcs=True,
-                                                   control=ControlConfig(calibration_file=str(cal_file))))
+    h = _calibrating_host(cal_file, NodePlant(ManualClock(), params=PlantParams(ahrs_bias_deg=0.7)))
     try:
         h.node.signals.set_imaging_alive(False)   # its liveliness token gone
         done = h.node._on_calibrate(m.CalibrateRequest(rig_id="rig0", sender="test", routine=m.CalibrationRoutine.ALL))
