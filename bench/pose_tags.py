@@ -1,84 +1,98 @@
 """Pose-tag error: how far the pose an ultrasound frame is tagged with lies from the truth.
 
-Starts a rig and both hosts (real processes on loopback), runs one scan with the paper's
-settings, then compares each recorded sweep frame's tag (θ, r, ψ interpolated from ControlState
-at the frame's acquisition stamp) with the rig's truth log at the same stamp. ψ is compared
-twice: the tag carries the ψ *encoder* (motor side), the truth the roll after the cable — that
-difference is the cable error the AHRS loop exists for, not a tagging error.
+Starts a rig and both hosts (real processes on loopback), runs one paper scan, then compares each
+recorded sweep frame's tag (θ interpolated from ControlState at the frame's stamp, less the temporal
+calibration's frame delay when there is one) with the rig's truth line *of that frame* (joined by
+the IMAGE stamp; its ``t_s`` is when the frame was acquired). On a variation build the frames are
+stamped 20–80 ms after acquisition on a probe PC whose clock is a few ms off; the θ encoder's
+drawn zero is taken off the difference (a constant, not a tagging error). The lag is the median of
+(tag − truth) / θ̇, θ̇ from the truth's steps: positive, the tag shows where the probe was earlier.
 
-    python -m bench.pose_tags [--runs N]
+Per run: uncalibrated, and (with ``--calibrate``) after ``sarcoscan calibrate temporal`` on the same
+rig. Usage::
+
+    python -m bench.pose_tags [--variation SEED] [--calibrate] [--runs N]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-
-from bench.common import report, work_folder
-from sarcoscan.client import Connection, require_hosts, session_for
-from sarcoscan.procs import Child
+from bench.common import report, rig_and_hosts, work_folder
+from sarcoscan.output import summary_json
+from sarcoscan.scanning import execute_scan
+from shared_schema import messages as m
 from shared_schema.jsonl import read_jsonl
-from sim_devices.launch import RigProcess
-from sim_devices.truth import read_truth
+from shared_schema.node import call
+from sim_devices.truth import read_truth, tag_errors
+
+Z_MM = 105.4
 
 
-def one_run(work: Path) -> dict[str, float]:
-    """One scan; the tag errors (p50/p99/max) of its sweep frames."""
-    with RigProcess(work) as rig:
-        ep = rig.endpoints
-        records = work / "scans"
-        children = [Child("imaging", ["imaging-host", "--endpoints", str(rig.endpoints_path), "--records",
-                                      str(records)], work),
-                    Child("control", ["control-host", "--endpoints", str(rig.endpoints_path)], work)]
-        try:
-            conn = Connection(ep.rig_id, ep.zenoh_listen, None, ep)
-            with session_for(conn) as session:
-                require_hosts(session, conn, ("control", "imaging"), 60.0)
-            proc = subprocess.run([sys.executable, "-m", "sarcoscan", "scan", "--endpoints", str(rig.endpoints_path),
-                                   "--json"], capture_output=True, text=True, timeout=300)
-            if proc.returncode != 0:
-                raise RuntimeError(f"scan failed: {proc.stderr[-500:]}")
-            summary = json.loads(proc.stdout)
-        finally:
-            for c in children:
-                c.stop()
+def one_run(work: Path, variation: int | None, calibrate: bool) -> list[dict[str, Any]]:
+    """One rig: the paper scan, then (``calibrate``) calibrate temporal and the scan again."""
+    config = work / "control-host.toml"
+    cal_path = work / "calibration.json"
+    config.write_text(f'[control]\ncalibration_file = "{cal_path}"\n', encoding="utf-8")
+    args = ("--variation", str(variation)) if variation is not None else ()
+    out: list[dict[str, Any]] = []
+    with rig_and_hosts(work, f"posetags{variation or 0}", args, config) as (rig, session, conn):
         assert rig.truth_log_path is not None
-        truth = read_truth(rig.truth_log_path).steps
-    frames = [f for f in read_jsonl(Path(summary["files"]["record"]) / "frames.jsonl")
-              if f.get("phase") == "sweep" and f.get("pose")]
-    t = np.array([r["t_s"] for r in truth])
-    out: dict[str, float] = {"frames": float(len(frames))}
-    for key, tag_key, truth_key in (("theta_deg", "theta_deg", "theta_deg"), ("r_mm", "r_mm", "r_mm"),
-                                    ("psi_vs_true_roll_deg", "psi_deg", "psi_deg")):
-        truth_v = np.array([r[truth_key] for r in truth])
-        err = np.array([abs(f["pose"][tag_key] - float(np.interp(f["stamp_ns"] / 1e9, t, truth_v))) for f in frames])
-        out[f"{key}_p50"] = float(np.percentile(err, 50))
-        out[f"{key}_p99"] = float(np.percentile(err, 99))
-        out[f"{key}_max"] = float(err.max())
+        for step in ("uncalibrated", "calibrate temporal") if calibrate else ("uncalibrated",):
+            row: dict[str, Any] = {"when": step}
+            if step != "uncalibrated":
+                ack = call(session, conn.keys.calibrate, m.CalibrateRequest(
+                    rig_id=conn.rig_id, sender="bench", routine=m.CalibrationRoutine.TEMPORAL), m.Ack, 180.0)
+                row["calibration"] = ack.text
+                if not ack.ok:
+                    out.append(row)
+                    break
+                row["frame_delay_s"] = json.loads(cal_path.read_text(encoding="utf-8"))["sections"]["temporal"][
+                    "frame_delay_s"]
+            result = execute_scan(session, conn, m.ScanRequest(rig_id=conn.rig_id, sender="bench", z_mm=(Z_MM,),
+                                                               target=m.Target.PHANTOM))
+            if result is None:
+                raise RuntimeError("the scan gave no result")
+            summary = summary_json(result.summary)
+            e = tag_errors(read_truth(rig.truth_log_path), read_jsonl(Path(result.record_dir) / "frames.jsonl"))
+            row.update({"frames": e.n, "theta_p50_deg": e.p50_deg, "theta_p99_deg": e.p99_deg,
+                        "theta_max_deg": e.max_deg, "lag_median_ms": e.lag_median_ms})
+            row["status"] = summary.get("status")
+            out.append(row)
+        build = read_truth(rig.truth_log_path).header.get("build", {})
+    us = build.get("ultrasound", {})
+    for row in out:
+        row["drawn_delay_s"] = us.get("latency_s", 0.0) + us.get("clock_offset_s", 0.0)
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the bench; print the table and write bench/results/pose_tags.json."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m bench.pose_tags", description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--variation", type=int, default=None, help="variation seed of the rig (default: nominal)")
+    ap.add_argument("--calibrate", action="store_true", help="also scan after calibrate temporal")
     args = ap.parse_args(argv)
-    rows = []
+    rows, results = [], []
     with work_folder("bench-pose-") as work_root:
         for i in range(args.runs):
-            res = one_run(work_root / f"run{i}")
-            rows.append([i, int(res["frames"]),
-                         *(round(res[f"{k}_{q}"], 4) for k in ("theta_deg", "r_mm", "psi_vs_true_roll_deg")
-                           for q in ("p50", "p99", "max"))])
-    report("pose_tags", ["run", "frames", "θ p50°", "θ p99°", "θ max°", "r p50 mm", "r p99 mm", "r max mm",
-                         "ψ-roll p50°", "ψ-roll p99°", "ψ-roll max°"], rows,
-           {"notes": "tag = ControlState (encoders) interpolated at the IGTL acquisition stamp; truth = the rig's "
-                     "truth log at the same stamp; ψ compares the encoder with the roll after the cable"})
+            run = work_root / f"run{i}"
+            run.mkdir()
+            for r in one_run(run, args.variation, args.calibrate):
+                results.append({"run": i, **r})
+                delay = r.get("frame_delay_s")
+                rows.append([i, r["when"], round(r["drawn_delay_s"] * 1e3, 1),
+                             None if delay is None else round(delay * 1e3, 1), int(r.get("frames", 0)),
+                             *(round(r[k], 3) if k in r else None
+                               for k in ("theta_p50_deg", "theta_p99_deg", "theta_max_deg", "lag_median_ms"))])
+    report("pose_tags", ["run", "tags", "drawn delay ms", "calibrated delay ms", "frames", "θ p50°", "θ p99°",
+                         "θ max°", "lag median ms"], rows,
+           {"variation": args.variation, "results": results,
+            "notes": "tag = ControlState (encoders) interpolated at the frame's stamp less the calibrated delay; "
+                     "truth = the frame's own truth line (acquisition); θ encoder zero taken off"})
     return 0
 
 

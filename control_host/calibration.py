@@ -32,9 +32,10 @@ from control_host.clock import Clock
 from control_host.config import ControlConfig
 from control_host.gravity import AHRS_LEVEL_OFFSET_DEG, STANDARD_GRAVITY_M_S2, GravityModel
 from control_host.rig_io import JointSpeeds, Measurements, MoveWatch, RigIO, pose_with, watched_move
+from control_host.safety import FaultCode
 from shared_schema import messages as m
 from shared_schema.config import NonNegative, NonNegativeInt, load_dataclass
-from shared_schema.errors import DeviceTimeoutError, InputError
+from shared_schema.errors import DeviceTimeoutError, InputError, SarcoscanError
 from shared_schema.robot import Robot
 
 GRAVITY_SECTION = m.CalibrationRoutine.GRAVITY.value
@@ -249,6 +250,15 @@ def run_gravity_calibration(rig: RigIO, clock: Clock, config: ControlConfig, rob
 
 class CalibrationRejected(InputError):
     """A finished routine whose fit is not plausible enough to store (the reason says why)."""
+
+
+class CalibrationStopped(SarcoscanError):
+    """The supervisor stopped a routine (``code``, ``reason``): the rig has been quick-stopped."""
+
+    def __init__(self, code: FaultCode, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
 
 
 def check_gravity_calibration(calibration: GravityCalibration, robot: Robot) -> None:

@@ -34,6 +34,7 @@ from control_host.calibration import (
     AHRS_SECTION,
     GRAVITY_SECTION,
     CalibrationRejected,
+    CalibrationStopped,
     ahrs_bias_from_section,
     ahrs_from_gravity_fit,
     check_ahrs_calibration,
@@ -72,6 +73,12 @@ from control_host.scan_job import (
 from control_host.sequencer import ScanOutcome, ScanSequencer, SequencerCycle
 from control_host.stiffness import run_stiffness
 from control_host.summary import control_summary
+from control_host.temporal_calibration import (
+    TEMPORAL_SECTION,
+    check_temporal_calibration,
+    run_temporal_calibration,
+    temporal_from_section,
+)
 from shared_schema import messages as m
 from shared_schema.codec import decode
 from shared_schema.errors import ConfigError, DeviceError, InputError, SarcoscanError, SchemaError
@@ -94,6 +101,7 @@ log = logging.getLogger(__name__)
 
 SENDER = "control"
 ARCFIT_TIMEOUT_S = 10.0
+FRAME_MOTION_TIMEOUT_S = 10.0
 IDLE_STATE_PERIOD_S = 0.1
 ESTOP_CONFIRM_S = 1.5          # the drives must be out of OPERATION ENABLED this soon after an EStop, s
 MAX_RELEASE_SPEED_MM_S = 5.0   # ``sarcoscan release`` raises r at most this fast, mm/s
@@ -127,15 +135,6 @@ class ClosableRig(RigIO, Protocol):
         ...
 
     def close(self) -> None: ...
-
-
-class CalibrationStopped(SarcoscanError):
-    """The supervisor stopped the calibration (``code``, ``reason``)."""
-
-    def __init__(self, code: FaultCode, reason: str) -> None:
-        super().__init__(reason)
-        self.code = code
-        self.reason = reason
 
 
 class Interlock:
@@ -186,6 +185,7 @@ class _Job:
     request: m.ScanRequest
     scan: PlannedScan
     calibration: m.CalibrationRef | None = None   # the calibration file taken at the scan's start
+    frame_delay_s: float | None = None            # its temporal section (None: frames taken as stamped)
 
     @property
     def arcs(self) -> dict[float, tuple[m.Arc, ...]]:
@@ -207,6 +207,7 @@ class ControlNode:
         self._nominal_robot = robot    # the description; ``robot`` is it with the calibrated H
         self.robot = robot
         self.camera_calibration: CameraCalibration | None = None
+        self.frame_delay_s: float | None = None
         self.keys = Keys(config.rig_id)
         self._rig_factory = rig_factory
         self.clock = clock or MonotonicClock(timer_slack_ns=config.control.timer_slack_ns)
@@ -320,7 +321,7 @@ class ControlNode:
         rig = self.rig
         nominal = gravity_from_section(None, self._nominal_robot, "")
         if path is None or rig is None:
-            self._use_calibration(None, None, nominal, 0.0, self._nominal_robot, None)
+            self._use_calibration(None, None, nominal, 0.0, self._nominal_robot, None, None)
             return
         try:
             cal = load_calibration(path, rig.identity(), self.config.rig_id)
@@ -329,23 +330,26 @@ class ControlNode:
             ahrs_bias = ahrs_bias_from_section(cal.section(AHRS_SECTION) if cal else None, where)
             camera = camera_from_section(cal.section(CAMERA_SECTION) if cal else None, where)
             h_mm = probe_offset_from_section(cal.section(PROBE_OFFSET_SECTION) if cal else None, where)
+            frame_delay_s = temporal_from_section(cal.section(TEMPORAL_SECTION) if cal else None, where)
             robot = self._nominal_robot if h_mm is None else self._nominal_robot.with_probe_offset(h_mm)
         except (CalibrationFileError, ConfigError) as exc:
             if self.calibration_problem != str(exc):
                 log.error("calibration refused: %s", exc)
-            self._use_calibration(None, str(exc), nominal, 0.0, self._nominal_robot, None)
+            self._use_calibration(None, str(exc), nominal, 0.0, self._nominal_robot, None, None)
             return
         if cal is not None and (self.calibration is None or self.calibration.ref != cal.ref):
             log.info("calibration %s of %s (%s)", cal.ref.id, cal.ref.date, ", ".join(sorted(cal.sections)))
-        self._use_calibration(cal, None, gravity, ahrs_bias, robot, camera)
+        self._use_calibration(cal, None, gravity, ahrs_bias, robot, camera, frame_delay_s)
 
     def _use_calibration(self, cal: CalibrationFile | None, problem: str | None, gravity: GravityModel,
-                         ahrs_roll_bias_deg: float, robot: Robot, camera: CameraCalibration | None) -> None:
+                         ahrs_roll_bias_deg: float, robot: Robot, camera: CameraCalibration | None,
+                         frame_delay_s: float | None) -> None:
         """What the host runs on from now: the file (None: uncalibrated or refused, ``problem`` why) and the
-        values taken from it or the description's nominal ones."""
+        values taken from it or the description's nominal ones (``frame_delay_s`` None: frames untimed)."""
         self.calibration, self.calibration_problem = cal, problem
         self.gravity, self.ahrs_roll_bias_deg = gravity, ahrs_roll_bias_deg
         self.robot, self.camera_calibration = robot, camera
+        self.frame_delay_s = frame_delay_s
 
     def _calibration_refusal(self) -> str | None:
         """Why a scan or the stiffness routine must not run on the configured calibration (None: it may)."""
@@ -699,7 +703,8 @@ class ControlNode:
             if refusal is not None:
                 return self._reject([refusal], by_state=True)
             scan_id = _new_scan_id()
-            self._job = _Job(scan_id, req, planned, self.calibration.ref if self.calibration else None)
+            self._job = _Job(scan_id, req, planned, self.calibration.ref if self.calibration else None,
+                             self.frame_delay_s)
             self._workers.start(lambda: self._run_scan(self._job_or_fail()), f"scan-{scan_id}")
             started = True
             return m.ScanReply(rig_id=self.config.rig_id, sender=SENDER, accepted=True, scan_id=scan_id)
@@ -750,7 +755,8 @@ class ControlNode:
             progress=min(1.0, max(0.0, progress)), slice_index=slice_index, message=message, request=job.request,
             slice_z_mm=z, theta_range_deg=(job.request.theta_from_deg, job.request.theta_to_deg),
             n_steps=job.n_steps.get(z, 0), arcs=job.arcs.get(z, ()),
-            contact_force_n=self.config.control.force_contact_n, control=control, calibration=job.calibration))
+            contact_force_n=self.config.control.force_contact_n, control=control, calibration=job.calibration,
+            frame_delay_s=job.frame_delay_s))
 
     def _run_scan(self, job: _Job) -> None:
         try:
@@ -981,9 +987,24 @@ class ControlNode:
             if routine is not R.CAMERA:
                 sections[PROBE_OFFSET_SECTION] = fit.probe_offset.to_section()
                 texts.append((PROBE_OFFSET_SECTION, fit.probe_offset.text()))
-        if routine is R.ALL:
-            texts.append(("temporal", "not built, the ultrasound frames' latency is not corrected"))
+        if routine in (R.TEMPORAL, R.ALL):
+            if not self.signals.snapshot().imaging_alive:
+                raise CalibrationRejected("the imaging host is not running (no liveliness token): it measures the "
+                                          "image's motion")
+            temporal = run_temporal_calibration(rig, self.clock, cfg, self.robot, self._feedback(), self._frame_motion,
+                                                signals=self.signals, watch=watch)
+            check_temporal_calibration(temporal)
+            sections[TEMPORAL_SECTION] = temporal.to_section()
+            texts.append((TEMPORAL_SECTION, temporal.text()))
         return sections, texts
+
+    def _frame_motion(self, from_ns: int, to_ns: int) -> m.FrameMotion:
+        """Ask the imaging host how the ultrasound image moved over [from_ns, to_ns] (frame stamps, epoch ns)."""
+        if self._session is None:
+            raise InputError("not connected")
+        return call(self._session, self.keys.frame_motion,
+                    m.FrameMotionRequest(rig_id=self.config.rig_id, sender=SENDER, from_ns=from_ns, to_ns=to_ns),
+                    m.FrameMotion, FRAME_MOTION_TIMEOUT_S)
 
     def _locate_target(self, expected_mm: tuple[float, float, float]) -> m.TargetFix:
         """Ask the imaging host where the calibration sphere is (expected at ``expected_mm``, robot mm)."""

@@ -34,6 +34,7 @@ from imaging_host.arcfit import fit_arcs, parse_arc_count
 from imaging_host.camera.base import DepthCamera, read_frames
 from imaging_host.camera.rig_stream import RigDepthStream
 from imaging_host.config import ImagingConfig
+from imaging_host.frame_motion import MotionBuffer
 from imaging_host.pose_tagger import PoseTagger
 from imaging_host.probe.igtl import IgtlProbeClient, ProbeFrame
 from imaging_host.record import ScanRecordWriter, frame_file, mark_interrupted
@@ -93,6 +94,7 @@ class _Scan:
     started_ns: int
     contact_force_n: float
     calibration: m.CalibrationRef | None   # the control host's calibration at the scan's start
+    frame_delay_ns: int | None = None      # its temporal section: frames are stamped this late (None: not known)
     slice_index: int = 0
     slices: dict[int, _Slice] = field(default_factory=dict)
     frames: list[tuple[int, FrameThickness]] = field(default_factory=list)  # (slice, outcome)
@@ -121,6 +123,7 @@ class ImagingNode:
                               f"known: {', '.join(sorted(criteria))}")
         self.criterion = criteria[config.screening_criterion]
         self.tagger = PoseTagger(max_gap_s=config.frame_pose_max_gap_s)
+        self.motion = MotionBuffer()
         self._lock = threading.RLock()
         self._scan: _Scan | None = None
         self._frames: queue.Queue[ProbeFrame] = queue.Queue(maxsize=FRAME_BACKLOG)
@@ -155,6 +158,8 @@ class ImagingNode:
         d.extend([
             serve_in_thread(s, k.arcfit, m.ArcFitRequest, self._on_arcfit, self.decode_errors, name="arcfit"),
             serve_in_thread(s, k.target, m.TargetRequest, self._on_target, self.decode_errors, name="target"),
+            serve_in_thread(s, k.frame_motion, m.FrameMotionRequest, self._on_frame_motion, self.decode_errors,
+                            name="motion"),
             subscribe(s, k.state, m.ControlState, self._on_state, self.decode_errors),
             subscribe(s, k.scan_status, m.ScanStatus, self._on_status, self.decode_errors),
             s.liveliness().declare_subscriber(k.alive("control"), self._on_control_alive),
@@ -245,6 +250,13 @@ class ImagingNode:
                            residual_mm=fix.residual_mm, n_points=fix.n_points, n_frames=len(frames),
                            fx_px=cam.fx_px, fy_px=cam.fy_px, cx_px=cam.cx_px, cy_px=cam.cy_px)
 
+    def _on_frame_motion(self, req: m.FrameMotionRequest) -> m.FrameMotion:
+        """How the ultrasound image moved along its depth over the window (frame_motion.py)."""
+        stamps, shift, corr, spacing = self.motion.shifts(req.from_ns, req.to_ns)
+        return m.FrameMotion(rig_id=self.config.rig_id, sender=SENDER, stamps_ns=np.array(stamps, dtype=np.int64),
+                             shift_mm=np.array(shift, dtype=np.float64), correlation=np.array(corr, dtype=np.float64),
+                             axial_spacing_mm=spacing)
+
     def _preview_worker(self) -> None:
         period = 1.0 / self.config.depth_preview_hz
         while not self._stop.wait(period):
@@ -316,8 +328,9 @@ class ImagingNode:
         scan_id = status.scan_id
         writer = ScanRecordWriter(self.config.records_dir, header,
                                   on_error=lambda reason: self._on_record_error(scan_id, reason))
+        delay_ns = None if status.frame_delay_s is None else round(status.frame_delay_s * 1e9)
         self._scan = _Scan(status.scan_id, req, writer, header.started_ns, status.contact_force_n,
-                           status.calibration)
+                           status.calibration, delay_ns)
         log.info("scan %s: recording to %s", status.scan_id, writer.path)
         return self._scan
 
@@ -468,14 +481,18 @@ class ImagingNode:
                 log.exception("ultrasound frame processing failed")
 
     def _process_frame(self, frame: ProbeFrame) -> None:
-        # the state after the frame, so its force is interpolated, not held (pose_tagger.py)
-        self.tagger.wait_for_bracket(frame.stamp_ns, TAG_WAIT_S)
-        tag = self.tagger.tag(frame.stamp_ns)
+        image = np.ascontiguousarray(frame.image, dtype=np.uint8)
+        self.motion.add(frame.stamp_ns, image, frame.axial_spacing_mm)
         with self._lock:
             scan = self._scan
             slice_index = scan.slice_index if scan else 0
         scan_id = scan.scan_id if scan else ""
-        image = np.ascontiguousarray(frame.image, dtype=np.uint8)
+        # the pose when the frame was acquired: its stamp less the scan's calibrated frame delay
+        delay_ns = scan.frame_delay_ns if scan is not None else None
+        acquired_ns = frame.stamp_ns - (delay_ns or 0)
+        # the state after the frame, so its force is interpolated, not held (pose_tagger.py)
+        self.tagger.wait_for_bracket(acquired_ns, TAG_WAIT_S)
+        tag = self.tagger.tag(acquired_ns)
         us = m.UsFrame(rig_id=self.config.rig_id, sender=SENDER, stamp_ns=frame.stamp_ns, scan_id=scan_id,
                        frame_seq=frame.seq, image=image, axial_spacing_mm=frame.axial_spacing_mm,
                        lateral_spacing_mm=frame.lateral_spacing_mm, pose=tag.pose if tag else None,
@@ -497,7 +514,7 @@ class ImagingNode:
             stamp_ns=frame.stamp_ns, frame_seq=frame.seq, slice_index=slice_index, phase=tag.phase if tag else None,
             pose=tag.pose if tag else None, force_n=tag.force_n if tag else None,
             axial_spacing_mm=frame.axial_spacing_mm, lateral_spacing_mm=frame.lateral_spacing_mm,
-            frames_missed=frame.frames_missed,
+            frames_missed=frame.frames_missed, acquired_ns=acquired_ns if delay_ns is not None else None,
             thickness=m.FrameThicknessLine(accepted=est.accepted, thickness_mm=est.thickness_mm,
                                            superficial_depth_mm=est.superficial_depth_mm,
                                            deep_depth_mm=est.deep_depth_mm, confidence=est.confidence,

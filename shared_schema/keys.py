@@ -56,6 +56,11 @@ class Keys:
         return f"sarco/{self.rig}/imaging/target"
 
     @property
+    def frame_motion(self) -> str:
+        """How the ultrasound image moved over a window (FrameMotionRequest → FrameMotion)."""
+        return f"sarco/{self.rig}/imaging/us/motion"
+
+    @property
     def surface(self) -> str:
         return f"sarco/{self.rig}/imaging/surface"
 

@@ -146,6 +146,7 @@ class CalibrationRoutine(enum.StrEnum):
     AHRS = "ahrs"
     CAMERA = "camera"
     PROBE_OFFSET = "probe-offset"
+    TEMPORAL = "temporal"
     ALL = "all"
 
 
@@ -288,6 +289,54 @@ class TargetFix(Message):
     fy_px: float
     cx_px: float
     cy_px: float
+
+
+MAX_FRAME_DELAY_S = 0.5
+"""The largest ultrasound frame delay a temporal calibration may find and a ScanStatus carry (s)."""
+MAX_MOTION_WINDOW_NS = 15_000_000_000
+"""The longest window of ultrasound frames one FrameMotionRequest may ask for (15 s; the routine's is 8 s)."""
+MAX_MOTION_FRAMES = 1200
+"""The most frames one FrameMotion answer carries (15 s of a probe at up to 80 frames/s)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameMotionRequest(Message):
+    """Ask the imaging host how the ultrasound image moved along its depth axis over a window (the
+    temporal calibration, docs/calibration.md): the frames stamped within [``from_ns``, ``to_ns``]
+    (epoch ns, the frames' own stamps as received, no delay applied)."""
+
+    TYPE: ClassVar[str] = "FrameMotionRequest"
+    from_ns: int
+    to_ns: int
+
+    def __post_init__(self) -> None:
+        if not 0 < self.to_ns - self.from_ns <= MAX_MOTION_WINDOW_NS or self.from_ns <= 0:
+            raise SchemaError(f"FrameMotionRequest needs 0 < from_ns < to_ns within {MAX_MOTION_WINDOW_NS / 1e9:g} s, "
+                              f"got {self.from_ns}..{self.to_ns}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameMotion(Message):
+    """The answer: for each frame in the window its stamp (epoch ns, as received), how far its content
+    lies deeper than in the window's first frame (mm; negative: moved up) and the peak correlation of
+    the two frames' axial profiles (imaging_host/frame_motion.py), and the frames' axial spacing (mm)."""
+
+    TYPE: ClassVar[str] = "FrameMotion"
+    stamps_ns: npt.NDArray[np.int64]
+    shift_mm: npt.NDArray[np.float64]
+    correlation: npt.NDArray[np.float64]
+    axial_spacing_mm: float
+
+    def __post_init__(self) -> None:
+        _require_finite(self, "axial_spacing_mm")
+        n = len(self.stamps_ns)
+        if not (self.stamps_ns.ndim == self.shift_mm.ndim == self.correlation.ndim == 1
+                and len(self.shift_mm) == len(self.correlation) == n):
+            raise SchemaError("FrameMotion: stamps_ns, shift_mm and correlation must be 1-D of one length")
+        if n > MAX_MOTION_FRAMES:
+            raise SchemaError(f"FrameMotion carries at most {MAX_MOTION_FRAMES} frames, got {n}")
+        if not self.axial_spacing_mm > 0:
+            raise SchemaError(f"FrameMotion.axial_spacing_mm must be positive, got {self.axial_spacing_mm}")
 
 
 MAX_ARCFIT_FRAMES = 90
@@ -717,7 +766,7 @@ class FrameThicknessLine:
 class FrameLine:
     """One line of frames.jsonl: an ultrasound frame, what it was tagged with and what was measured.
 
-    ``stamp_ns`` is the acquisition time (epoch ns); ``phase``, ``pose`` and ``force_n`` the
+    ``stamp_ns`` is the frame's stamp as the probe side put it (epoch ns); ``phase``, ``pose`` and ``force_n`` the
     control state it was tagged with (None: untagged); ``file`` the PNG, relative to the record.
     """
 
@@ -732,6 +781,9 @@ class FrameLine:
     frames_missed: int
     thickness: FrameThicknessLine
     file: str
+    # the acquisition time the pose tag is for: ``stamp_ns`` less the temporal calibration's frame delay
+    # (None: no delay known, the tag is for ``stamp_ns``)
+    acquired_ns: int | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -809,6 +861,14 @@ class ScanStatus(Message):
     control: ControlSummary | None = None
     # The calibration the control host took at the scan's start (None: uncalibrated).
     calibration: CalibrationRef | None = field(default=None, metadata=SAY_NULL)
+    # Its temporal section: how much later than acquisition the ultrasound frames are stamped, against
+    # the control host's pose stamps (s; None: not calibrated, the stamps are taken as they are).
+    frame_delay_s: float | None = None
+
+    def __post_init__(self) -> None:
+        d = self.frame_delay_s
+        if d is not None and not (math.isfinite(d) and abs(d) <= MAX_FRAME_DELAY_S):
+            raise SchemaError(f"ScanStatus.frame_delay_s must be within ±{MAX_FRAME_DELAY_S:g} s, got {d}")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -35,10 +35,12 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
+
+import numpy as np
 
 from shared_schema.errors import ConfigError
 from shared_schema.jsonl import read_jsonl
@@ -117,6 +119,47 @@ def read_truth(path: str | Path) -> Truth:
         elif kind == "header":
             header = row
     return Truth(header=header, steps=steps, frames=frames)
+
+
+@dataclass(frozen=True)
+class TagErrors:
+    """How far recorded frames' θ tags lie from their own truth lines: |error| p50, p99, max (deg), the
+    median lag (ms; positive: the tag shows where the probe was *earlier* than the frame's acquisition),
+    over ``n`` frames (``n_lag`` where θ moved faster than 1°/s, so a lag is defined)."""
+
+    n: int
+    p50_deg: float
+    p99_deg: float
+    max_deg: float
+    lag_median_ms: float
+    n_lag: int
+
+
+def tag_errors(truth: Truth, frames: Iterable[Mapping[str, Any]], phase: str = "sweep") -> TagErrors:
+    """θ tag error of a record's ``frames`` (frames.jsonl lines of ``phase``, with a pose) against the frame
+    truth lines they join by their IMAGE stamp (``t_s``: the acquisition). The θ encoder's drawn zero (header
+    ``build.encoder_zero_deg``) is taken off: a constant offset, not a tagging error. ValueError if none joins."""
+    zero = float(truth.header.get("build", {}).get("encoder_zero_deg", {}).get("theta", 0.0))
+    by_stamp = {int(f["stamp_ns"]): f for f in truth.frames}
+    t = np.array([s["t_s"] for s in truth.steps], dtype=np.float64)
+    rate = np.gradient(np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64), t)
+    err: list[float] = []
+    lag: list[float] = []
+    for f in frames:
+        line = by_stamp.get(int(f["stamp_ns"]))
+        if f.get("phase") != phase or not f.get("pose") or line is None:
+            continue
+        e = float(f["pose"]["theta_deg"]) - (float(line["theta_deg"]) + zero)
+        err.append(abs(e))
+        w = float(np.interp(line["t_s"], t, rate))
+        if abs(w) > 1.0:
+            lag.append(-e / w * 1e3)
+    if not err:
+        raise ValueError(f"no {phase} frame joined its truth line")
+    a = np.array(err)
+    return TagErrors(n=len(a), p50_deg=float(np.percentile(a, 50)), p99_deg=float(np.percentile(a, 99)),
+                     max_deg=float(a.max()), lag_median_ms=float(np.median(lag)) if lag else math.nan,
+                     n_lag=len(lag))
 
 
 class TruthLog:

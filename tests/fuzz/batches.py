@@ -61,6 +61,7 @@ def targets(keys: Keys) -> list[Target]:
         Target("arcfit", keys.arcfit, m.ArcFitRequest(**me, z_mm=100.0), query=True),
         Target("target", keys.target, m.TargetRequest(**me, predicted_x_mm=0.0, predicted_y_mm=80.0,
                                                       predicted_z_mm=-30.0, radius_mm=8.0), query=True),
+        Target("motion", keys.frame_motion, m.FrameMotionRequest(**me, from_ns=1, to_ns=1_000_000_000), query=True),
         Target("state", keys.state, state, query=False),
         Target("status", keys.scan_status, m.ScanStatus(**me, scan_id="fuzz", phase=m.ScanPhase.SWEEP,
                                                         progress=0.5, slice_index=0, contact_force_n=0.2),

@@ -3,9 +3,10 @@
 One rig process of variation 1013 (a judging seed, ≥ 1000) and both hosts, as an operator runs them:
 uncalibrated, the imaging host's arc (from the camera as drawn) misses the phantom by more than the
 1.5 mm the scan needs — the variation is real. ``calibrate all`` then runs through the CLI; its file
-is compared with the build the truth log's header says was drawn (H, mass, AHRS bias, camera), and
-the paper scan on the calibrated rig is judged by the world: force, normal alignment, the arc, the
-thickness (issue 13's acceptance).
+is compared with the build the truth log's header says was drawn (H, mass, AHRS bias, camera, the
+ultrasound frames' delay), and the paper scan on the calibrated rig is judged by the world: force,
+normal alignment, the arc, the thickness (issue 13's acceptance), and the frames' pose tags against
+each frame's own truth line.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from shared_schema.keys import Keys
 from shared_schema.node import call
 from shared_schema.robot import load_robot
 from sim_devices.launch import RigProcess
-from sim_devices.truth import read_truth
+from sim_devices.truth import read_truth, tag_errors
 from sim_devices.world.phantom import load_phantom
 from tests.conftest import RIG_SPEED_SCALE, System
 
@@ -78,10 +79,10 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     proc = built.cli("calibrate", "all", "--json", timeout_s=300.0)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-2000:]
     answer = json.loads(proc.stdout)
-    assert answer["ok"] and "temporal: not built" in answer["text"]
+    assert answer["ok"] and "temporal: ultrasound frames stamped" in answer["text"], answer["text"]
     cal = json.loads(built.calibration_file.read_text(encoding="utf-8"))
     sections = cal["sections"]
-    assert set(sections) == {"gravity", "ahrs", "camera", "probe-offset"}
+    assert set(sections) == {"gravity", "ahrs", "camera", "probe-offset", "temporal"}
     # bound to the devices the wire named: the serials this build drew
     assert cal["devices"] == {"drive_serials": build["serials"]["epos4"], "netft_serial": build["serials"]["netft"]}
     # each estimate against the drawn build (issue 13's goals)
@@ -105,6 +106,13 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     assert workspace_error_mm(drawn, true) > 2.0          # the drawing is off where the thigh is …
     assert workspace_error_mm(fitted, true) < 0.5         # … the calibration is not
     assert np.degrees(Rotation.from_matrix(fitted[:3, :3] @ true[:3, :3].T).magnitude()) < 0.3
+
+    # the frames' delay: the drawn latency and clock offset, give or take the few ms by which the control
+    # host's TPDO stamps differ from the world (the calibration aligns the frames to those stamps: what the
+    # tags need, judged below by the truth)
+    drawn_delay_s = build["ultrasound"]["latency_s"] + build["ultrasound"]["clock_offset_s"]
+    assert drawn_delay_s > 0.05          # this build's frames come late enough to matter (1.3° at 25°/s)
+    assert sections["temporal"]["frame_delay_s"] == pytest.approx(drawn_delay_s, abs=0.010), sections["temporal"]
 
     # the paper's scan: its sweep (no screening indentation, which the paper has not)
     proc = built.cli("scan", "--z", str(Z_MM), "--target", "phantom", "--no-screening", "--json", timeout_s=400.0)
@@ -131,5 +139,16 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     assert float(np.percentile(normal, 95)) <= 1.5, figures
     assert _arc_error_mm(summary["slices"][0]["arcs"][0]) <= 1.5
     assert abs(summary["slices"][0]["arcs"][0]["radius_mm"] - HAM.semi_x_mm) <= 1.5
+    # every sweep frame tagged where the probe was when the frame was acquired, not when it was stamped
+    frames = list(read_jsonl(record / "frames.jsonl"))
+    delay_ns = round(sections["temporal"]["frame_delay_s"] * 1e9)
+    assert all(f["acquired_ns"] == f["stamp_ns"] - delay_ns for f in frames)
+    assert built.rig.truth_log_path is not None
+    tags = tag_errors(read_truth(built.rig.truth_log_path), frames)
+    assert tags.n > 50 and tags.n_lag > 50
+    # uncorrected, this build's tags would lead by ~66 ms (1.6° at 25°/s); measured after: +4.8 ms, p99 0.42°
+    # (docs/calibration.md: the few ms left are the simulated drives' r and θ stamps, not the frames)
+    assert abs(tags.lag_median_ms) <= 8.0, tags
+    assert tags.p99_deg <= 0.6, tags
     true_tmt = statistics.fmean(r["muscle_thickness_mm"] for r in rows if r["muscle_thickness_mm"] is not None)
     assert summary["thickness"]["mean_mm"] == pytest.approx(true_tmt, abs=1.0)
