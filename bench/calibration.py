@@ -10,7 +10,8 @@ H (goal 0.5 mm), the camera's pose (goal 1 mm and 0.3°) and focal length. The c
 the frame the θ encoder reads, which is the true frame turned about robot Z by the drawn θ zero: it
 is compared with the true camera in that frame (and, for the record, in the true frame). Also
 checked: the identities the file is bound to (CANopen 0x1018, Net F/T ``cfgcalsn``) are the
-serials the build drew. The temporal routine is not built, so there is no latency column.
+serials the build drew. The temporal routine's frame delay is compared with the drawn latency plus the
+probe PC's clock offset (goal 2 ms); what pose tagging makes of it is ``bench.pose_tags``'s to judge.
 
 Usage: ``python -m bench.calibration [--seeds 1000,1001,…]`` (default: 10 seeds from 1000).
 """
@@ -82,6 +83,8 @@ def calibrate_on(seed: int) -> dict[str, Any]:
         return out
     sec = cal["sections"]
     grav, ahrs, camera, probe = sec["gravity"], sec["ahrs"], sec["camera"], sec["probe-offset"]
+    temporal = sec["temporal"]
+    drawn_delay_s = build["ultrasound"]["latency_s"] + build["ultrasound"]["clock_offset_s"]
     true_com = (build["com_lateral_mm"], 0.0, -(build["probe_offset_mm"] / 2 + build["com_axial_offset_mm"]))
     theta_zero = build["encoder_zero_deg"]["theta"]
     out.update({
@@ -102,6 +105,9 @@ def calibrate_on(seed: int) -> dict[str, Any]:
         "camera_drawn_mm": float(np.linalg.norm(build["camera"]["position_error_mm"])),
         "camera_drawn_deg": build["camera"]["rotation_error_angle_deg"],
         "sphere_residual_mm": camera["residual_rms_mm"],
+        "delay_drawn_ms": drawn_delay_s * 1e3, "delay_ms": temporal["frame_delay_s"] * 1e3,
+        "delay_err_ms": (temporal["frame_delay_s"] - drawn_delay_s) * 1e3,
+        "delay_sd_ms": temporal["frame_delay_sd_s"] * 1e3, "jitter_drawn_ms": build["ultrasound"]["jitter_s"] * 1e3,
         **_camera_errors(camera["robot_from_camera"], build["camera"]["true_robot_from_camera_mm"], theta_zero),
         "identity_matches": (cal["devices"]["drive_serials"] == build["serials"]["epos4"]
                              and cal["devices"]["netft_serial"] == build["serials"]["netft"]),
@@ -121,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         r = calibrate_on(seed)
         results.append(r)
         if "mass_err_pct" not in r:
-            rows.append([seed, r["verdict"][:60]] + [None] * 15)
+            rows.append([seed, r["verdict"][:60]] + [None] * 18)
             continue
         rows.append([seed, r["verdict"][:8], round(r["mass_err_pct"], 2), round(r["com_err_mm"], 2),
                      round(r["ahrs_bias_err_deg"], 3), round(r["h_nominal_err_mm"], 2), round(r["h_err_mm"], 3),
@@ -129,9 +135,10 @@ def main(argv: list[str] | None = None) -> int:
                      round(r["camera_pos_err_enc_mm"], 2), round(r["camera_rot_err_enc_deg"], 3),
                      round(r["camera_workspace_err_mm"], 2),
                      round(r["theta_zero_deg"], 2), round(r["focal_err_pct"], 3), round(r["sphere_residual_mm"], 3),
+                     round(r["delay_drawn_ms"], 1), round(r["delay_err_ms"], 2), round(r["delay_sd_ms"], 2),
                      r["identity_matches"], round(r["took_s"], 1)])
     done = [r for r in results if "mass_err_pct" in r]
-    summary = {"n": len(results), "stored": len(done)}
+    summary: dict[str, float] = {"n": len(results), "stored": len(done)}
     if done:
         summary.update({
             "mass_err_abs_max_pct": max(abs(r["mass_err_pct"]) for r in done),
@@ -142,11 +149,14 @@ def main(argv: list[str] | None = None) -> int:
             "camera_rot_err_max_deg": max(r["camera_rot_err_enc_deg"] for r in done),
             "camera_workspace_err_max_mm": max(r["camera_workspace_err_mm"] for r in done),
             "focal_err_abs_max_pct": max(abs(r["focal_err_pct"]) for r in done),
+            "delay_err_abs_max_ms": max(abs(r["delay_err_ms"]) for r in done),
+            "delay_err_mean_ms": statistics.fmean(r["delay_err_ms"] for r in done),
             "took_s_median": statistics.median(r["took_s"] for r in done)})
     report("calibration", ["variation", "verdict", "mass err %", "CoM err mm", "AHRS bias err °", "H nominal err mm",
                            "H err mm", "camera drawn mm", "camera drawn °", "camera err mm", "camera err °",
                            "workspace err mm",
-                           "θ zero °", "focal err %", "sphere rms mm", "ids match", "s"], rows,
+                           "θ zero °", "focal err %", "sphere rms mm", "delay drawn ms", "delay err ms",
+                           "delay sd ms", "ids match", "s"], rows,
            {"results": results, "summary": summary})
     print(json.dumps(summary))
     ok = (len(done) == len(results) and summary["mass_err_abs_max_pct"] <= 100 * MASS_GOAL

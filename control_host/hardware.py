@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -103,7 +102,7 @@ class HardwareRig:
     def read(self) -> Measurements:
         """Newest encoder positions, F/T sample and AHRS roll, with ages and drive health."""
         now_ns = time.monotonic_ns()
-        positions = self.bus.positions()
+        positions, sampled_s = self.bus.positions_at_one_time()
         ft_sample = self.netft.latest() if self.netft else None
         ahrs_sample = self.ahrs.latest() if self.ahrs else None
         drives = {}
@@ -113,10 +112,10 @@ class HardwareRig:
             drives[joint] = DriveHealth(joint=joint, enabled=ax.state is DriveState.OPERATION_ENABLED,
                                         fault_code=faults.get(joint), heartbeat_age_s=ax.heartbeat_age_s(),
                                         operational=ax.nmt_operational, tpdo_age_s=ax.tpdo_age_s())
-        # the positions' own time: the drives sample at one SYNC and their TPDOs arrive together;
-        # stamping with the read (up to a loop period later) made every pose tag lag
-        ages_s = [h.tpdo_age_s for h in drives.values() if math.isfinite(h.tpdo_age_s)]
-        joints_epoch_ns = time.time_ns() - int(1e9 * sum(ages_s) / len(ages_s)) if ages_s else None
+        # the positions' own time: the instant they were taken at (positions_at_one_time); stamping
+        # with the read (up to a loop period later) made every pose tag lag
+        joints_epoch_ns = (time.time_ns() - int(1e9 * (time.monotonic() - sampled_s))
+                           if sampled_s is not None else None)
         return Measurements(
             joints=JointPose.from_joints(positions),
             positions_valid=True,

@@ -134,6 +134,7 @@ class Epos4Axis:
         self._mode_display = OpMode.NONE
         self._tpdo_count = 0
         self._tpdo_s: float | None = None
+        self._prev_tpdo: tuple[int, float] | None = None   # the TPDO before the last: (position inc, monotonic s)
         self._heartbeat_s: float | None = None
         self._nmt_state: int | None = None
         self._emcy: list[DriveFaultError] = []
@@ -246,6 +247,8 @@ class Epos4Axis:
     def _on_tpdo(self, pdo_map: Any) -> None:
         with self._cond:
             self._statusword = int(self._sw_var.raw)
+            if self._tpdo_s is not None:
+                self._prev_tpdo = (self._position_inc, self._tpdo_s)
             self._position_inc = int(self._pos_var.raw)
             try:
                 self._mode_display = OpMode(int(self._mode_var.raw))
@@ -294,6 +297,23 @@ class Epos4Axis:
         """Position actual, joint units (mm or deg), from the last TPDO."""
         with self._cond:
             return self.spec.from_counts(self._position_inc)
+
+    def tpdo_time_s(self) -> float | None:
+        """When the last TPDO1 arrived (monotonic s; None if none yet)."""
+        with self._cond:
+            return self._tpdo_s
+
+    def position_at(self, t_s: float) -> float:
+        """Position actual (joint units) at monotonic ``t_s``, interpolated between the last two TPDOs
+        (held at either end: never extrapolated), so positions of drives whose TPDOs arrived at slightly
+        different times can be taken at one instant."""
+        with self._cond:
+            last, t_last, prev = self._position_inc, self._tpdo_s, self._prev_tpdo
+        if t_last is None or prev is None or t_s >= t_last or t_last <= prev[1]:
+            return self.spec.from_counts(last)
+        p0, t0 = prev
+        w = max(0.0, (t_s - t0) / (t_last - t0))
+        return (p0 + w * (last - p0)) / self.spec.counts_per_unit
 
     def position_counts(self) -> int:
         """Position actual, increments, from the last TPDO."""
@@ -684,6 +704,25 @@ class Epos4Bus:
         Reading them feeds the master-heartbeat watchdog: whoever drives the rig reads it."""
         self.watchdog.feed()
         return {name: ax.position() for name, ax in self.axes.items()}
+
+    def positions_at_one_time(self) -> tuple[dict[str, float], float | None]:
+        """Every joint's position at one instant, and that instant (monotonic s; None: no TPDO yet).
+
+        The drives sample at one SYNC but their TPDOs reach this host a little apart, and a read that
+        falls between them would mix this SYNC's positions with the last one's under one stamp — some
+        joints a SYNC period older than the stamp says. So the instant is the oldest of the drives'
+        last TPDOs (among those within one and a half SYNC periods of the newest: a silent drive is the
+        supervisor's, not a reason to hold every joint back) and each joint is interpolated to it
+        between its last two TPDOs. Feeds the master-heartbeat watchdog like :meth:`positions`."""
+        self.watchdog.feed()
+        times = {name: ax.tpdo_time_s() for name, ax in self.axes.items()}
+        known = [t for t in times.values() if t is not None]
+        if not known:
+            return {name: ax.position() for name, ax in self.axes.items()}, None
+        window_s = 1.5 * self.robot.can.sync_period_ms / 1000.0
+        newest = max(known)
+        t_ref = min(t for t in known if t >= newest - window_s)
+        return {name: ax.position_at(t_ref) for name, ax in self.axes.items()}, t_ref
 
     def faults(self) -> list[DriveFaultError]:
         """Every active fault on the bus (EMCY, FAULT state, lost heartbeat)."""

@@ -383,3 +383,37 @@ def test_an_unconfirmed_quick_stop_is_escalated_as_the_axis_can_be_held(bus: Epo
     assert ("(it holds without power)" in text) is holds
     others = [j for j in JOINT_NAMES if j != joint]
     assert not any(f"{j}: quick stop not confirmed" in text for j in others)
+
+
+@pytest.mark.timeout(60)
+def test_positions_are_taken_at_one_instant_even_between_the_drives_tpdos(bus: Epos4Bus, robot: Robot,
+                                                                          emulator: DriveBusEmulator) -> None:
+    """Read while θ ramps: the instant is the oldest of the drives' last TPDOs (within 1.5 SYNC periods
+    of the newest), and θ is the value its encoder had then — between its last two TPDOs, never beyond.
+    A silent drive does not hold the others' instant back."""
+    period_s = robot.can.sync_period_ms / 1000.0
+    bus.axis("theta").enter_csp()
+    start = robot.joint("theta").home
+    t0 = time.monotonic()
+    checked = 0
+    while (now := time.monotonic() - t0) < 0.6:
+        bus.set_targets({"theta": start + 25.0 * now})
+        positions, t_ref = bus.positions_at_one_time()
+        assert t_ref is not None
+        times = [bus.axis(j).tpdo_time_s() for j in JOINT_NAMES]
+        assert all(t is not None for t in times)
+        newest = max(t for t in times if t is not None)
+        assert newest - 1.5 * period_s <= t_ref <= newest
+        after = bus.axis("theta").position()          # the last TPDO (θ rises, so it bounds from above)
+        assert positions["theta"] <= after + 1e-9
+        assert positions["theta"] >= start - 1e-9
+        checked += 1
+        time.sleep(0.003)   # reads at every phase of the SYNC period
+    assert checked > 50
+    emulator.set_silent("psi", True)
+    try:
+        _wait(lambda: bus.axis("psi").tpdo_age_s() > 0.3, what="psi's TPDOs to age")
+        _, t_ref = bus.positions_at_one_time()
+        assert t_ref is not None and time.monotonic() - t_ref < 3 * period_s
+    finally:
+        emulator.set_silent("psi", False)
