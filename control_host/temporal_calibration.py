@@ -24,8 +24,8 @@ copies: the gain b (image mm per mm of r) is itself a check that the image follo
 
 What d holds: the frames' latency to the probe PC, the probe PC's clock offset, minus the delay of the
 drives' TPDOs — exactly the correction the pose tagging needs, whatever its parts. Its SD follows from
-the residual and the signal's slope (σ_d = σ / (b·√Σ ṙ²)). The period (1.6 s) is far longer than any
-plausible delay, so the fit cannot land a period away.
+the residual and the signal's slope (σ_d = σ / (b·√Σ ṙ²)). The period (0.8 s) is twice the largest delay
+searched: a fit a period away lies outside the range, and half a period away needs b < 0, which is refused.
 """
 
 from __future__ import annotations
@@ -63,9 +63,9 @@ PRELOAD_N = 1.5
 """The force (N) the periodic motion starts from: well in contact on the softest thigh of the paper's
 Table 2 (0.27 N/mm) and, with the push's 1.5 mm on the stiffest (0.90 N/mm), below 3 N."""
 AMPLITUDE_MM = 1.0
-"""A in r(t) = r_c − A·(1 − cos 2πt/T): the probe goes 2A = 1.5 mm in and back each period (mm)."""
-PERIOD_S = 1.2
-N_PERIODS = 6
+"""A in r(t) = r_c − A·(1 − cos 2πt/T): the probe goes 2A = 2 mm in and back each period (mm)."""
+PERIOD_S = 0.8
+N_PERIODS = 8
 MAX_PRELOAD_PUSH_MM = 15.0
 """Beyond first contact without reaching the preload: give up (the softest thigh needs about 6 mm)."""
 MIN_DELAY_S = -0.1
@@ -76,7 +76,7 @@ MOTION_TIMEOUT_S = 10.0
 
 # The bounds a fit must meet to be stored (set on variation seeds 0–999, docs/calibration.md)
 MIN_FRAMES = 100
-"""Fewer frames than this in the window (5 periods at 30 frames/s give about 230): the probe stream
+"""Fewer frames than this in the window (eight periods at 30 frames/s give about 190): the probe stream
 dropped frames; the estimate would rest on too little."""
 MIN_R_SQUARED = 0.9
 """The image must follow the push: the shift explained by r at the best delay."""
@@ -259,7 +259,7 @@ class PushCycleController(PhasedController):
                 self.r_centre_mm = self._r_cmd
                 self._enter(ControlPhase.HOLD, t_s)
                 return
-            self._r_cmd = max(r_min, self._r_cmd - cfg.stiffness_push_speed_mm_s * dt)
+            self._r_cmd = max(r_min, self._r_cmd - cfg.approach_contact_speed_mm_s * dt)
             pushed = (self.r_contact_mm if self.r_contact_mm is not None else r_meas) - self._r_cmd
             if self._r_cmd <= r_min + 2 * AMPLITUDE_MM:
                 self._fail(t_s, FaultCode.COMMAND_LIMIT, "temporal calibration: the push would leave the r stroke")

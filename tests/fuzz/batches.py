@@ -2,7 +2,7 @@
 process (tests/integration/shared_rig/test_fuzz_hosts.py).
 
 Generating payloads costs 3.6 ms each on a quiet core and about 8 ms next to an idle rig and its
-hosts (the 4200 of ``make test``, 300 warm-up + 300 measured a key: about 35 s), too long to spend inside
+hosts (the 3600 of ``make test``, 200 warm-up + 200 measured for each of 9 keys: about 30 s), too long to spend inside
 the fuzz test. So the shared-rig package starts this module as a child at the lowest CPU priority
 (``nice 19``) when its first test starts: it takes the CPU the real-time rig and hosts leave over
 while the tests before the fuzz test run, and the fuzz test loads the result. Each payload is kept
@@ -30,11 +30,12 @@ from shared_schema import messages as m
 from shared_schema.keys import Keys
 from tests.fuzz.payloads import payloads
 
-EXAMPLES_PER_KEY = int(os.environ.get("SARCOSCAN_FUZZ_EXAMPLES", "300"))
+EXAMPLES_PER_KEY = int(os.environ.get("SARCOSCAN_FUZZ_EXAMPLES", "200"))
 """Payloads sent to each key in the measured round (the bench: 16 667, 10⁵ in all)."""
-WARM_UP_PER_KEY = 300
+WARM_UP_PER_KEY = 200
 """Payloads sent to each key, while scans run, before the fuzz test's memory baseline is taken (with the
-measured round, 600 a key in ``make test``)."""
+measured round, 400 a key in ``make test``; nine keys since the temporal calibration's was added, within
+the suite's 15 minutes)."""
 
 
 @dataclass(frozen=True)
