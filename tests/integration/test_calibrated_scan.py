@@ -112,7 +112,8 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     # tags need, judged below by the truth)
     drawn_delay_s = build["ultrasound"]["latency_s"] + build["ultrasound"]["clock_offset_s"]
     assert drawn_delay_s > 0.05          # this build's frames come late enough to matter (1.3° at 25°/s)
-    assert sections["temporal"]["frame_delay_s"] == pytest.approx(drawn_delay_s, abs=0.010), sections["temporal"]
+    # (measured on this build: 63.8–67.7 ms against the drawn 64.1 ms; over ten seeds −5.1 to +5.1 ms off)
+    assert sections["temporal"]["frame_delay_s"] == pytest.approx(drawn_delay_s, abs=0.006), sections["temporal"]
 
     # the paper's scan: its sweep (no screening indentation, which the paper has not)
     proc = built.cli("scan", "--z", str(Z_MM), "--target", "phantom", "--no-screening", "--json", timeout_s=400.0)
@@ -146,9 +147,9 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     assert built.rig.truth_log_path is not None
     tags = tag_errors(read_truth(built.rig.truth_log_path), frames)
     assert tags.n > 50 and tags.n_lag > 50
-    # uncorrected, this build's tags would lead by ~66 ms (1.6° at 25°/s); measured after: +4.8 ms, p99 0.42°
-    # (docs/calibration.md: the few ms left are the simulated drives' r and θ stamps, not the frames)
-    assert abs(tags.lag_median_ms) <= 8.0, tags
-    assert tags.p99_deg <= 0.6, tags
+    # uncorrected, this build's tags lead by ~64 ms (1.6° at 25°/s); measured after: +0.7 ms, p99 0.26°
+    # (bench.pose_tags; docs/calibration.md says what is left)
+    assert abs(tags.lag_median_ms) <= 5.0, tags
+    assert tags.p99_deg <= 0.5, tags
     true_tmt = statistics.fmean(r["muscle_thickness_mm"] for r in rows if r["muscle_thickness_mm"] is not None)
     assert summary["thickness"]["mean_mm"] == pytest.approx(true_tmt, abs=1.0)
