@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -348,9 +349,10 @@ def run_temporal_calibration(rig: RigIO, clock: Clock, config: ControlConfig, ro
     # feeds the drives' master-heartbeat watchdog (a plain wait of a quarter second faults them on 0x8130)
     with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="temporal") as pool:
         future = pool.submit(ask_and_fit)
-        deadline = clock.now_s() + MOTION_TIMEOUT_S + 2.0   # the query itself times out first
+        # real time, as the query's own timeout is (the rig's clock may be a test's manual one)
+        deadline = time.monotonic() + MOTION_TIMEOUT_S + 2.0   # the query itself times out first
         while not future.done():
-            if clock.now_s() > deadline:
+            if time.monotonic() > deadline:
                 raise CalibrationRejected(f"the imaging host did not answer within {MOTION_TIMEOUT_S:g} s")
             for _ in watched_cycles(rig, clock, config, config.period_s, watch):
                 pass

@@ -6,6 +6,8 @@ signals drawn the way the routine makes them, with the bounds that refuse a fit.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -13,7 +15,12 @@ import numpy as np
 import pytest
 from scipy.ndimage import shift as nd_shift
 
-from control_host.calibration import CalibrationRejected
+from control_host.calibration import CalibrationRejected, CalibrationStopped
+from control_host.clock import ManualClock
+from control_host.config import ControlConfig
+from control_host.gravity import FeedbackModel, GravityModel
+from control_host.rig_io import Measurements
+from control_host.safety import FaultCode
 from control_host.temporal_calibration import (
     AMPLITUDE_MM,
     N_PERIODS,
@@ -21,11 +28,16 @@ from control_host.temporal_calibration import (
     TemporalCalibration,
     check_temporal_calibration,
     fit_frame_delay,
+    run_temporal_calibration,
     temporal_from_section,
 )
 from imaging_host.frame_motion import MotionBuffer, axial_profile, profile_shift
 from shared_schema import messages as m
 from shared_schema.errors import ConfigError, InputError, SchemaError
+from shared_schema.robot import load_robot
+from tests.unit.plant import Plant, PlantParams
+
+ROBOT = load_robot()
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "rectus_56.png"
 MM_PER_PX = 10.0 / 95.9   # the image's ruler (tests/data/README.md)
@@ -152,3 +164,72 @@ def test_the_messages_bound_their_windows_and_arrays() -> None:
     with pytest.raises(SchemaError, match="frame_delay_s"):
         m.ScanStatus(**head, scan_id="s", phase=m.ScanPhase.SWEEP, progress=0.0, slice_index=0,
                      contact_force_n=0.2, frame_delay_s=math.nan)
+
+
+# ------------------------------------------------------------------ the routine on the unit-test plant
+
+EPOCH_S = 1.8e9           # the plant's clock starts at 0: ControlState-like stamps need an epoch
+DELAY_S = 0.047           # how late the fake probe PC stamps its frames
+
+
+class _StampedPlant(Plant):
+    """The plant, its positions stamped as the drives' TPDOs are (epoch ns), and r logged at each read."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.r_log: list[tuple[float, float]] = []
+
+    def read(self) -> Measurements:
+        meas = super().read()
+        self.r_log.append((self.t_s, self.pos["r"]))
+        return replace(meas, joints_epoch_ns=round((EPOCH_S + self.t_s) * 1e9))
+
+
+def _frames_of(plant: _StampedPlant) -> Callable[[int, int], m.FrameMotion]:
+    """A fake imaging host: frames acquired at 30 Hz over what the plant did, the image moving 0.9 mm per mm
+    of r (plus 0.02 mm of noise), stamped ``DELAY_S`` late."""
+    def motion(from_ns: int, to_ns: int) -> m.FrameMotion:
+        log = np.array(list(plant.r_log))     # one copy: the routine's thread goes on reading the plant
+        t, r = log[:, 0], log[:, 1]
+        acquired = np.arange(t[0], t[-1], 1 / 30)
+        stamps = np.round((EPOCH_S + acquired + DELAY_S) * 1e9).astype(np.int64)
+        keep = (stamps >= from_ns) & (stamps <= to_ns)
+        shift = 0.9 * (np.interp(acquired, t, r) - r[0]) + np.random.default_rng(2).normal(0, 0.02, len(acquired))
+        return m.FrameMotion(rig_id="r", sender="fake", stamps_ns=stamps[keep], shift_mm=shift[keep],
+                             correlation=np.ones(int(keep.sum())), axial_spacing_mm=0.1)
+    return motion
+
+
+@pytest.mark.parametrize("k_n_per_mm", [0.27, 0.90])   # the softest and stiffest thigh of the paper's Table 2
+def test_the_routine_pushes_periodically_in_contact_and_finds_the_delay(k_n_per_mm: float) -> None:
+    clock = ManualClock()
+    plant = _StampedPlant(clock, ROBOT, PlantParams(stiffness_n_per_mm=k_n_per_mm))
+    cfg = ControlConfig()
+    cal = run_temporal_calibration(plant, clock, cfg, ROBOT, FeedbackModel.from_config(cfg, GravityModel(0.15)),
+                                   _frames_of(plant))
+    assert cal.frame_delay_s == pytest.approx(DELAY_S, abs=0.002)
+    check_temporal_calibration(cal)
+    # the periodic part: 2 mm deep each period, never out of contact, never near the force limit
+    r = np.array([p.r_mm for _, p in plant.sent])
+    deepest = np.flatnonzero((r[1:-1] < r[:-2]) & (r[1:-1] <= r[2:]) & (r[1:-1] < r.min() + 0.05)) + 1
+    assert len(deepest) == N_PERIODS
+    between = r[deepest[0]: deepest[-1] + 1]
+    assert float(between.max() - between.min()) == pytest.approx(2 * AMPLITUDE_MM, abs=0.05)
+    assert plant.max_true_force_n < 1.5 + 2 * AMPLITUDE_MM * k_n_per_mm + 0.3 < cfg.force_limit_n
+    assert {round(p.theta_deg, 6) for _, p in plant.sent} == {90.0} and {p.psi_deg for _, p in plant.sent} == {0.0}
+    assert plant.pos["r"] == pytest.approx(ROBOT.joint("r").max, abs=0.1)   # retracted at the end
+
+
+def test_a_stale_force_stream_mid_routine_stops_it_with_the_rig_quick_stopped() -> None:
+    clock = ManualClock()
+    plant = _StampedPlant(clock, ROBOT)
+    cfg = ControlConfig()
+
+    def stall_once_pushing(from_ns: int, to_ns: int) -> m.FrameMotion:   # never asked: the trip comes first
+        raise AssertionError("the routine asked for the frames after a trip")
+
+    plant.ft_stall_at_s = 12.0     # in the periodic push (CSP runs from 0.4 to 15.3 s of the plant's clock)
+    with pytest.raises(CalibrationStopped) as stopped:
+        run_temporal_calibration(plant, clock, cfg, ROBOT, FeedbackModel.from_config(cfg, GravityModel(0.15)),
+                                 stall_once_pushing)
+    assert stopped.value.code is FaultCode.FT_STALE and plant.quick_stopped
