@@ -482,7 +482,10 @@ class ImagingNode:
 
     def _process_frame(self, frame: ProbeFrame) -> None:
         image = np.ascontiguousarray(frame.image, dtype=np.uint8)
-        self.motion.add(frame.stamp_ns, image, frame.axial_spacing_mm)
+        try:
+            self.motion.add(frame.stamp_ns, image, frame.axial_spacing_mm)
+        except InputError as exc:   # an image too small to profile: no motion kept, the frame goes on
+            log.debug("frame %d: no axial profile: %s", frame.seq, exc)
         with self._lock:
             scan = self._scan
             slice_index = scan.slice_index if scan else 0
