@@ -136,10 +136,11 @@ def test_declarations_undeclare_everything_last_first(pair: tuple[zenoh.Session,
             break
         threading.Event().wait(0.1)
     assert gone("test/node/decl/alive/1") and gone("test/node/decl/alive/2")
-    received = len(got)
+    # judged by the message itself: an "x" put before the subscription was seen may still arrive late
+    # (ci34, a loaded machine: the second "x" came after the count was taken)
     pub.put(m.Fault(rig_id="r", sender="t", source="s", code="c", text="after"))
     threading.Event().wait(0.5)
-    assert len(got) == received
+    assert not [f for f in got if f.text == "after"]
     decls.close()  # twice is fine
     pub.undeclare()
 
