@@ -1,13 +1,16 @@
 """A plan as the control loop follows it: poses as arrays, interpolated linearly in θ.
 
 The loop reads r (mm) and ψ (deg) of the plan at any θ (deg), so the planning step δθ and the
-loop rate are independent (docs/control.md, "θ").
+loop rate are independent (docs/control.md, "θ"). Pressed past the plan along r, it reads the ψ
+that keeps the probe along its arc's normal through the contact point (:meth:`PlanTrack.pressed`;
+docs/control.md, "Pressed along the normal").
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -16,7 +19,8 @@ from shared_schema.errors import PlanningError
 
 
 class PlannedPose(Protocol):
-    """One planned pose as the planner gives it (θ deg, r mm, ψ deg)."""
+    """One planned pose as the planner gives it (θ deg, r mm, ψ deg) and the centre (mm) of the arc
+    whose normal it follows (NaN: none; pressed past the plan, ψ then stays as planned)."""
 
     @property
     def theta_deg(self) -> float: ...
@@ -24,6 +28,10 @@ class PlannedPose(Protocol):
     def r_mm(self) -> float: ...
     @property
     def psi_deg(self) -> float: ...
+    @property
+    def center_x_mm(self) -> float: ...
+    @property
+    def center_y_mm(self) -> float: ...
 
 
 class PlanLike(Protocol):
@@ -40,10 +48,16 @@ class PlanTrack:
     theta_deg: np.ndarray
     r_mm: np.ndarray
     psi_deg: np.ndarray
+    center_x_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    """The centre (mm) of each pose's arc (empty or NaN: none, ψ as planned when pressed)."""
+    center_y_mm: np.ndarray = field(default_factory=lambda: np.empty(0))
+    probe_offset_mm: float = 0.0
+    """H (mm) the plan was made with: O' lies H beyond the contact point along the probe axis."""
 
     @staticmethod
-    def from_plan(plan: PlanLike) -> PlanTrack:
-        """Check the poses are finite and run strictly one way in θ, and keep them as arrays."""
+    def from_plan(plan: PlanLike, probe_offset_mm: float) -> PlanTrack:
+        """Check the poses are finite and run strictly one way in θ, and keep them as arrays with
+        the arcs' centres and the plan's H (mm)."""
         poses = list(plan.poses)
         if not poses:
             raise PlanningError("the plan has no poses")
@@ -56,7 +70,11 @@ class PlanTrack:
             d = np.diff(theta)
             if not (np.all(d > 0) or np.all(d < 0)):
                 raise PlanningError("the plan's θ must run strictly one way")
-        return PlanTrack(theta, r, psi)
+        if not (math.isfinite(probe_offset_mm) and probe_offset_mm >= 0.0):
+            raise PlanningError(f"the probe offset must be a finite length ≥ 0, got {probe_offset_mm}")
+        cx = np.array([p.center_x_mm for p in poses], dtype=np.float64)
+        cy = np.array([p.center_y_mm for p in poses], dtype=np.float64)
+        return PlanTrack(theta, r, psi, cx, cy, probe_offset_mm)
 
     @property
     def n_poses(self) -> int:
@@ -92,3 +110,49 @@ class PlanTrack:
         else:
             xs, rs, ps = self.theta_deg[::-1], self.r_mm[::-1], self.psi_deg[::-1]
         return float(np.interp(theta_deg, xs, rs)), float(np.interp(theta_deg, xs, ps))
+
+    def pressed(self, theta_deg: float, correction_mm: float) -> tuple[float, float]:
+        """(r mm, ψ deg) at ``theta_deg`` (deg) pressed ``correction_mm`` (mm, > 0 into the skin) past
+        the plan along r, with the probe turned to stay along the arc's normal through the contact point.
+
+        The probe axis is along the normal of a circle (centre C) through P exactly when it points from
+        C to O' (P = O' − H·a), whatever the depth: so ψ turns by the change of the angle of O' − C as
+        O' = (r + H)·e_θ moves along r. Pressing along r keeps the force loop's plant what it is on
+        the plan (pressing along the normal would make it follow the arc's misfit to the skin along the
+        normal, which varies more over a sweep). Lifted (≤ 0) or without arcs: ψ as planned. Between
+        two poses the turn of each pose's arc is interpolated like ψ (an arc hand-over is one δθ wide).
+        """
+        r_plan, psi_plan = self.at(theta_deg)
+        r = r_plan - correction_mm
+        if correction_mm <= 0.0 or self.center_x_mm.size != self.theta_deg.size:
+            return r, psi_plan
+        i, j, w = self._bracket(theta_deg)
+        turn = (1.0 - w) * self._turn_deg(i, theta_deg, r_plan, r) + w * self._turn_deg(j, theta_deg, r_plan, r)
+        return r, psi_plan + turn
+
+    def _bracket(self, theta_deg: float) -> tuple[int, int, float]:
+        """Poses i, j around ``theta_deg`` and the weight of j (clamped to the plan's ends)."""
+        n = len(self.theta_deg)
+        along = (self.theta_deg - self.theta_start_deg) * self.direction
+        t = (theta_deg - self.theta_start_deg) * self.direction
+        if n == 1 or t <= along[0]:
+            return 0, 0, 0.0
+        if t >= along[-1]:
+            return n - 1, n - 1, 0.0
+        j = int(np.searchsorted(along, t, side="right"))
+        i = j - 1
+        return i, j, float((t - along[i]) / (along[j] - along[i]))
+
+    def _turn_deg(self, k: int, theta_deg: float, r_from_mm: float, r_to_mm: float) -> float:
+        """How far (deg) the normal of pose ``k``'s arc through P turns as r goes from ``r_from_mm`` to ``r_to_mm``."""
+        cx, cy = float(self.center_x_mm[k]), float(self.center_y_mm[k])
+        if not (math.isfinite(cx) and math.isfinite(cy)):
+            return 0.0
+        th = math.radians(theta_deg)
+        h = self.probe_offset_mm
+
+        def axis(r: float) -> float:
+            return math.atan2((r + h) * math.sin(th) - cy, (r + h) * math.cos(th) - cx)
+
+        d = axis(r_to_mm) - axis(r_from_mm)
+        return math.degrees(math.atan2(math.sin(d), math.cos(d)))

@@ -61,8 +61,9 @@ class PaperOptions:
 
 @dataclass(frozen=True)
 class PlannedPose:
-    """One planned pose: joints (θ deg, r mm, ψ deg), the arc used (index into the input), and
-    the forward kinematics of the joints (contact point x, y mm; probe angle φ deg, Eq. 3)."""
+    """One planned pose: joints (θ deg, r mm, ψ deg), the arc used (index into the input), the
+    forward kinematics of the joints (contact point x, y mm; probe angle φ deg, Eq. 3), and the
+    centre (mm) of the arc used (what the force loop keeps the probe normal to when it presses)."""
 
     theta_deg: float
     r_mm: float
@@ -71,6 +72,8 @@ class PlannedPose:
     x_mm: float
     y_mm: float
     phi_deg: float
+    center_x_mm: float = math.nan
+    center_y_mm: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         """The pose as the ``plan --json`` pose object."""
@@ -326,7 +329,8 @@ def plan_sweep(arcs: Sequence[Arc], theta_from_deg: float, theta_to_deg: float, 
     xs, ys, phis = np.asarray(x), np.asarray(y), np.degrees(np.asarray(phi))
     poses = tuple(
         PlannedPose(float(grid_deg[i]), float(r[i]), float(psi_deg[i]), int(arc_idx[i]),
-                    float(xs[i]), float(ys[i]), float(phis[i]))
+                    float(xs[i]), float(ys[i]), float(phis[i]),
+                    arcs[int(arc_idx[i])].center_x_mm, arcs[int(arc_idx[i])].center_y_mm)
         for i in range(grid_deg.size))
     return Plan(method, h, poses)
 
@@ -346,16 +350,16 @@ def interpolate(plan: Plan, theta_deg: float) -> PlannedPose:
     j = int(np.clip(np.searchsorted(key, t, side="right") - 1, 0, len(poses) - 1))
     a = poses[j]
     if j == len(poses) - 1 or t <= key[j]:
-        r, psi, arc = a.r_mm, a.psi_deg, a.arc
+        r, psi, on = a.r_mm, a.psi_deg, a
     else:
         b = poses[j + 1]
         w = (t - key[j]) / (key[j + 1] - key[j])
         r = a.r_mm + w * (b.r_mm - a.r_mm)
         psi = a.psi_deg + w * (b.psi_deg - a.psi_deg)
-        arc = a.arc if w < 1.0 else b.arc
+        on = a if w < 1.0 else b
     x, y, phi = kin.forward(r, math.radians(theta_deg), math.radians(psi), plan.probe_offset_mm)
-    return PlannedPose(float(theta_deg), float(r), float(psi), arc, float(x), float(y),
-                       math.degrees(float(phi)))
+    return PlannedPose(float(theta_deg), float(r), float(psi), on.arc, float(x), float(y),
+                       math.degrees(float(phi)), on.center_x_mm, on.center_y_mm)
 
 
 def deviation(plan: Plan, arcs: Sequence[Arc]) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:

@@ -3,8 +3,10 @@
 Per cycle (docs/control.md): θ advances along the plan at the sweep speed (linear interpolation
 between planned poses, so any loop rate works); r = planned r − correction, the correction a PI on
 (F_ref − F_r) with anti-windup, bounded and rate-limited (a positive correction pushes into the
-tissue: pushing is decreasing r); ψ = planned ψ − the cable offset seen by the AHRS (ψ_ahrs −
-ψ_encoder, low-pass filtered and bounded), which makes the true roll follow the plan. Before the
+tissue: pushing is decreasing r); ψ = the planned ψ turned, as the correction presses, to keep the
+probe along the arc's normal through the contact point (:meth:`PlanTrack.pressed`), less the cable
+offset seen by the AHRS (ψ_ahrs − ψ_encoder, low-pass filtered and bounded), which makes the true
+roll follow it. Before the
 sweep the probe approaches from the stand-off at a limited speed until F_r ≥ F_ref and settles;
 after it, it lifts off. A safety trip is the runner's business: it retracts from
 :meth:`ScanController.retract_from`.
@@ -39,7 +41,7 @@ SWEEP_END_WAIT_S = 0.5            # … or this long after the command reached t
 
 @dataclass
 class SweepStats:
-    """Samples over the sweep: F_r (N), ψ tracking error ψ_ahrs − ψ_plan(θ measured) (deg), θ (deg).
+    """Samples over the sweep: F_r (N), ψ tracking error ψ_ahrs − ψ aimed at (θ measured) (deg), θ (deg).
 
     ``n_steps``: planned poses the commanded θ has reached (all of them for a full sweep);
     ``n_cycles``: control cycles spent sweeping.
@@ -178,8 +180,8 @@ class ScanController(PhasedController):
                 self._corr = planned.r_mm - r_goal
                 if meas.joints is not None and meas.joints.r_mm >= r_goal - ARRIVE_TOL_MM:
                     self._phase = ControlPhase.DONE
-        pose = JointPose(z_mm=self._z_mm, theta_deg=self._theta, r_mm=planned.r_mm - self._corr,
-                         psi_deg=planned.psi_deg - self._psi_off)
+        r_cmd, psi_aim = self._track.pressed(self._theta, self._corr)
+        pose = JointPose(z_mm=self._z_mm, theta_deg=self._theta, r_mm=r_cmd, psi_deg=psi_aim - self._psi_off)
         self._last_pose = pose
         return Command(pose, planned, self._phase, self._corr, self._psi_off, self.progress(),
                        done=self._phase is ControlPhase.DONE)
@@ -227,9 +229,10 @@ class ScanController(PhasedController):
             if st.theta_first_deg is None:
                 st.theta_first_deg = meas.joints.theta_deg
             st.theta_last_deg = meas.joints.theta_deg
-            if fb.psi_ahrs_deg is not None:
-                _, psi_plan = self._track.at(meas.joints.theta_deg)
-                st.psi_error_deg.append(fb.psi_ahrs_deg - psi_plan)
+            if fb.psi_ahrs_deg is not None and self._corr is not None:
+                # against the ψ the loop aims at there: the plan's, turned for the depth pressed
+                _, psi_aim = self._track.pressed(meas.joints.theta_deg, self._corr)
+                st.psi_error_deg.append(fb.psi_ahrs_deg - psi_aim)
 
     def _check_sweep_end(self, t_s: float, meas: Measurements) -> None:
         if self._theta != self._track.theta_end_deg:

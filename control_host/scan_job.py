@@ -232,7 +232,7 @@ def _plan_slice(i: int, z: float, spec: ScanSpec, arc_source: ArcSource, planner
         plan = planner(arcs, spec.theta_from_deg, spec.theta_to_deg, spec.dtheta_deg)
         if len(plan.poses) > MAX_POSES:
             raise InputError(f"{len(plan.poses)} planned poses: at most {MAX_POSES} per scan")
-        track = PlanTrack.from_plan(plan)
+        track = PlanTrack.from_plan(plan, robot.probe_offset_mm)
         first_r_mm = float(track.r_mm[0])
         standoff = min(config.standoff_mm, r_max - first_r_mm)
         if standoff < MIN_STANDOFF_MM:

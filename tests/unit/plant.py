@@ -317,11 +317,13 @@ class PlantMove:
 
 @dataclass(frozen=True)
 class RefPose:
-    """A planned pose (θ, r, ψ) and its contact point."""
+    """A planned pose (θ, r, ψ) and the centre of the circle it follows (NaN: none)."""
 
     theta_deg: float
     r_mm: float
     psi_deg: float
+    center_x_mm: float = math.nan
+    center_y_mm: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -347,7 +349,8 @@ def exact_plan(center_x_mm: float, center_y_mm: float, radius_mm: float, probe_o
         t = ec + math.sqrt(ec * ec - float(c @ c) + (radius_mm + probe_offset_mm) ** 2)
         u = (t * e - c) / (radius_mm + probe_offset_mm)
         axis = math.degrees(math.atan2(u[1], u[0]))
-        poses.append(RefPose(theta_deg=float(th), r_mm=t - probe_offset_mm, psi_deg=axis - float(th)))
+        poses.append(RefPose(theta_deg=float(th), r_mm=t - probe_offset_mm, psi_deg=axis - float(th),
+                             center_x_mm=center_x_mm, center_y_mm=center_y_mm))
     return RefPlan(tuple(poses))
 
 

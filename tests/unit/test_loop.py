@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import dataclasses
 import itertools
+import math
 import statistics
 import sys
 from dataclasses import dataclass, field
 
 import pytest
 
+from control_host import kinematics as kin
 from control_host.clock import ManualClock, MonotonicClock, set_timer_slack_ns
 from control_host.config import ControlConfig
 from control_host.cycle import Command, ControlPhase
@@ -41,7 +44,7 @@ class Run:
     end: CycleEnd
     reports: list[CycleReport]
     true_force_n: list[tuple[ControlPhase, float]] = field(default_factory=list)
-    psi_true_error_deg: list[float] = field(default_factory=list)
+    normal_true_error_deg: list[float] = field(default_factory=list)   # the plant's own, over the sweep
     controller_steps: int = 0
     steps_at_abort: int = 0
 
@@ -59,7 +62,7 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
     clock = ManualClock()
     plant = Plant(clock, ROBOT, params)
     plan = plan or phantom_plan()
-    ctl = ScanController(PlanTrack.from_plan(plan), 105.4, config, ROBOT, REQUEST.force_ref_n,
+    ctl = ScanController(PlanTrack.from_plan(plan, ROBOT.probe_offset_mm), 105.4, config, ROBOT, REQUEST.force_ref_n,
                          REQUEST.theta_speed_deg_s, config.standoff_mm)
     start = ctl.standoff_pose()
     plant.move_to(pose_with(start, r_mm=ROBOT.joint("r").max), SPEEDS, 30.0)
@@ -69,7 +72,6 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
     plant.enter_csp()
     if stiffen is not None:
         plant.stiffen(clock.now_s() + stiffen[0], stiffen[1], stiffen[2])
-    track = PlanTrack.from_plan(plan)
     run = Run(plant, ctl, CycleEnd(False, SafetySupervisor(config, ROBOT).verdict, None, False), [])
     signals = ExternalSignals()
     controller_step = ctl.step
@@ -91,8 +93,7 @@ def run_scan(config: ControlConfig | None = None, params: PlantParams = REALISTI
             run.steps_at_abort = run.controller_steps
         run.true_force_n.append((report.command.phase, plant.contact_force_n()))
         if report.command.phase is ControlPhase.SWEEP:
-            _, psi_plan = track.at(plant.pos["theta"])
-            run.psi_true_error_deg.append(plant.true_psi_deg - psi_plan)
+            run.normal_true_error_deg.append(plant.normal_error_deg())
 
     run.end = run_cycles(plant, clock, config, ROBOT, SafetySupervisor(config, ROBOT), signals, feedback,
                          ctl, LoopTimer(config.period_s), on_cycle=on_cycle)
@@ -146,15 +147,32 @@ def test_approach_stops_at_f_ref_without_overshoot() -> None:
 
 
 @pytest.mark.timeout(60)
-def test_psi_follows_the_plan_despite_a_one_degree_cable_offset() -> None:
+def test_the_probe_stays_on_the_normal_despite_a_one_degree_cable_offset() -> None:
     run = run_scan()
-    errors = [abs(e) for e in run.psi_true_error_deg]
+    errors = [abs(e) for e in run.normal_true_error_deg]
     assert statistics.fmean(errors) < 0.15
     assert run.controller.stats.psi_error_deg  # the loop's own estimate is recorded too
     assert statistics.fmean(abs(e) for e in run.controller.stats.psi_error_deg) < 0.15
-    # the control experiment: without the AHRS correction the true roll is off by the cable offset
+    # the control experiment: without the AHRS correction the true roll is off by the cable offset, and the
+    # roll about O' (H above P) moves P along the skin, whose normal turns the other way by H/R as much
     uncorrected = run_scan(ControlConfig(psi_correction_limit_deg=0.0))
-    assert statistics.fmean(abs(e) for e in uncorrected.psi_true_error_deg) == pytest.approx(1.0, abs=0.1)
+    tilt = REALISTIC.cable_offset_deg * (1.0 + ROBOT.probe_offset_mm / PHANTOM_ARC.radius_mm)
+    assert statistics.fmean(abs(e) for e in uncorrected.normal_true_error_deg) == pytest.approx(tilt, abs=0.1)
+
+
+def test_pressed_deep_into_soft_tissue_the_probe_turns_to_stay_normal() -> None:
+    """On the softest thigh of the paper's Table 2 (0.27 N/mm: about 9 mm deep at 2.5 N) the probe is
+    turned as it is pressed along r so that it stays on the normal through the contact point; with ψ as
+    planned it tilts off the normal as it goes deeper (the control experiment: the plan without its arcs)."""
+    soft = PlantParams(stiffness_n_per_mm=0.27, cable_offset_deg=0.0)
+    run = run_scan(params=soft)
+    assert run.end.completed
+    deep = [f for phase, f in run.true_force_n if phase is ControlPhase.SWEEP]
+    assert statistics.fmean(deep) == pytest.approx(2.5, abs=0.05)
+    assert max(abs(e) for e in run.normal_true_error_deg) < 0.15
+    no_arcs = RefPlan(tuple(dataclasses.replace(p, center_x_mm=math.nan, center_y_mm=math.nan)
+                            for p in phantom_plan().poses))
+    assert statistics.fmean(abs(e) for e in run_scan(params=soft, plan=no_arcs).normal_true_error_deg) > 0.5
 
 
 @pytest.mark.timeout(60)
@@ -167,9 +185,14 @@ def test_correction_is_bounded_and_rate_limited_when_the_tissue_softens() -> Non
     deltas = [abs(b.correction_mm - a.correction_mm) for a, b in itertools.pairwise(closed)]
     assert max(deltas) <= cfg.force_correction_rate_mm_s * cfg.period_s + 1e-9
     assert max(deltas) == pytest.approx(cfg.force_correction_rate_mm_s * cfg.period_s)  # the limit was reached
-    for c in closed:   # r = planned r − correction, exactly
+    h = ROBOT.probe_offset_mm
+    for c in closed:   # r = planned r − correction, exactly; the probe aimed along the arc's normal through P
         assert c.planned is not None
         assert c.pose.r_mm == pytest.approx(c.planned.r_mm - c.correction_mm)
+        aim_psi_deg = c.pose.psi_deg + c.psi_correction_deg   # what the loop aims at, before the cable offset
+        x, y, phi = kin.forward(c.pose.r_mm, math.radians(c.pose.theta_deg), math.radians(aim_psi_deg), h)
+        normal = math.atan2(float(y) - PHANTOM_ARC.center_y_mm, float(x) - PHANTOM_ARC.center_x_mm)
+        assert abs(math.degrees(float(kin.wrap_angle(math.pi / 2 - float(phi) - normal)))) < 0.05
 
 
 @pytest.mark.timeout(60)
@@ -214,15 +237,16 @@ def test_a_trip_hands_the_motion_from_the_controller_to_the_runners_retract() ->
 
 def test_plan_track_interpolates_and_rejects_bad_plans() -> None:
     plan = RefPlan((RefPose(40.0, 30.0, 10.0), RefPose(41.0, 32.0, 8.0)))
-    track = PlanTrack.from_plan(plan)
+    track = PlanTrack.from_plan(plan, ROBOT.probe_offset_mm)
     assert track.at(40.25) == pytest.approx((30.5, 9.5))
     assert track.at(39.0) == pytest.approx((30.0, 10.0))     # clamped to the plan
-    down = PlanTrack.from_plan(RefPlan(tuple(reversed(plan.poses))))
+    down = PlanTrack.from_plan(RefPlan(tuple(reversed(plan.poses))), ROBOT.probe_offset_mm)
     assert down.direction == -1.0 and down.at(40.75) == pytest.approx((31.5, 8.5))
     with pytest.raises(PlanningError, match="strictly one way"):
-        PlanTrack.from_plan(RefPlan((RefPose(40.0, 30.0, 0.0), RefPose(41.0, 30.0, 0.0), RefPose(40.5, 30.0, 0.0))))
+        PlanTrack.from_plan(RefPlan((RefPose(40.0, 30.0, 0.0), RefPose(41.0, 30.0, 0.0), RefPose(40.5, 30.0, 0.0))),
+                            30.0)
     with pytest.raises(PlanningError, match="no poses"):
-        PlanTrack.from_plan(RefPlan(()))
+        PlanTrack.from_plan(RefPlan(()), 30.0)
 
 
 def test_loop_timer_counts_overruns_and_skips_missed_slots() -> None:

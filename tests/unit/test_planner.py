@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from control_host import kinematics as kin
+from control_host.plan_track import PlanTrack
 from control_host.planner import (
     PaperInverse,
     PaperOptions,
@@ -407,3 +408,39 @@ def test_plan_rejects_empty_and_non_monotone_poses() -> None:
         Plan(PlanMethod.EXACT, 30.0, ())
     with pytest.raises(PlanningError):
         Plan(PlanMethod.EXACT, 30.0, (poses[0], poses[2], poses[1]))
+
+
+
+# --------------------------------------------------------------------------- pressed past the plan
+
+
+@pytest.mark.parametrize("correction_mm", [0.5, 4.0, 9.0, 15.0])
+def test_a_track_pressed_along_r_turns_the_probe_to_the_normal_through_the_contact(correction_mm: float) -> None:
+    """PlanTrack.pressed: r is the plan's less the correction; the probe axis runs along the arc's normal
+    through the contact point (by forward kinematics), on both arcs of a hand-over and at any depth."""
+    arcs = list(_two_arcs())
+    plan = plan_sweep(arcs, 40.0, 140.0, 0.5, robot=ROBOT)
+    track = PlanTrack.from_plan(plan, ROBOT.probe_offset_mm)
+    h = ROBOT.probe_offset_mm
+    for pose in plan.poses[::7]:
+        r, psi = track.pressed(pose.theta_deg, correction_mm)
+        assert r == pytest.approx(pose.r_mm - correction_mm)
+        a = arcs[pose.arc]
+        x, y, phi = kin.forward(r, math.radians(pose.theta_deg), math.radians(psi), h)
+        normal = math.atan2(float(y) - a.center_y_mm, float(x) - a.center_x_mm)
+        assert abs(math.degrees(float(kin.wrap_angle(math.pi / 2 - float(phi) - normal)))) < 1e-6
+    # lifted (in air): along r, ψ as planned; without arcs: ψ as planned too
+    r0, psi0 = track.at(90.0)
+    assert track.pressed(90.0, -4.0) == pytest.approx((r0 + 4.0, psi0))
+    bare = PlanTrack(track.theta_deg, track.r_mm, track.psi_deg)
+    assert bare.pressed(90.0, correction_mm) == pytest.approx((r0 - correction_mm, psi0))
+
+
+def test_the_turn_is_what_pressing_along_r_would_otherwise_cost() -> None:
+    """On the paper's arc, 9 mm pressed (2.5 N on the softest thigh of Table 2) at the ends of the sweep:
+    ψ as planned would be more than 1° off the normal; the turn is that angle."""
+    plan = plan_sweep([PAPER_ARC], 45.0, 127.0, 0.5, robot=ROBOT)
+    track = PlanTrack.from_plan(plan, ROBOT.probe_offset_mm)
+    _, psi_plan = track.at(45.0)
+    _, psi = track.pressed(45.0, 9.0)
+    assert abs(psi - psi_plan) > 1.0
