@@ -20,7 +20,9 @@ A fit is stored only if it is tight and plausible (:func:`check_gravity_calibrat
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -177,6 +179,19 @@ def watched_cycles(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: 
         yield meas
         t_next += config.period_s
         clock.sleep_until(t_next)
+
+
+def watched_wait(future: concurrent.futures.Future[Any], rig: RigIO, clock: Clock, config: ControlConfig,
+                 watch: MoveWatch | None, answer_timeout_s: float) -> Iterator[Measurements]:
+    """Read (and watch) the rig every loop cycle until ``future`` — a query to the imaging host that
+    times out by itself after ``answer_timeout_s`` s — is done, and yield each cycle's readings.
+    CalibrationRejected if it is not done 2 s after that: by real time, as the query's own timeout is
+    (the rig's clock may be a test's manual one, which the cycles advance at once)."""
+    deadline = time.monotonic() + answer_timeout_s + 2.0
+    while not future.done():
+        if time.monotonic() > deadline:
+            raise CalibrationRejected(f"the imaging host did not answer within {answer_timeout_s:g} s")
+        yield from watched_cycles(rig, clock, config, config.period_s, watch)
 
 
 def _settle(rig: RigIO, clock: Clock, config: ControlConfig, duration_s: float, watch: MoveWatch | None) -> None:

@@ -37,7 +37,7 @@ import numpy.typing as npt
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from control_host.calibration import CalibrationRejected, watched_cycles
+from control_host.calibration import CalibrationRejected, watched_cycles, watched_wait
 from control_host.clock import Clock
 from control_host.config import ControlConfig
 from control_host.gravity import AHRS_LEVEL_OFFSET_DEG
@@ -261,18 +261,14 @@ def run_target_poses(rig: RigIO, clock: Clock, config: ControlConfig, robot: Rob
             future = pool.submit(locate, expected)
             rolls: list[float] = []
             read: list[tuple[float, float, float, float]] = []
-            deadline = clock.now_s() + TARGET_TIMEOUT_S + 2.0   # the query itself times out first
-            while not future.done():
-                if clock.now_s() > deadline:
-                    raise CalibrationRejected(f"the imaging host did not answer within {TARGET_TIMEOUT_S:g} s")
-                for cycle in watched_cycles(rig, clock, config, config.period_s, watch):
-                    if cycle.ahrs_roll_deg is None or cycle.ahrs_age_s > config.ahrs_stale_s:
-                        raise DeviceTimeoutError(f"AHRS data stale ({cycle.ahrs_age_s * 1e3:.0f} ms) during "
-                                                 "calibration")
-                    rolls.append(cycle.ahrs_roll_deg)
-                    if cycle.joints is not None:
-                        j = cycle.joints
-                        read.append((j.z_mm, j.theta_deg, j.r_mm, j.psi_deg))
+            for cycle in watched_wait(future, rig, clock, config, watch, TARGET_TIMEOUT_S):
+                if cycle.ahrs_roll_deg is None or cycle.ahrs_age_s > config.ahrs_stale_s:
+                    raise DeviceTimeoutError(f"AHRS data stale ({cycle.ahrs_age_s * 1e3:.0f} ms) during "
+                                             "calibration")
+                rolls.append(cycle.ahrs_roll_deg)
+                if cycle.joints is not None:
+                    j = cycle.joints
+                    read.append((j.z_mm, j.theta_deg, j.r_mm, j.psi_deg))
             try:
                 fix = future.result()
             except SarcoscanError as exc:   # not found, the imaging host's error or its silence: the rig is whole

@@ -25,12 +25,12 @@ from dataclasses import dataclass
 
 from control_host.clock import Clock
 from control_host.config import ControlConfig
-from control_host.cycle import ARRIVE_TOL_MM, MAX_STEP_DT_S, Command, ControlPhase, PhasedController, RetractFrom, clamp
-from control_host.gravity import Feedback
+from control_host.cycle import ControlPhase, RetractFrom
 from control_host.in_air import Abort, InAir
 from control_host.loop_timer import LoopTimer
 from control_host.plan_track import PlanTrack
-from control_host.rig_io import Measurements, RigIO
+from control_host.radial_push import RadialPushController
+from control_host.rig_io import RigIO
 from control_host.runner import CycleReport, run_cycles
 from control_host.safety import GO_HOME_AFTER, ExternalSignals, FaultCode, SafetySupervisor
 from shared_schema.messages import JointPose, ScanPhase, ScanRequest
@@ -99,7 +99,7 @@ class IndentationResult:
     reason: str = ""
 
 
-class IndentationController(PhasedController):
+class IndentationController(RadialPushController):
     """Approach → slow push (first contact → F_ref) → lift off at one planned contact pose (CSP).
 
     ``contact``: the planned pose at the anterior site (the plan's r puts the face on the skin);
@@ -108,17 +108,12 @@ class IndentationController(PhasedController):
 
     def __init__(self, contact: JointPose, standoff_mm: float, config: ControlConfig, robot: Robot,
                  force_ref_n: float, speed_mm_s: float = INDENT_SPEED_MM_S) -> None:
-        super().__init__()
+        super().__init__(config, robot)
         self._contact = contact
         self._standoff = standoff_mm
-        self._cfg = config
-        self._robot = robot
         self._force_ref_n = force_ref_n
         self._speed = speed_mm_s
-        self._r_cmd: float | None = None
         self._r_start: float | None = None
-        self._last_t: float | None = None
-        self.r_contact_mm: float | None = None
         self.r_end_mm: float | None = None
         self.reached_force_ref = False
 
@@ -130,59 +125,47 @@ class IndentationController(PhasedController):
         c = self._contact
         return JointPose(z_mm=c.z_mm, theta_deg=c.theta_deg, r_mm=r_mm, psi_deg=c.psi_deg)
 
+    def _planned(self) -> JointPose:
+        return self._contact
+
+    def _start_r_mm(self) -> float:
+        return self.standoff_pose().r_mm
+
     def retract_from(self) -> RetractFrom:
         """A safety retract holds z, θ, ψ and goes back to the stand-off above the contact pose."""
         r = self._r_cmd if self._r_cmd is not None else self.standoff_pose().r_mm
         return RetractFrom(hold=self._pose(r), r_goal_mm=self.standoff_pose().r_mm, planned=self._contact)
 
-    def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
-        """One cycle at loop time ``t_s`` (s) → the set-point to send."""
-        dt = self._cfg.period_s if self._last_t is None else clamp(t_s - self._last_t, 0.0, MAX_STEP_DT_S)
-        self._last_t = t_s
-        r_meas = meas.joints.r_mm if meas.joints is not None else None
-        if self._r_cmd is None:
-            self._r_cmd = self._r_start = r_meas if r_meas is not None else self.standoff_pose().r_mm
-            self._phase_t = t_s
-        f = feedback.force_comp_n
-        if f is not None and r_meas is not None:
-            self._advance(t_s, dt, f, r_meas)
-        return Command(self._pose(self._r_cmd), self._contact, self._phase, done=self._phase is ControlPhase.DONE)
-
-    def _advance(self, t_s: float, dt: float, f: float, r_meas: float) -> None:
-        assert self._r_cmd is not None and self._r_start is not None
+    def _advance(self, t_s: float, dt_s: float, force_n: float, r_meas_mm: float) -> None:
+        assert self._r_cmd is not None
+        if self._r_start is None:
+            self._r_start = self._r_cmd   # where the approach began (nothing has moved r before it)
         cfg = self._cfg
         r_min = self._robot.joint("r").min
         if self._phase is ControlPhase.APPROACH:
-            if f >= cfg.force_contact_n:
-                self.r_contact_mm = r_meas
+            if self._approach(t_s, dt_s, force_n, r_meas_mm, "indentation"):
                 self._enter(ControlPhase.PUSH, t_s)
-                return
-            self._r_cmd = max(r_min, self._r_cmd - cfg.approach_speed_mm_s * dt)
-            if self._r_cmd <= r_min:
-                self._fail(t_s, FaultCode.NO_CONTACT, "indentation: no contact over the whole r stroke")
-            elif self._r_start - self._r_cmd > self._standoff + cfg.approach_max_travel_mm:
+            elif self._phase is ControlPhase.APPROACH and \
+                    self._r_start - self._r_cmd > self._standoff + cfg.approach_max_travel_mm:
                 self._fail(t_s, FaultCode.NO_CONTACT, f"indentation: no contact after "
-                           f"{self._r_start - self._r_cmd:.1f} mm of approach (F_r {f:.2f} N)")
+                           f"{self._r_start - self._r_cmd:.1f} mm of approach (F_r {force_n:.2f} N)")
         elif self._phase is ControlPhase.PUSH:
-            if f >= self._force_ref_n:
+            if force_n >= self._force_ref_n:
                 self.reached_force_ref = True
-                self.r_end_mm = r_meas
+                self.r_end_mm = r_meas_mm
                 self._enter(ControlPhase.LIFT_OFF, t_s)
                 return
-            self._r_cmd = max(r_min, self._r_cmd - self._speed * dt)  # a set-point beyond the stroke is never sent
-            pushed = (self.r_contact_mm if self.r_contact_mm is not None else r_meas) - self._r_cmd
+            self._r_cmd = max(r_min, self._r_cmd - self._speed * dt_s)  # a set-point beyond the stroke is never sent
+            pushed = (self.r_contact_mm if self.r_contact_mm is not None else r_meas_mm) - self._r_cmd
             if self._r_cmd <= r_min:
-                self.r_end_mm = r_meas
+                self.r_end_mm = r_meas_mm
                 self._fail(t_s, FaultCode.COMMAND_LIMIT, "indentation: the push would leave the r stroke")
             elif pushed > MAX_INDENT_MM:
-                self.r_end_mm = r_meas
+                self.r_end_mm = r_meas_mm
                 self._fail(t_s, FaultCode.NO_CONTACT, f"indentation: F_ref {self._force_ref_n:g} N not reached "
-                           f"after {pushed:.1f} mm (F_r {f:.2f} N)")
+                           f"after {pushed:.1f} mm (F_r {force_n:.2f} N)")
         elif self._phase is ControlPhase.LIFT_OFF:
-            goal = min(self._robot.joint("r").max, self.standoff_pose().r_mm)
-            self._r_cmd = min(goal, self._r_cmd + cfg.retract_speed_mm_s * dt)
-            if self._r_cmd >= goal and r_meas >= goal - ARRIVE_TOL_MM:
-                self._phase = ControlPhase.DONE
+            self._lift_off(dt_s, r_meas_mm, self.standoff_pose().r_mm)
 
 
 @dataclass(frozen=True)

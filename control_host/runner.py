@@ -57,6 +57,19 @@ class CycleEnd:
     failure: Failure | None         # the controller's own give-up, if any
     quick_stopped: bool
 
+    def stop_short(self, rig: RigIO) -> tuple[bool, FaultCode, str] | None:
+        """For a calibration-like routine (quick-stopped on any trip): None when the motion completed,
+        else (tripped, code, reason); a trip the runner did not quick-stop is quick-stopped here."""
+        if self.completed:
+            return None
+        if self.verdict.tripped:
+            if not self.quick_stopped:
+                rig.quick_stop()
+            return True, self.verdict.code or FaultCode.DEVICE_ERROR, self.verdict.reason
+        failure = self.failure
+        return (False, failure.code if failure else FaultCode.DEVICE_ERROR,
+                failure.reason if failure else "the routine stopped")
+
 
 class _Motion:
     """The controller until a trip, the safety retract from then on."""

@@ -19,19 +19,12 @@ from dataclasses import dataclass
 
 from control_host.clock import Clock
 from control_host.config import ControlConfig
-from control_host.cycle import (
-    ARRIVE_TOL_MM,
-    MAX_STEP_DT_S,
-    Command,
-    ControlPhase,
-    PhasedController,
-    RetractFrom,
-    clamp,
-)
-from control_host.gravity import Feedback, FeedbackModel
+from control_host.cycle import ARRIVE_TOL_MM, ControlPhase, RetractFrom
+from control_host.gravity import FeedbackModel
 from control_host.in_air import Abort, InAir
 from control_host.loop_timer import LoopTimer
-from control_host.rig_io import Measurements, RigIO
+from control_host.radial_push import RadialPushController
+from control_host.rig_io import RigIO
 from control_host.runner import CycleReport, run_cycles
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from shared_schema.errors import DeviceError, InputError
@@ -53,18 +46,14 @@ class StiffnessOutcome(Stiffness):
     limited_by_force: bool = False
 
 
-class StiffnessController(PhasedController):
+class StiffnessController(RadialPushController):
     """Approach → find zero force → push → hold → lift off, at fixed Z, θ = 90°, ψ = 0 (CSP)."""
 
     def __init__(self, z_mm: float, config: ControlConfig, robot: Robot, push_mm: float) -> None:
-        super().__init__()
-        self._cfg = config
-        self._robot = robot
+        super().__init__(config, robot)
         self._z = z_mm
         self._push_mm = push_mm
         self._zero_found = False
-        self._r_cmd: float | None = None
-        self._last_t: float | None = None
         self.r_zero_mm: float | None = None
         self._push_target = 0.0
         self._f_i: list[float] = []
@@ -89,66 +78,45 @@ class StiffnessController(PhasedController):
     def _pose(self, r_mm: float) -> JointPose:
         return JointPose(z_mm=self._z, theta_deg=STIFFNESS_THETA_DEG, r_mm=r_mm, psi_deg=STIFFNESS_PSI_DEG)
 
-    def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
-        """One cycle at ``t_s`` (s)."""
-        cfg = self._cfg
-        dt = cfg.period_s if self._last_t is None else clamp(t_s - self._last_t, 0.0, MAX_STEP_DT_S)
-        self._last_t = t_s
-        if self._r_cmd is None:
-            self._r_cmd = meas.joints.r_mm if meas.joints is not None else self._robot.joint("r").max
-            self._phase_t = t_s
-        f = feedback.force_comp_n
-        r_meas = meas.joints.r_mm if meas.joints is not None else None
-        r_min = self._robot.joint("r").min
-        if f is not None and r_meas is not None:
-            self._advance(t_s, dt, f, r_meas, r_min)
-        return Command(self._pose(self._r_cmd), None, self._phase, done=self._phase is ControlPhase.DONE)
-
-    def _advance(self, t_s: float, dt: float, f: float, r_meas: float, r_min: float) -> None:
+    def _advance(self, t_s: float, dt_s: float, force_n: float, r_meas_mm: float) -> None:
         assert self._r_cmd is not None
         cfg = self._cfg
+        r_min = self._robot.joint("r").min
         zero_n = ZERO_FORCE_FRACTION * cfg.force_contact_n
         if self._phase is ControlPhase.APPROACH:
             if not self._zero_found:
-                if f >= cfg.force_contact_n:
-                    self._zero_found = True  # touched: now back off to zero force
-                else:
-                    self._r_cmd -= cfg.approach_speed_mm_s * dt
-                    if self._r_cmd <= r_min:
-                        self._fail(t_s, FaultCode.NO_CONTACT, "no contact over the whole r stroke")
-            elif f > zero_n:
-                self._r_cmd += cfg.approach_contact_speed_mm_s * dt
+                # touched: now back off to zero force
+                self._zero_found = self._approach(t_s, dt_s, force_n, r_meas_mm, "stiffness")
+            elif force_n > zero_n:
+                self._r_cmd += cfg.approach_contact_speed_mm_s * dt_s
             else:
                 self._enter(ControlPhase.SETTLE, t_s)
         elif self._phase is ControlPhase.SETTLE:  # hold at zero force, average F_i and r
-            self._f_i.append(f)
+            self._f_i.append(force_n)
             if t_s - self._phase_t >= ZERO_HOLD_S:
-                self.r_zero_mm = r_meas
-                self._push_target = r_meas - self._push_mm
+                self.r_zero_mm = r_meas_mm
+                self._push_target = r_meas_mm - self._push_mm
                 self._enter(ControlPhase.PUSH, t_s)
         elif self._phase is ControlPhase.PUSH:
-            if f >= cfg.stiffness_limit_fraction * cfg.force_limit_n:
+            if force_n >= cfg.stiffness_limit_fraction * cfg.force_limit_n:
                 self.limited_by_force = True
-                self._r_cmd = r_meas  # stop where it is: the force limit came first
+                self._r_cmd = r_meas_mm  # stop where it is: the force limit came first
                 self._enter(ControlPhase.HOLD, t_s)
             else:
-                self._r_cmd = max(self._push_target, self._r_cmd - cfg.stiffness_push_speed_mm_s * dt)
+                self._r_cmd = max(self._push_target, self._r_cmd - cfg.stiffness_push_speed_mm_s * dt_s)
                 if self._r_cmd <= r_min:
                     self._fail(t_s, FaultCode.COMMAND_LIMIT, "push would leave the r stroke")
-                elif self._r_cmd == self._push_target and abs(r_meas - self._push_target) <= ARRIVE_TOL_MM / 5:
+                elif self._r_cmd == self._push_target and abs(r_meas_mm - self._push_target) <= ARRIVE_TOL_MM / 5:
                     self._enter(ControlPhase.HOLD, t_s)
         elif self._phase is ControlPhase.HOLD:
             if t_s - self._phase_t >= cfg.stiffness_hold_s / 2:  # let the lag settle, then average
-                self._f_f.append(f)
-                self._r_f.append(r_meas)
+                self._f_f.append(force_n)
+                self._r_f.append(r_meas_mm)
             if t_s - self._phase_t >= cfg.stiffness_hold_s:
                 self._enter(ControlPhase.LIFT_OFF, t_s)
         elif self._phase is ControlPhase.LIFT_OFF:
-            base = self.r_zero_mm if self.r_zero_mm is not None else r_meas
-            goal = min(self._robot.joint("r").max, base + cfg.standoff_mm)
-            self._r_cmd = min(goal, self._r_cmd + cfg.retract_speed_mm_s * dt)
-            if self._r_cmd >= goal and r_meas >= goal - ARRIVE_TOL_MM:
-                self._phase = ControlPhase.DONE
+            base = self.r_zero_mm if self.r_zero_mm is not None else r_meas_mm
+            self._lift_off(dt_s, r_meas_mm, base + cfg.standoff_mm)
 
 
 def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot, feedback: FeedbackModel,
@@ -189,13 +157,10 @@ def run_stiffness(rig: RigIO, clock: Clock, config: ControlConfig, robot: Robot,
     except DeviceError as exc:
         rig.quick_stop()
         return fail(FaultCode.DEVICE_ERROR, f"device error: {exc}")
-    if not end.completed:
-        if end.verdict.tripped:
-            if not end.quick_stopped:
-                rig.quick_stop()
-            return fail(end.verdict.code or FaultCode.DEVICE_ERROR, end.verdict.reason)
-        failure = end.failure
-        return fail(failure.code if failure else FaultCode.DEVICE_ERROR, failure.reason if failure else "stopped")
+    short = end.stop_short(rig)
+    if short is not None:
+        _, code, reason = short
+        return fail(code, reason)
     result = controller.result()
     if result is None:
         return fail(FaultCode.NO_CONTACT, "the push did not complete")

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -41,14 +40,15 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import minimize_scalar
 
-from control_host.calibration import CalibrationRejected, CalibrationStopped, watched_cycles
+from control_host.calibration import CalibrationRejected, CalibrationStopped, watched_wait
 from control_host.clock import Clock
 from control_host.config import ControlConfig
-from control_host.cycle import MAX_STEP_DT_S, Command, ControlPhase, PhasedController, RetractFrom, clamp
-from control_host.gravity import Feedback, FeedbackModel
+from control_host.cycle import ControlPhase, RetractFrom
+from control_host.gravity import FeedbackModel
 from control_host.in_air import Abort, InAir
 from control_host.loop_timer import LoopTimer
-from control_host.rig_io import Measurements, MoveWatch, RigIO
+from control_host.radial_push import RadialPushController
+from control_host.rig_io import MoveWatch, RigIO
 from control_host.runner import CycleReport, run_cycles
 from control_host.safety import ExternalSignals, FaultCode, SafetySupervisor
 from shared_schema import messages as m
@@ -200,17 +200,12 @@ def temporal_from_section(section: Any, where: str) -> float | None:
     return cal.frame_delay_s
 
 
-class PushCycleController(PhasedController):
+class PushCycleController(RadialPushController):
     """Approach → push to the preload → periodic push (HOLD) → lift off, at fixed Z, θ = 90°, ψ = 0 (CSP)."""
 
     def __init__(self, z_mm: float, config: ControlConfig, robot: Robot) -> None:
-        super().__init__()
-        self._cfg = config
-        self._robot = robot
+        super().__init__(config, robot)
         self._z = z_mm
-        self._r_cmd: float | None = None
-        self._last_t: float | None = None
-        self.r_contact_mm: float | None = None
         self.r_centre_mm: float | None = None
         self.completed_periodic = False
 
@@ -230,43 +225,25 @@ class PushCycleController(PhasedController):
         """True in the periodic push (the cycles whose positions the fit uses)."""
         return self._phase is ControlPhase.HOLD
 
-    def step(self, t_s: float, meas: Measurements, feedback: Feedback) -> Command:
-        """One cycle at ``t_s`` (s)."""
-        dt = self._cfg.period_s if self._last_t is None else clamp(t_s - self._last_t, 0.0, MAX_STEP_DT_S)
-        self._last_t = t_s
-        r_meas = meas.joints.r_mm if meas.joints is not None else None
-        if self._r_cmd is None:
-            self._r_cmd = r_meas if r_meas is not None else self._robot.joint("r").max
-            self._phase_t = t_s
-        f = feedback.force_comp_n
-        if f is not None and r_meas is not None:
-            self._advance(t_s, dt, f, r_meas)
-        return Command(self._pose(self._r_cmd), None, self._phase, done=self._phase is ControlPhase.DONE)
-
-    def _advance(self, t_s: float, dt: float, f: float, r_meas: float) -> None:
+    def _advance(self, t_s: float, dt_s: float, force_n: float, r_meas_mm: float) -> None:
         assert self._r_cmd is not None
         cfg = self._cfg
         r_min = self._robot.joint("r").min
         if self._phase is ControlPhase.APPROACH:
-            if f >= cfg.force_contact_n:
-                self.r_contact_mm = r_meas
+            if self._approach(t_s, dt_s, force_n, r_meas_mm, "temporal calibration"):
                 self._enter(ControlPhase.PUSH, t_s)
-                return
-            self._r_cmd = max(r_min, self._r_cmd - cfg.approach_speed_mm_s * dt)
-            if self._r_cmd <= r_min:
-                self._fail(t_s, FaultCode.NO_CONTACT, "temporal calibration: no contact over the whole r stroke")
         elif self._phase is ControlPhase.PUSH:
-            if f >= PRELOAD_N:
+            if force_n >= PRELOAD_N:
                 self.r_centre_mm = self._r_cmd
                 self._enter(ControlPhase.HOLD, t_s)
                 return
-            self._r_cmd = max(r_min, self._r_cmd - cfg.approach_contact_speed_mm_s * dt)
-            pushed = (self.r_contact_mm if self.r_contact_mm is not None else r_meas) - self._r_cmd
+            self._r_cmd = max(r_min, self._r_cmd - cfg.approach_contact_speed_mm_s * dt_s)
+            pushed = (self.r_contact_mm if self.r_contact_mm is not None else r_meas_mm) - self._r_cmd
             if self._r_cmd <= r_min + 2 * AMPLITUDE_MM:
                 self._fail(t_s, FaultCode.COMMAND_LIMIT, "temporal calibration: the push would leave the r stroke")
             elif pushed > MAX_PRELOAD_PUSH_MM:
                 self._fail(t_s, FaultCode.NO_CONTACT, f"temporal calibration: {PRELOAD_N:g} N not reached after "
-                           f"{pushed:.1f} mm (F_r {f:.2f} N)")
+                           f"{pushed:.1f} mm (F_r {force_n:.2f} N)")
         elif self._phase is ControlPhase.HOLD:
             assert self.r_centre_mm is not None
             elapsed = t_s - self._phase_t
@@ -277,11 +254,8 @@ class PushCycleController(PhasedController):
                 return
             self._r_cmd = self.r_centre_mm - AMPLITUDE_MM * (1.0 - math.cos(2.0 * math.pi * elapsed / PERIOD_S))
         elif self._phase is ControlPhase.LIFT_OFF:
-            base = self.r_contact_mm if self.r_contact_mm is not None else r_meas
-            goal = min(self._robot.joint("r").max, base + cfg.standoff_mm)
-            self._r_cmd = min(goal, self._r_cmd + cfg.retract_speed_mm_s * dt)
-            if self._r_cmd >= goal and r_meas >= goal - 0.5:
-                self._phase = ControlPhase.DONE
+            base = self.r_contact_mm if self.r_contact_mm is not None else r_meas_mm
+            self._lift_off(dt_s, r_meas_mm, base + cfg.standoff_mm)
 
 
 FrameMotionSource = Callable[[int, int], m.FrameMotion]
@@ -324,13 +298,12 @@ def run_temporal_calibration(rig: RigIO, clock: Clock, config: ControlConfig, ro
                          LoopTimer(config.period_s), on_cycle=on_cycle, require_imaging=False)
     except Abort as ab:
         raise CalibrationStopped(ab.verdict.code or FaultCode.DEVICE_ERROR, ab.verdict.reason) from ab
-    if not end.completed:
-        if end.verdict.tripped:
-            if not end.quick_stopped:
-                rig.quick_stop()
-            raise CalibrationStopped(end.verdict.code or FaultCode.DEVICE_ERROR, end.verdict.reason)
-        failure = end.failure
-        raise CalibrationRejected(failure.reason if failure else "the temporal routine stopped")
+    short = end.stop_short(rig)
+    if short is not None:
+        tripped, code, reason = short
+        if tripped:
+            raise CalibrationStopped(code, reason)
+        raise CalibrationRejected(reason)
     try:
         in_air.retract_r()
     except Abort as ab:
@@ -349,13 +322,8 @@ def run_temporal_calibration(rig: RigIO, clock: Clock, config: ControlConfig, ro
     # feeds the drives' master-heartbeat watchdog (a plain wait of a quarter second faults them on 0x8130)
     with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="temporal") as pool:
         future = pool.submit(ask_and_fit)
-        # real time, as the query's own timeout is (the rig's clock may be a test's manual one)
-        deadline = time.monotonic() + MOTION_TIMEOUT_S + 2.0   # the query itself times out first
-        while not future.done():
-            if time.monotonic() > deadline:
-                raise CalibrationRejected(f"the imaging host did not answer within {MOTION_TIMEOUT_S:g} s")
-            for _ in watched_cycles(rig, clock, config, config.period_s, watch):
-                pass
+        for _ in watched_wait(future, rig, clock, config, watch, MOTION_TIMEOUT_S):
+            pass
         try:
             return future.result()
         except (CalibrationRejected, DeviceError):
