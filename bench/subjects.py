@@ -2,7 +2,7 @@
 
 For each subject seed (≥ 1000: judging seeds, docs/world.md) a rig with ``--subject-seed SEED``
 (nominal build) and both hosts run on loopback, and one thigh scan with the defaults (θ 45°→127°,
-2.5 N, one arc, the mid-thigh screening indentation) and the subject's sex. The truth log gives, over
+2.5 N, arcs auto, the mid-thigh screening indentation) and the subject's sex. The truth log gives, over
 the sweep in contact: the true force mean and SD, and the |normal error| p95; and the screening's
 zero-force TMT against the header's ``tmt_uncompressed_mm``. Goals (issue "honest rig", item 4): force
 mean within 0.02 N of F_ref, SD ≤ 0.03 N, normal p95 ≤ 1°.
@@ -45,7 +45,7 @@ def sweep_quality(record: Path, truth_log: Path) -> dict[str, Any]:
             "normal_p95_deg": float(np.percentile(normal, 95)) if normal else None}
 
 
-def run_seed(seed: int, arcs: str = "1") -> dict[str, Any]:
+def run_seed(seed: int, arcs: str = "auto") -> dict[str, Any]:
     """One thigh scan of subject ``seed`` on a fresh rig (``arcs`` per slice: "N" or "auto"); its quality
     by the truth log."""
     with (work_folder(f"bench-subject-{seed}-") as tmp,
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run each subject; print the table, write bench/results/subjects.json."""
     ap = argparse.ArgumentParser(prog="python -m bench.subjects", description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=seed_list, default=list(DEFAULT_SEEDS), help="comma-separated subject seeds")
-    ap.add_argument("--arcs", default="1", help='arcs per slice: "N" or "auto" (default 1, the scan\'s default)')
+    ap.add_argument("--arcs", default="auto", help='arcs per slice: "N" or "auto" (default auto, the scan\'s default)')
     args = ap.parse_args(argv)
     results, rows = [], []
     for seed in args.seeds:

@@ -36,6 +36,7 @@ from imaging_host.arc_clustering import (
     best_partitions,
     choose_arc_count,
 )
+from imaging_host.arc_spline import ChainArc, join_tangent
 from shared_schema.errors import FitError, InputError
 from shared_schema.messages import Arc
 
@@ -70,6 +71,14 @@ class FitMethod(enum.StrEnum):
     PAPER = "paper"
 
 
+class ArcJoin(enum.StrEnum):
+    """How the arcs of a partition relate: each fitted on its own (the paper), or refitted as one
+    tangent-continuous chain (:mod:`imaging_host.arc_spline`; the scans' fits)."""
+
+    NONE = "none"
+    TANGENT = "tangent"
+
+
 @dataclass(frozen=True)
 class CircleFit:
     """One fitted circle (mm) with its Eq. 1 error over the points it was fitted to."""
@@ -100,11 +109,14 @@ class ArcFitResult:
     """Distance (mm) of every input row to its arc's circle, in input order."""
     arc_of_point: npt.NDArray[np.int64] = field(compare=False, repr=False)
     """Index into ``arcs`` of every input row."""
+    joined: bool = False
+    """True when the arcs were refitted as one tangent-continuous chain (``join="tangent"``)."""
 
     def to_json(self) -> dict[str, Any]:
         """The fit-arcs JSON object: method, arcs, Eq. 1 and Eq. 2 (mm, degrees)."""
         return {
             "method": str(self.method),
+            "joined": self.joined,
             "arcs": [
                 {
                     "center_x_mm": a.center_x_mm,
@@ -458,15 +470,22 @@ def _runs_from_labels(labels: npt.ArrayLike, n: int) -> list[tuple[int, int]]:
 
 def fit_arcs(points_mm: npt.ArrayLike, *, labels: npt.ArrayLike | None = None,
              arcs: int | Literal["auto"] | None = None,
-             method: FitMethod | str = FitMethod.FAST) -> ArcFitResult:
+             method: FitMethod | str = FitMethod.FAST, join: ArcJoin | str = ArcJoin.NONE) -> ArcFitResult:
     """Fit one or more circular arcs to surface points (mm) in surface order.
 
     ``labels`` (one integer per row, each arc a contiguous run): the paper's manual
     clustering. Otherwise ``arcs`` = N contiguous arcs whose split points minimise Eq. 1, or
     ``"auto"`` (N chosen by :func:`imaging_host.arc_clustering.choose_arc_count`). Default:
     the labels if given, else one arc. With labels, ``arcs`` may only repeat their count.
+    ``join`` = ``tangent``: two or more arcs are then refitted as one tangent-continuous chain
+    (:func:`imaging_host.arc_spline.join_tangent`); where that chain is refused the independent
+    arcs stay (``ArcFitResult.joined`` says which).
     """
     m = parse_method(method)
+    try:
+        join = ArcJoin(join)
+    except ValueError:
+        raise InputError(f"unknown arc join {join!r}; use none or tangent") from None
     pts = as_points_mm(points_mm)
     n = len(pts)
     if n == 0:
@@ -486,6 +505,11 @@ def fit_arcs(points_mm: npt.ArrayLike, *, labels: npt.ArrayLike | None = None,
             fits.append((first, last, fit_circle(seg, m)))
         except FitError as exc:
             raise FitError(f"{what}: {exc}") from exc
+    if join is ArcJoin.TANGENT and len(fits) > 1:
+        chain = join_tangent(pts, runs, [(f.center_x_mm, f.center_y_mm, f.radius_mm) for _, _, f in fits],
+                             MAX_RADIUS_MM)
+        if chain is not None:
+            return _chain_result(pts, runs, chain, m)
     return _result(pts, fits, m)
 
 
@@ -519,6 +543,23 @@ def _partition_auto(pts: FloatArray) -> list[tuple[int, int]]:
         return [(0, n - 1)]  # every candidate run is flat: let the one-arc fit say why
     chosen = choose_arc_count({k: p.cost for k, p in feasible.items()}, n)
     return list(feasible[chosen].runs)
+
+
+def _chain_result(pts: FloatArray, runs: Sequence[tuple[int, int]], chain: Sequence[ChainArc],
+                  method: FitMethod) -> ArcFitResult:
+    """The result of a tangent-continuous chain: each arc's ends are the chain's joints."""
+    errors = np.zeros(len(pts))
+    arc_of_point = np.zeros(len(pts), dtype=np.int64)
+    out: list[Arc] = []
+    for k, ((first, last), c) in enumerate(zip(runs, chain, strict=True)):
+        errors[first:last + 1] = point_errors_mm(pts[first:last + 1], c.center_x_mm, c.center_y_mm, c.radius_mm)
+        arc_of_point[first:last + 1] = k
+        out.append(Arc(center_x_mm=c.center_x_mm, center_y_mm=c.center_y_mm, radius_mm=c.radius_mm,
+                       n_points=last - first + 1, first_index=first, last_index=last,
+                       from_deg=c.from_deg, to_deg=c.to_deg))
+    return ArcFitResult(method=method, arcs=tuple(out), total_error_mm=total_error_mm(errors),
+                        average_error_mm=average_error_mm(errors), point_errors_mm=errors,
+                        arc_of_point=arc_of_point, joined=True)
 
 
 def _result(pts: FloatArray, fits: Sequence[tuple[int, int, CircleFit]], method: FitMethod) -> ArcFitResult:

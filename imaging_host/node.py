@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from imaging_host.arcfit import fit_arcs, parse_arc_count
+from imaging_host.arcfit import ArcJoin, fit_arcs, parse_arc_count
 from imaging_host.camera.base import DepthCamera, read_frames
 from imaging_host.camera.rig_stream import RigDepthStream
 from imaging_host.config import ImagingConfig
@@ -227,7 +227,10 @@ class ImagingNode:
             model = frames[0].camera.calibrated(req.camera_robot_from_camera, req.camera_focal_scale)
             frames = [dataclasses.replace(f, camera=model) for f in frames]
         surface = extract_surface(frames, req.z_mm, band_mm=req.band_mm or self.config.band_mm)
-        result = fit_arcs(surface.points_mm(), arcs=arcs, method=req.method or self.config.fit_method)
+        # several arcs are joined into one tangent-continuous chain: the plan along them then has no step in
+        # r or ψ at a hand-over (imaging_host/arc_spline.py)
+        result = fit_arcs(surface.points_mm(), arcs=arcs, method=req.method or self.config.fit_method,
+                          join=ArcJoin.TANGENT)
         fit = m.ArcFit(rig_id=self.config.rig_id, sender=SENDER, z_mm=req.z_mm, method=str(result.method),
                        arcs=result.arcs, total_error_mm=result.total_error_mm,
                        average_error_mm=result.average_error_mm, points_x_mm=surface.x_mm,

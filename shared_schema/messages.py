@@ -812,7 +812,7 @@ class ScanRequest(Message):
     dtheta_deg: float = 0.5
     force_ref_n: float = 2.5
     theta_speed_deg_s: float = 25.0
-    arcs: str = "1"
+    arcs: str = "auto"   # as many arcs as the surface needs (an information criterion), joined tangentially
     fit_method: str = "fast"
     plan_method: str = "exact"
     subject_id: str = ""

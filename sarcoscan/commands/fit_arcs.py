@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from imaging_host.arcfit import ArcFitResult, FitMethod, fit_arcs, parse_arc_count
+from imaging_host.arcfit import ArcFitResult, ArcJoin, FitMethod, fit_arcs, parse_arc_count
 from sarcoscan.output import print_json
 from shared_schema.errors import InputError
 from shared_schema.parsing import NumberError, finite_float
@@ -44,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="number of contiguous arcs, or 'auto' (default: the file's labels, else 1)")
     parser.add_argument("--method", choices=[m.value for m in FitMethod], default=FitMethod.FAST.value,
                         help="fast: algebraic fit + least squares; paper: Algorithms A1-A3 (default: fast)")
+    parser.add_argument("--join", choices=[j.value for j in ArcJoin], default=ArcJoin.NONE.value,
+                        help="none: each arc fitted on its own (the paper); tangent: several arcs refitted as one "
+                             "tangent-continuous chain, as the scans' fits are (default: none)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
@@ -103,7 +106,8 @@ def _label(path: Path, line_no: int, cell: str) -> int:
 
 def format_table(result: ArcFitResult, n_points: int) -> str:
     """A readable table of the fitted arcs (mm, degrees) and Eq. 1 / Eq. 2."""
-    lines = [f"{len(result.arcs)} arc(s) fitted to {n_points} points, method {result.method}",
+    joined = ", joined tangentially" if result.joined else ""
+    lines = [f"{len(result.arcs)} arc(s) fitted to {n_points} points, method {result.method}{joined}",
              f"{'arc':>3}  {'centre x':>9}  {'centre y':>9}  {'radius':>8}  {'points':>6}  {'rows':>7}  "
              f"{'from':>8}  {'to':>8}",
              f"{'':>3}  {'mm':>9}  {'mm':>9}  {'mm':>8}  {'':>6}  {'':>7}  {'deg':>8}  {'deg':>8}"]
@@ -119,7 +123,7 @@ def format_table(result: ArcFitResult, n_points: int) -> str:
 def run(args: argparse.Namespace) -> int:
     """Fit the arcs and print them (table, or one JSON object with --json)."""
     data = read_points_csv(args.points)
-    result = fit_arcs(data.points_mm, labels=data.labels, arcs=args.arcs, method=args.method)
+    result = fit_arcs(data.points_mm, labels=data.labels, arcs=args.arcs, method=args.method, join=args.join)
     if args.json:
         print_json(result.to_json())
     else:

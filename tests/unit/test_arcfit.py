@@ -310,7 +310,7 @@ def test_from_and_to_are_polar_angles_of_first_and_last_point_about_the_fitted_c
 
 def test_to_json_is_the_fit_arcs_object() -> None:
     doc = af.fit_arcs(load_example("phantom_z105.csv")).to_json()
-    assert set(doc) == {"method", "arcs", "total_error_mm", "average_error_mm"}
+    assert set(doc) == {"method", "joined", "arcs", "total_error_mm", "average_error_mm"}
     assert doc["method"] == "fast"
     assert set(doc["arcs"][0]) == {"center_x_mm", "center_y_mm", "radius_mm", "n_points", "first_index",
                                    "last_index", "from_deg", "to_deg"}

@@ -34,7 +34,7 @@ def test_json_output_of_the_phantom_example() -> None:
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.count("\n") == 1  # exactly one JSON object on stdout
     doc = json.loads(proc.stdout)
-    assert set(doc) == {"method", "arcs", "total_error_mm", "average_error_mm"}
+    assert set(doc) == {"method", "joined", "arcs", "total_error_mm", "average_error_mm"}
     assert doc["method"] == "fast"
     [arc] = doc["arcs"]
     assert set(arc) == ARC_KEYS

@@ -1,0 +1,96 @@
+"""Tangent-continuous arc chains (imaging_host/arc_spline.py) and fit_arcs' ``join="tangent"``."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from imaging_host import arcfit as af
+from shared_schema.errors import InputError
+from shared_schema.messages import Arc
+
+
+def _ellipse_points(semi_x_mm: float, semi_y_mm: float, noise_mm: float, seed: int, n: int = 90) -> np.ndarray:
+    """The upper part of an ellipse centred at (0, −50) (15°…165° of its parameter), with seeded noise."""
+    t = np.linspace(math.radians(15.0), math.radians(165.0), n)
+    pts = np.c_[semi_x_mm * np.cos(t), -50.0 + semi_y_mm * np.sin(t)]
+    return pts + np.random.default_rng(seed).normal(0.0, noise_mm, pts.shape)
+
+
+def _end(arc: Arc, at_deg: float) -> tuple[np.ndarray, float]:
+    """The point of ``arc``'s circle at polar angle ``at_deg`` and the angle (deg) of its outward normal."""
+    a = math.radians(at_deg)
+    point = np.array([arc.center_x_mm + arc.radius_mm * math.cos(a), arc.center_y_mm + arc.radius_mm * math.sin(a)])
+    return point, at_deg
+
+
+def _joint_gaps(arcs: tuple[Arc, ...]) -> list[tuple[float, float]]:
+    """For each pair of consecutive arcs: the distance (mm) between one's end and the next's start, and the
+    angle (deg) between their normals there."""
+    out = []
+    for a, b in itertools.pairwise(arcs):
+        pa, na = _end(a, a.to_deg)
+        pb, nb = _end(b, b.from_deg)
+        out.append((float(np.hypot(*(pa - pb))), abs((na - nb + 180.0) % 360.0 - 180.0)))
+    return out
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_joined_arcs_meet_along_one_tangent(seed: int) -> None:
+    """A thigh-like ellipse (1.1 : 1) with 0.3 mm noise in three arcs: the independent arcs' ends are apart
+    and their normals differ; the chain's meet to 1 µm with one normal, and it fits the points about as
+    well. (How much nearer the skin's normal the plan then stays is measured on drawn subjects by the
+    truth log: docs/control.md, "Across subjects".)"""
+    pts = _ellipse_points(88.0, 80.0, 0.3, seed)
+    apart = af.fit_arcs(pts, arcs=3)
+    chain = af.fit_arcs(pts, arcs=3, join="tangent")
+    assert chain.joined and not apart.joined
+    assert [(a.first_index, a.last_index) for a in chain.arcs] == [(a.first_index, a.last_index) for a in apart.arcs]
+    assert all(gap < 1e-6 and turn < 1e-6 for gap, turn in _joint_gaps(chain.arcs))
+    assert max(turn for _, turn in _joint_gaps(apart.arcs)) > 0.3
+    # the chain fits the points about as well as arcs free to leave each other
+    assert chain.average_error_mm <= 1.3 * apart.average_error_mm   # measured 1.05–1.26×
+
+
+def test_a_chain_recovers_two_tangent_circles() -> None:
+    """Points on two circles drawn tangent to each other at the top (radii 70 and 110 mm): the chain gives
+    them back within 0.5 mm, the joint where it was drawn."""
+    left = [(math.radians(a), 70.0) for a in np.linspace(150.0, 90.0, 40, endpoint=False)]
+    pts = [(70.0 * math.cos(a), 70.0 * math.sin(a)) for a, _ in left]
+    # the second circle: same tangent at (0, 70), centre (0, 70 − 110)
+    pts += [(110.0 * math.cos(a), -40.0 + 110.0 * math.sin(a)) for a in np.radians(np.linspace(90.0, 60.0, 40))]
+    fit = af.fit_arcs(np.array(pts), arcs=2, join="tangent")
+    assert fit.joined
+    a, b = fit.arcs
+    assert (a.radius_mm, b.radius_mm) == pytest.approx((70.0, 110.0), abs=0.5)
+    centres = (a.center_x_mm, a.center_y_mm, b.center_x_mm, b.center_y_mm)
+    assert centres == pytest.approx((0.0, 0.0, 0.0, -40.0), abs=0.5)
+    joint, _ = _end(a, a.to_deg)
+    assert joint == pytest.approx((0.0, 70.0), abs=1.0)
+
+
+def test_a_surface_with_a_corner_keeps_its_independent_arcs() -> None:
+    """Two arcs meeting at a 40° corner cannot be one tangent-continuous chain: the chain's residual is far
+    worse than the free arcs', so it is refused and the independent arcs stay (``joined`` false)."""
+    pts = [(60.0 * math.cos(a), 60.0 * math.sin(a)) for a in np.radians(np.linspace(160.0, 90.0, 40))]
+    # from (0, 60), a circle whose tangent there turns 40° downward
+    turn = math.radians(40.0)
+    cx, cy = 80.0 * math.sin(turn) * -1.0, 60.0 - 80.0 * math.cos(turn)
+    start = math.atan2(60.0 - cy, 0.0 - cx)
+    pts += [(cx + 80.0 * math.cos(a), cy + 80.0 * math.sin(a)) for a in np.linspace(start, start - 0.8, 40)][1:]
+    fit = af.fit_arcs(np.array(pts), arcs=2, join="tangent")
+    assert not fit.joined
+    assert fit.average_error_mm < 0.01   # the free arcs fit exactly
+
+
+def test_an_unknown_join_is_an_input_error() -> None:
+    with pytest.raises(InputError, match="unknown arc join"):
+        af.fit_arcs(_ellipse_points(88.0, 80.0, 0.0, 0), arcs=2, join="smooth")
+
+
+def test_one_arc_is_never_joined() -> None:
+    fit = af.fit_arcs(_ellipse_points(88.0, 80.0, 0.3, 0), arcs=1, join="tangent")
+    assert not fit.joined and len(fit.arcs) == 1
