@@ -19,10 +19,16 @@ lint: $(STAMP)
 	$(VENV)/bin/mypy
 
 # Unit and contract tests are CPU-bound and independent: one worker per core. Integration and
-# system tests run real rigs and hosts, one rig at a time (two would compete for the cores).
-test: lint
+# system tests run real rigs and hosts, one rig at a time (two would compete for the cores); they
+# keep about one core busy, so mypy (40 s from a cold cache) runs beside them at nice 19, and the
+# target fails if either did. ruff (a fraction of a second) runs first.
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest -q -n auto tests/unit tests/contract
-	$(VENV)/bin/pytest -q tests/integration tests/system
+	@nice -n 19 $(VENV)/bin/mypy > $(VENV)/mypy.out 2>&1 & typing=$$!; \
+	$(VENV)/bin/pytest -q tests/integration tests/system; tests=$$?; \
+	wait $$typing; typed=$$?; echo "mypy:"; cat $(VENV)/mypy.out; \
+	test $$tests -eq 0 && test $$typed -eq 0
 
 # The full fault x phase cross product (docs/safety.md, "Fault matrix"): about 100 short scans, 20 min.
 fault-matrix: $(STAMP)

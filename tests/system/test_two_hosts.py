@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import time
 from pathlib import Path
@@ -66,22 +67,29 @@ def test_operator_certificate_sees_and_commands(lab_system: LabSystem) -> None:
     assert r["gets"][SCAN_KEY]["err"], r["gets"]
 
 
-@pytest.mark.parametrize("config", ["no-cert", "rogue-ca", "plain-tcp"])
-def test_peer_without_valid_certificate_gets_nothing(lab_system: LabSystem, config: str) -> None:
-    """No certificate, one from another CA, or plain TCP to the TLS ports: no session, nothing."""
+def test_peers_without_a_valid_certificate_get_nothing(lab_system: LabSystem) -> None:
+    """No certificate, one from another CA, or plain TCP to the TLS ports: no session, nothing. The three
+    peers listen at once (each for 4 s): what one of them is refused says nothing of the others."""
     lab = lab_system.lab
-    extra: list[str] = []
-    if config == "plain-tcp":
-        extra = ["--connect", f"tcp/{lab.control.address}:7447", "--connect", f"tcp/{lab.imaging.address}:7447"]
-    r = lab_system.probe(lab.imaging, "operator" if config == "plain-tcp" else config, *extra,
-                         "--duration", "4", "--sub", f"sarco/{RIG_ID}/**", "--get", SCAN_KEY, "--tokens", ALIVE)
-    if r["opened"]:  # the session opens (it retries in the background) but no link is ever made
-        assert r["links"] == [], r
-    else:
-        assert r["error"], r
-    assert r["samples"] == {}, "a peer without a valid certificate received data"
-    assert r.get("gets", {}).get(SCAN_KEY, {"ok": [], "err": []}) == {"ok": [], "err": []}
-    assert r["tokens"] == []
+
+    def probe(config: str) -> dict[str, Any]:
+        extra: list[str] = []
+        if config == "plain-tcp":
+            extra = ["--connect", f"tcp/{lab.control.address}:7447", "--connect", f"tcp/{lab.imaging.address}:7447"]
+        return lab_system.probe(lab.imaging, "operator" if config == "plain-tcp" else config, *extra,
+                                "--duration", "4", "--sub", f"sarco/{RIG_ID}/**", "--get", SCAN_KEY, "--tokens", ALIVE)
+
+    configs = ("no-cert", "rogue-ca", "plain-tcp")
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(configs)) as pool:
+        reports = dict(zip(configs, pool.map(probe, configs), strict=True))
+    for config, r in reports.items():
+        if r["opened"]:  # the session opens (it retries in the background) but no link is ever made
+            assert r["links"] == [], (config, r)
+        else:
+            assert r["error"], (config, r)
+        assert r["samples"] == {}, f"a peer without a valid certificate ({config}) received data"
+        assert r.get("gets", {}).get(SCAN_KEY, {"ok": [], "err": []}) == {"ok": [], "err": []}, config
+        assert r["tokens"] == [], config
 
 
 ROGUE_CONTROL_KEY = f"sarco/{RIG_ID}/control/rogue"   # nobody else serves it (control/calibrate is real now)
