@@ -30,7 +30,7 @@ Z_MM = 105.4
 
 
 def _scan(session: Any, conn: Connection, rig: RigProcess) -> dict[str, Any]:
-    req = m.ScanRequest(rig_id=conn.rig_id, sender="bench", z_mm=(Z_MM,), target=m.Target.PHANTOM)
+    req = m.ScanRequest(rig_id=conn.rig_id, sender="bench", z_mm=(Z_MM,), target=m.Target.PHANTOM, arcs="1")
     result = execute_scan(session, conn, req)
     if result is None:
         return {"status": "no result"}

@@ -13,36 +13,18 @@ Usage: ``python -m bench.subjects [--seeds 1000,1001,…]`` (default: 20 seeds f
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from bench.common import report, rig_and_hosts, rounded, seed_list, work_folder
 from sarcoscan.output import summary_json
 from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
-from shared_schema.jsonl import read_jsonl
-from sim_devices.truth import read_truth
+from sim_devices.truth import read_truth, sweep_quality
 
 DEFAULT_SEEDS = tuple(range(1000, 1020))
 F_REF_N = 2.5
-
-
-def sweep_quality(record: Path, truth_log: Path) -> dict[str, Any]:
-    """True force mean/SD (N) and |normal error| p95 (deg) over the sweep's steps in contact."""
-    sweep = [c["stamp_ns"] for c in read_jsonl(record / "control.jsonl") if c["phase"] == "sweep"]
-    if not sweep:
-        return {}
-    t0, t1 = min(sweep) / 1e9, max(sweep) / 1e9
-    rows = [r for r in read_truth(truth_log).steps if t0 <= r["t_s"] <= t1 and r["contact"]]
-    force = [r["force_n"] for r in rows]
-    normal = [abs(r["normal_error_deg"]) for r in rows if r["normal_error_deg"] is not None]
-    return {"force_mean_n": statistics.fmean(force) if force else None,
-            "force_sd_n": statistics.pstdev(force) if len(force) > 1 else None,
-            "normal_p95_deg": float(np.percentile(normal, 95)) if normal else None}
 
 
 def run_seed(seed: int, arcs: str = "auto") -> dict[str, Any]:

@@ -181,7 +181,10 @@ class ScanController(PhasedController):
                 if meas.joints is not None and meas.joints.r_mm >= r_goal - ARRIVE_TOL_MM:
                     self._phase = ControlPhase.DONE
         r_cmd, psi_aim = self._track.pressed(self._theta, self._corr)
-        pose = JointPose(z_mm=self._z_mm, theta_deg=self._theta, r_mm=r_cmd, psi_deg=psi_aim - self._psi_off)
+        # the turn while pressed and the cable offset never take ψ past its stroke: at the stroke's end the
+        # probe stays that much off the normal (the plan itself is checked inside the limits)
+        psi_cmd = self._robot.joint("psi").clamp(psi_aim - self._psi_off)
+        pose = JointPose(z_mm=self._z_mm, theta_deg=self._theta, r_mm=r_cmd, psi_deg=psi_cmd)
         self._last_pose = pose
         return Command(pose, planned, self._phase, self._corr, self._psi_off, self.progress(),
                        done=self._phase is ControlPhase.DONE)

@@ -246,3 +246,18 @@ class TruthLog:
         except OSError as exc:
             self.write_errors += 1
             log.error("truth log %s: %s", self.path, exc)
+
+
+def sweep_quality(record: Path, truth_log: Path) -> dict[str, Any]:
+    """The true force mean and SD (N) and the |normal error| p95 (deg) over the sweep's steps in contact,
+    from the truth log, within the sweep of a scan record (its control.jsonl says when it swept)."""
+    sweep = [c["stamp_ns"] for c in read_jsonl(record / "control.jsonl") if c["phase"] == "sweep"]
+    if not sweep:
+        return {}
+    t0, t1 = min(sweep) / 1e9, max(sweep) / 1e9
+    rows = [r for r in read_truth(truth_log).steps if t0 <= r["t_s"] <= t1 and r["contact"]]
+    force = [float(r["force_n"]) for r in rows]
+    normal = [abs(float(r["normal_error_deg"])) for r in rows if r["normal_error_deg"] is not None]
+    return {"force_mean_n": float(np.mean(force)) if force else None,
+            "force_sd_n": float(np.std(force)) if len(force) > 1 else None,
+            "normal_p95_deg": float(np.percentile(normal, 95)) if normal else None}

@@ -115,8 +115,9 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     # (measured on this build: 63.8–67.7 ms against the drawn 64.1 ms; over ten seeds −5.1 to +5.1 ms off)
     assert sections["temporal"]["frame_delay_s"] == pytest.approx(drawn_delay_s, abs=0.006), sections["temporal"]
 
-    # the paper's scan: its sweep (no screening indentation, which the paper has not)
-    proc = built.cli("scan", "--z", str(Z_MM), "--target", "phantom", "--no-screening", "--json", timeout_s=400.0)
+    # the paper's scan: its sweep on one arc (Table 3; no screening indentation, which the paper has not)
+    proc = built.cli("scan", "--z", str(Z_MM), "--target", "phantom", "--arcs", "1", "--no-screening", "--json",
+                     timeout_s=400.0)
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary: dict[str, Any] = json.loads(proc.stdout)
     assert summary["status"] == "complete", summary["reason"]

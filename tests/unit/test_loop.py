@@ -303,3 +303,17 @@ def test_timer_slack_is_set_on_this_thread() -> None:
         assert libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 1
     finally:
         assert set_timer_slack_ns(before) is True
+
+
+@pytest.mark.timeout(60)
+def test_psi_never_leaves_its_stroke_when_the_plan_runs_along_its_end() -> None:
+    """A plan 0.5° inside the ψ stroke, a cable offset that asks 2° more of the motor, and soft tissue that
+    turns the probe further as it is pressed: every set-point stays within ψ's limits (clamped there, the
+    probe that much off the normal) and the sweep completes; nothing trips."""
+    psi_max = ROBOT.joint("psi").max
+    near_end = RefPlan(tuple(dataclasses.replace(p, psi_deg=psi_max - 0.5) for p in phantom_plan().poses))
+    run = run_scan(params=PlantParams(stiffness_n_per_mm=0.3, cable_offset_deg=-2.0), plan=near_end)
+    assert run.end.completed, run.end.verdict.reason
+    sent = [r.command.pose.psi_deg for r in run.reports]
+    assert max(sent) <= psi_max and min(sent) >= ROBOT.joint("psi").min
+    assert max(sent) == pytest.approx(psi_max)   # the clamp was needed
