@@ -49,6 +49,8 @@ class ControlConfig:
     force_contact_n: Positive = 0.2             # "in contact" / "released" threshold
     force_kp_mm_per_n: NonNegative = 0.25
     force_ki_mm_per_n_s: NonNegative = 6.0
+    # the gains were tuned on this stiffness; they scale by it / the one the approach measures (0: fixed gains)
+    force_gain_ref_stiffness_n_per_mm: NonNegative = 0.676
     force_correction_limit_mm: Positive = 12.0  # |correction| bound (beyond the plan)
     force_correction_rate_mm_s: Positive = 15.0  # how fast the correction may change
     ft_axis: Annotated[int, OneOf(0, 1, 2)] = 2  # sensor component along the probe axis (0=x,1=y,2=z)

@@ -15,6 +15,7 @@ after it, it lifts off. A safety trip is the runner's business: it retracts from
 from __future__ import annotations
 
 import math
+import statistics
 from dataclasses import dataclass, field
 
 from control_host.config import ControlConfig
@@ -37,6 +38,13 @@ from shared_schema.robot import Robot
 
 THETA_ARRIVE_TOL_DEG = 0.3        # measured θ this close to the sweep end ends the sweep
 SWEEP_END_WAIT_S = 0.5            # … or this long after the command reached the end
+GAIN_SCALE_LIMITS = (1.0, 3.0)
+"""The PI gains are scaled within these factors by the stiffness the approach measured (Eq. 20) against the
+one they were tuned on: raised on softer tissue (2.5× at 0.27 N/mm, the softest of the paper's Table 2),
+never lowered. Lowered on stiff tissue they would follow a changing surface worse: on the unit-test plant
+at 0.9 N/mm, 0.77× gains gave a force SD of 0.031 N against 0.025 N with the tuned ones."""
+MIN_STIFFNESS_SAMPLES = 10        # approach cycles in contact the stiffness is fitted on, at least
+MIN_STIFFNESS_SPAN_MM = 1.0       # … over at least this much of the push
 
 
 @dataclass
@@ -76,6 +84,10 @@ class ScanController(PhasedController):
         self._corr_start = 0.0
         self._integ = 0.0
         self._psi_off = 0.0
+        self._gain_scale = 1.0
+        self._pressed: list[tuple[float, float]] = []   # (correction mm, F_r N) in the approach, in contact
+        self.stiffness_n_per_mm: float | None = None
+        """The stiffness the approach measured (Eq. 20 on the push from first contact to F_ref), N/mm."""
         self._last_t: float | None = None
         self._in_band_since: float | None = None
         self._end_reached_t: float | None = None
@@ -126,14 +138,15 @@ class ScanController(PhasedController):
             return  # hold: the supervisor retracts on a stale F/T stream
         cfg = self._cfg
         err = self._force_ref_n - force_n
-        u = cfg.force_kp_mm_per_n * err + self._integ + cfg.force_ki_mm_per_n_s * err * dt_s
+        kp, ki = cfg.force_kp_mm_per_n * self._gain_scale, cfg.force_ki_mm_per_n_s * self._gain_scale
+        u = kp * err + self._integ + ki * err * dt_s
         lim = cfg.force_correction_limit_mm
         step_max = cfg.force_correction_rate_mm_s * dt_s
         new = self._corr + clamp(clamp(u, -lim, lim) - self._corr, -step_max, step_max)
         if new == u:
-            self._integ += cfg.force_ki_mm_per_n_s * err * dt_s
+            self._integ += ki * err * dt_s
         else:
-            self._integ = new - cfg.force_kp_mm_per_n * err  # back-calculation anti-windup
+            self._integ = new - kp * err  # back-calculation anti-windup
         self._corr = new
 
     def _advance_theta(self, dt_s: float) -> None:
@@ -195,11 +208,14 @@ class ScanController(PhasedController):
         if force is None:
             return
         if force >= self._force_ref_n:
+            self._schedule_gains()
             # bumpless hand-over to the PI: the integrator takes the correction reached
-            self._integ = self._corr - cfg.force_kp_mm_per_n * (self._force_ref_n - force)
+            self._integ = self._corr - cfg.force_kp_mm_per_n * self._gain_scale * (self._force_ref_n - force)
             self._enter(ControlPhase.SETTLE, t_s)
             self._in_band_since = None
             return
+        if force >= cfg.force_contact_n:
+            self._pressed.append((self._corr, force))
         speed = cfg.approach_speed_mm_s if force < cfg.force_contact_n else cfg.approach_contact_speed_mm_s
         self._corr += speed * dt_s
         travelled = self._corr - self._corr_start
@@ -207,6 +223,28 @@ class ScanController(PhasedController):
             self._fail(t_s, FaultCode.NO_CONTACT,
                        f"no contact after {travelled:.1f} mm of approach (F_r {force:.2f} N): "
                        "is the thigh where the arcs say?")
+
+    def _schedule_gains(self) -> None:
+        """Scale the PI gains by the stiffness the approach measured (Eq. 20: the slope of F_r against the
+        push from first contact to F_ref, by least squares), so the loop's gain in N per N is the one the
+        gains were tuned for (``force_gain_ref_stiffness_n_per_mm``; 0: fixed gains). Too few points or
+        too short a push keep the gains as they are."""
+        ref = self._cfg.force_gain_ref_stiffness_n_per_mm
+        if ref <= 0.0 or len(self._pressed) < MIN_STIFFNESS_SAMPLES:
+            return
+        corr = [c for c, _ in self._pressed]
+        if max(corr) - min(corr) < MIN_STIFFNESS_SPAN_MM:
+            return
+        k = statistics.linear_regression(corr, [f for _, f in self._pressed]).slope
+        if not (math.isfinite(k) and k > 0.0):
+            return
+        self.stiffness_n_per_mm = k
+        self._gain_scale = clamp(ref / k, *GAIN_SCALE_LIMITS)
+
+    @property
+    def gain_scale(self) -> float:
+        """The factor the PI gains run with (1 until the approach measured the stiffness)."""
+        return self._gain_scale
 
     def _settle(self, t_s: float, force: float | None) -> None:
         cfg = self._cfg

@@ -317,3 +317,27 @@ def test_psi_never_leaves_its_stroke_when_the_plan_runs_along_its_end() -> None:
     sent = [r.command.pose.psi_deg for r in run.reports]
     assert max(sent) <= psi_max and min(sent) >= ROBOT.joint("psi").min
     assert max(sent) == pytest.approx(psi_max)   # the clamp was needed
+
+
+@pytest.mark.timeout(60)
+def test_the_gains_are_raised_by_the_stiffness_the_approach_measures() -> None:
+    """Eq. 20 on the approach's push: the plant's stiffness within 10 %; on soft tissue (0.3 N/mm) the gains
+    rise by the tuned stiffness over it and the force follows a surface that is not the plan's (a 1.5 mm
+    offset circle) closer than with the fixed gains; on stiff tissue they stay as tuned."""
+    def surface(k: float) -> PlantParams:
+        return PlantParams(stiffness_n_per_mm=k, cable_offset_deg=0.0, center_y_mm=PHANTOM_ARC.center_y_mm + 1.5,
+                           radius_mm=PHANTOM_ARC.radius_mm - 1.0)
+
+    def sweep_sd(run: Run) -> float:
+        return statistics.pstdev(f for phase, f in run.true_force_n if phase is ControlPhase.SWEEP)
+
+    scheduled = run_scan(params=surface(0.3))
+    fixed = run_scan(ControlConfig(force_gain_ref_stiffness_n_per_mm=0.0), params=surface(0.3))
+    assert scheduled.end.completed and fixed.end.completed
+    assert scheduled.controller.stiffness_n_per_mm == pytest.approx(0.3, rel=0.1)
+    tuned = ControlConfig().force_gain_ref_stiffness_n_per_mm
+    assert scheduled.controller.gain_scale == pytest.approx(tuned / scheduled.controller.stiffness_n_per_mm)
+    assert fixed.controller.gain_scale == 1.0 and fixed.controller.stiffness_n_per_mm is None
+    assert sweep_sd(scheduled) < 0.75 * sweep_sd(fixed)   # measured 0.014 against 0.024 N
+    stiff = run_scan(params=surface(0.9))
+    assert stiff.controller.stiffness_n_per_mm == pytest.approx(0.9, rel=0.1) and stiff.controller.gain_scale == 1.0
