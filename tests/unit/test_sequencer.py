@@ -271,9 +271,9 @@ def test_homing_is_configurable(mode: HomingMode, valid: bool, homed: int) -> No
 def test_a_request_is_resolved_and_validated_once_with_every_reason() -> None:
     cfg = ControlConfig()
     spec = resolve_scan(request((105.4,)), cfg, ROBOT)
-    # the request's own defaults: the paper's sweep at 2.5 N and 25 °/s
+    # the request's own defaults: the paper's sweep at 2.5 N and 25 °/s, as many arcs as the surface needs
     assert (spec.theta_from_deg, spec.theta_to_deg, spec.dtheta_deg) == (45.0, 127.0, 0.5)
-    assert (spec.force_ref_n, spec.theta_speed_deg_s, spec.plan_method, spec.arcs) == (2.5, 25.0, "exact", "1")
+    assert (spec.force_ref_n, spec.theta_speed_deg_s, spec.plan_method, spec.arcs) == (2.5, 25.0, "exact", "auto")
     with pytest.raises(RequestRejected) as rejected:
         resolve_scan(request((), dtheta_deg=0.0, force_ref_n=8.0), cfg, ROBOT)
     assert rejected.value.reasons == ("no Z slice requested", "δθ 0° must be in [0.1, 5]° (the θ resolution is 0.1°)",
