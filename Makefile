@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench fault-matrix subjects clean
+.PHONY: demo test lint bench fault-matrix subjects variation clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -38,6 +38,11 @@ fault-matrix: $(STAMP)
 # Drawn subjects near the screening cut-off, each on its own rig (tests/integration/test_subject_scans.py): ~6 min.
 subjects: $(STAMP)
 	$(VENV)/bin/pytest -q -m subjects tests/integration/test_subject_scans.py
+
+# A rig built with tolerances (--variation 1013): calibrate all, then the paper scan judged by the truth log
+# (tests/integration/test_calibrated_scan.py): ~70 s.
+variation: $(STAMP)
+	$(VENV)/bin/pytest -q -m variation tests/integration/test_calibrated_scan.py
 
 bench: $(STAMP)
 	$(PY) -m bench
