@@ -509,8 +509,9 @@ def fit_arcs(points_mm: npt.ArrayLike, *, labels: npt.ArrayLike | None = None,
         chain = join_tangent(pts, runs, [(f.center_x_mm, f.center_y_mm, f.radius_mm) for _, _, f in fits],
                              MAX_RADIUS_MM)
         if chain is not None:
-            return _chain_result(pts, runs, chain, m)
-    return _result(pts, fits, m)
+            return _result(pts, [_chain_arc(first, last, c) for (first, last), c in zip(runs, chain, strict=True)],
+                           m, joined=True)
+    return _result(pts, [_free_arc(pts, first, last, fit) for first, last, fit in fits], m)
 
 
 def _partition(pts: FloatArray, arcs: int | Literal["auto"]) -> list[tuple[int, int]]:
@@ -545,35 +546,27 @@ def _partition_auto(pts: FloatArray) -> list[tuple[int, int]]:
     return list(feasible[chosen].runs)
 
 
-def _chain_result(pts: FloatArray, runs: Sequence[tuple[int, int]], chain: Sequence[ChainArc],
-                  method: FitMethod) -> ArcFitResult:
-    """The result of a tangent-continuous chain: each arc's ends are the chain's joints."""
+def _result(pts: FloatArray, arcs: Sequence[Arc], method: FitMethod, joined: bool = False) -> ArcFitResult:
+    """The result of ``arcs`` (each with its rows): every row's distance to its arc's circle, and Eq. 1–2."""
     errors = np.zeros(len(pts))
     arc_of_point = np.zeros(len(pts), dtype=np.int64)
-    out: list[Arc] = []
-    for k, ((first, last), c) in enumerate(zip(runs, chain, strict=True)):
-        errors[first:last + 1] = point_errors_mm(pts[first:last + 1], c.center_x_mm, c.center_y_mm, c.radius_mm)
-        arc_of_point[first:last + 1] = k
-        out.append(Arc(center_x_mm=c.center_x_mm, center_y_mm=c.center_y_mm, radius_mm=c.radius_mm,
-                       n_points=last - first + 1, first_index=first, last_index=last,
-                       from_deg=c.from_deg, to_deg=c.to_deg))
-    return ArcFitResult(method=method, arcs=tuple(out), total_error_mm=total_error_mm(errors),
+    for k, a in enumerate(arcs):
+        rows = slice(a.first_index, a.last_index + 1)
+        errors[rows] = point_errors_mm(pts[rows], a.center_x_mm, a.center_y_mm, a.radius_mm)
+        arc_of_point[rows] = k
+    return ArcFitResult(method=method, arcs=tuple(arcs), total_error_mm=total_error_mm(errors),
                         average_error_mm=average_error_mm(errors), point_errors_mm=errors,
-                        arc_of_point=arc_of_point, joined=True)
+                        arc_of_point=arc_of_point, joined=joined)
 
 
-def _result(pts: FloatArray, fits: Sequence[tuple[int, int, CircleFit]], method: FitMethod) -> ArcFitResult:
-    errors = np.zeros(len(pts))
-    arc_of_point = np.zeros(len(pts), dtype=np.int64)
-    out: list[Arc] = []
-    for k, (first, last, fit) in enumerate(fits):
-        seg = pts[first:last + 1]
-        errors[first:last + 1] = point_errors_mm(seg, fit.center_x_mm, fit.center_y_mm, fit.radius_mm)
-        arc_of_point[first:last + 1] = k
-        from_deg, to_deg = polar_span_deg(seg, fit.center_x_mm, fit.center_y_mm)
-        out.append(Arc(center_x_mm=fit.center_x_mm, center_y_mm=fit.center_y_mm, radius_mm=fit.radius_mm,
-                       n_points=len(seg), first_index=first, last_index=last,
-                       from_deg=from_deg, to_deg=to_deg))
-    return ArcFitResult(method=method, arcs=tuple(out), total_error_mm=total_error_mm(errors),
-                        average_error_mm=average_error_mm(errors), point_errors_mm=errors,
-                        arc_of_point=arc_of_point)
+def _free_arc(pts: FloatArray, first: int, last: int, fit: CircleFit) -> Arc:
+    """An arc fitted on its own: its ends are the polar angles of its first and last row."""
+    from_deg, to_deg = polar_span_deg(pts[first:last + 1], fit.center_x_mm, fit.center_y_mm)
+    return Arc(center_x_mm=fit.center_x_mm, center_y_mm=fit.center_y_mm, radius_mm=fit.radius_mm,
+               n_points=last - first + 1, first_index=first, last_index=last, from_deg=from_deg, to_deg=to_deg)
+
+
+def _chain_arc(first: int, last: int, c: ChainArc) -> Arc:
+    """An arc of a tangent-continuous chain: its ends are the chain's joints."""
+    return Arc(center_x_mm=c.center_x_mm, center_y_mm=c.center_y_mm, radius_mm=c.radius_mm,
+               n_points=last - first + 1, first_index=first, last_index=last, from_deg=c.from_deg, to_deg=c.to_deg)
