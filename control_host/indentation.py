@@ -113,7 +113,6 @@ class IndentationController(RadialPushController):
         self._standoff = standoff_mm
         self._force_ref_n = force_ref_n
         self._speed = speed_mm_s
-        self._r_start: float | None = None
         self.r_end_mm: float | None = None
         self.reached_force_ref = False
 
@@ -137,9 +136,7 @@ class IndentationController(RadialPushController):
         return RetractFrom(hold=self._pose(r), r_goal_mm=self.standoff_pose().r_mm, planned=self._contact)
 
     def _advance(self, t_s: float, dt_s: float, force_n: float, r_meas_mm: float) -> None:
-        assert self._r_cmd is not None
-        if self._r_start is None:
-            self._r_start = self._r_cmd   # where the approach began (nothing has moved r before it)
+        assert self._r_cmd is not None and self._r_start is not None
         cfg = self._cfg
         r_min = self._robot.joint("r").min
         if self._phase is ControlPhase.APPROACH:

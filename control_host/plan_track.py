@@ -103,13 +103,7 @@ class PlanTrack:
 
     def at(self, theta_deg: float) -> tuple[float, float]:
         """(r mm, ψ deg) of the plan at ``theta_deg`` (deg; clamped to the plan's θ range)."""
-        if len(self.theta_deg) == 1:
-            return float(self.r_mm[0]), float(self.psi_deg[0])
-        if self.direction > 0:
-            xs, rs, ps = self.theta_deg, self.r_mm, self.psi_deg
-        else:
-            xs, rs, ps = self.theta_deg[::-1], self.r_mm[::-1], self.psi_deg[::-1]
-        return float(np.interp(theta_deg, xs, rs)), float(np.interp(theta_deg, xs, ps))
+        return self._between(*self._bracket(theta_deg))
 
     def pressed(self, theta_deg: float, correction_mm: float) -> tuple[float, float]:
         """(r mm, ψ deg) at ``theta_deg`` (deg) pressed ``correction_mm`` (mm, > 0 into the skin) past
@@ -122,11 +116,11 @@ class PlanTrack:
         normal, which varies more over a sweep). Lifted (≤ 0) or without arcs: ψ as planned. Between
         two poses the turn of each pose's arc is interpolated like ψ (an arc hand-over is one δθ wide).
         """
-        r_plan, psi_plan = self.at(theta_deg)
+        i, j, w = self._bracket(theta_deg)
+        r_plan, psi_plan = self._between(i, j, w)
         r = r_plan - correction_mm
         if correction_mm <= 0.0 or self.center_x_mm.size != self.theta_deg.size:
             return r, psi_plan
-        i, j, w = self._bracket(theta_deg)
         turn = (1.0 - w) * self._turn_deg(i, theta_deg, r_plan, r) + w * self._turn_deg(j, theta_deg, r_plan, r)
         return r, psi_plan + turn
 
@@ -142,6 +136,11 @@ class PlanTrack:
         j = int(np.searchsorted(along, t, side="right"))
         i = j - 1
         return i, j, float((t - along[i]) / (along[j] - along[i]))
+
+    def _between(self, i: int, j: int, w: float) -> tuple[float, float]:
+        """(r mm, ψ deg) between poses i and j, ``w`` the weight of j."""
+        return (float((1.0 - w) * self.r_mm[i] + w * self.r_mm[j]),
+                float((1.0 - w) * self.psi_deg[i] + w * self.psi_deg[j]))
 
     def _turn_deg(self, k: int, theta_deg: float, r_from_mm: float, r_to_mm: float) -> float:
         """How far (deg) the normal of pose ``k``'s arc through P turns as r goes from ``r_from_mm`` to ``r_to_mm``."""

@@ -26,6 +26,7 @@ class RadialPushController(PhasedController):
         self._cfg = config
         self._robot = robot
         self._r_cmd: float | None = None
+        self._r_start: float | None = None   # the first command's r (mm): where the routine's motion began
         self._last_t: float | None = None
         self.r_contact_mm: float | None = None
         """Measured r (mm) at the first contact (F_r ≥ ``force_contact_n``), once the approach met it."""
@@ -54,7 +55,7 @@ class RadialPushController(PhasedController):
         self._last_t = t_s
         r_meas = meas.joints.r_mm if meas.joints is not None else None
         if self._r_cmd is None:
-            self._r_cmd = r_meas if r_meas is not None else self._start_r_mm()
+            self._r_cmd = self._r_start = r_meas if r_meas is not None else self._start_r_mm()
             self._phase_t = t_s
         f = feedback.force_comp_n
         if f is not None and r_meas is not None:

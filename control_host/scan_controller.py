@@ -138,7 +138,7 @@ class ScanController(PhasedController):
             return  # hold: the supervisor retracts on a stale F/T stream
         cfg = self._cfg
         err = self._force_ref_n - force_n
-        kp, ki = cfg.force_kp_mm_per_n * self._gain_scale, cfg.force_ki_mm_per_n_s * self._gain_scale
+        kp, ki = self._gains()
         u = kp * err + self._integ + ki * err * dt_s
         lim = cfg.force_correction_limit_mm
         step_max = cfg.force_correction_rate_mm_s * dt_s
@@ -210,7 +210,7 @@ class ScanController(PhasedController):
         if force >= self._force_ref_n:
             self._schedule_gains()
             # bumpless hand-over to the PI: the integrator takes the correction reached
-            self._integ = self._corr - cfg.force_kp_mm_per_n * self._gain_scale * (self._force_ref_n - force)
+            self._integ = self._corr - self._gains()[0] * (self._force_ref_n - force)
             self._enter(ControlPhase.SETTLE, t_s)
             self._in_band_since = None
             return
@@ -240,6 +240,10 @@ class ScanController(PhasedController):
             return
         self.stiffness_n_per_mm = k
         self._gain_scale = clamp(ref / k, *GAIN_SCALE_LIMITS)
+
+    def _gains(self) -> tuple[float, float]:
+        """(Kp mm/N, Ki mm/(N·s)) as the loop runs them: the config's, scaled by the measured stiffness."""
+        return (self._cfg.force_kp_mm_per_n * self._gain_scale, self._cfg.force_ki_mm_per_n_s * self._gain_scale)
 
     @property
     def gain_scale(self) -> float:
