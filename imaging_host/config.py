@@ -12,8 +12,10 @@ from pathlib import Path
 from typing import Annotated
 
 from imaging_host.camera.base import CameraModel
+from imaging_host.probe.frame_clock import DEFAULT_FIT_FRAMES, MIN_FIT_FRAMES
 from shared_schema.config import OneOf, Port, Positive, Range, check_fields, load_dataclass, read_toml
 from shared_schema.endpoints import IgtlEndpoint, RigEndpoints
+from shared_schema.errors import ConfigError
 from shared_schema.keys import DEFAULT_RIG_ID, check_rig_id
 from shared_schema.robot import Robot
 from shared_schema.transport import ZenohSettings, zenoh_settings_from_table
@@ -31,6 +33,9 @@ class ImagingConfig:
     depth_preview_hz: Annotated[float, Range(gt=0, le=30)] = 5.0  # throttled DepthFrame on imaging/depth
     probe_host: str = "127.0.0.1"         # the ultrasound's OpenIGTLink server (see ``probe``)
     probe_port: Port = 18944
+    # the probe's stamps fitted by a line over this many frames (frame_clock.py); 0: the probe PC's own
+    # stamps (a probe that does not acquire at a steady rate)
+    probe_stamp_fit_frames: Annotated[int, Range(ge=0, le=1000)] = DEFAULT_FIT_FRAMES
     fit_method: Annotated[str, OneOf("fast", "paper")] = "fast"
     band_mm: Annotated[float, Range(gt=0, le=20)] = 2.0
     screening_criterion: str = "hida2018_tmt"
@@ -47,6 +52,9 @@ class ImagingConfig:
     def __post_init__(self) -> None:
         check_rig_id(self.rig_id)
         check_fields(self, "imaging config")
+        if 0 < self.probe_stamp_fit_frames < MIN_FIT_FRAMES:
+            raise ConfigError(f"imaging config probe_stamp_fit_frames must be 0 (the probe's own stamps) or "
+                              f"{MIN_FIT_FRAMES}–1000, got {self.probe_stamp_fit_frames}")
 
     @property
     def probe(self) -> IgtlEndpoint:

@@ -180,7 +180,8 @@ class ImagingNode:
         return RigDepthStream(session, self.config.rig_id, fallback=self.config.camera_model(self.robot))
 
     def _open_probe(self) -> IgtlProbeClient:
-        client = IgtlProbeClient(self.config.probe_host, self.config.probe_port, on_frame=self._on_probe_frame)
+        client = IgtlProbeClient(self.config.probe_host, self.config.probe_port, on_frame=self._on_probe_frame,
+                                 stamp_fit_frames=self.config.probe_stamp_fit_frames)
 
         def connect() -> None:
             # The probe server (PlusServer, or the rig) may come up after us: keep trying.
@@ -486,16 +487,17 @@ class ImagingNode:
     def _process_frame(self, frame: ProbeFrame) -> None:
         image = np.ascontiguousarray(frame.image, dtype=np.uint8)
         try:
-            self.motion.add(frame.stamp_ns, image, frame.axial_spacing_mm)
+            self.motion.add(frame.steady_stamp_ns, image, frame.axial_spacing_mm)
         except InputError as exc:   # an image too small to profile: no motion kept, the frame goes on
             log.debug("frame %d: no axial profile: %s", frame.seq, exc)
         with self._lock:
             scan = self._scan
             slice_index = scan.slice_index if scan else 0
         scan_id = scan.scan_id if scan else ""
-        # the pose when the frame was acquired: its stamp less the scan's calibrated frame delay
+        # the pose when the frame was acquired: its steady stamp (the probe PC's scatter fitted out,
+        # frame_clock.py) less the scan's calibrated frame delay, which was measured on steady stamps too
         delay_ns = scan.frame_delay_ns if scan is not None else None
-        acquired_ns = frame.stamp_ns - (delay_ns or 0)
+        acquired_ns = frame.steady_stamp_ns - (delay_ns or 0)
         # the state after the frame, so its force is interpolated, not held (pose_tagger.py)
         self.tagger.wait_for_bracket(acquired_ns, TAG_WAIT_S)
         tag = self.tagger.tag(acquired_ns)
@@ -520,7 +522,7 @@ class ImagingNode:
             stamp_ns=frame.stamp_ns, frame_seq=frame.seq, slice_index=slice_index, phase=tag.phase if tag else None,
             pose=tag.pose if tag else None, force_n=tag.force_n if tag else None,
             axial_spacing_mm=frame.axial_spacing_mm, lateral_spacing_mm=frame.lateral_spacing_mm,
-            frames_missed=frame.frames_missed, acquired_ns=acquired_ns if delay_ns is not None else None,
+            frames_missed=frame.frames_missed, acquired_ns=acquired_ns, steady_stamp_ns=frame.steady_stamp_ns,
             thickness=m.FrameThicknessLine(accepted=est.accepted, thickness_mm=est.thickness_mm,
                                            superficial_depth_mm=est.superficial_depth_mm,
                                            deep_depth_mm=est.deep_depth_mm, confidence=est.confidence,

@@ -781,9 +781,12 @@ class FrameLine:
     frames_missed: int
     thickness: FrameThicknessLine
     file: str
-    # the acquisition time the pose tag is for: ``stamp_ns`` less the temporal calibration's frame delay
-    # (None: no delay known, the tag is for ``stamp_ns``)
+    # the acquisition time the pose tag is for: ``steady_stamp_ns`` less the temporal calibration's frame
+    # delay (no delay known: ``steady_stamp_ns``); None in records written before steady stamps
     acquired_ns: int | None = None
+    # ``stamp_ns`` on the probe stream's fitted steady clock (imaging_host/probe/frame_clock.py; the
+    # probe's own stamp while no line was fitted); None in records written before steady stamps
+    steady_stamp_ns: int | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

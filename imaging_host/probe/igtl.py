@@ -4,7 +4,9 @@ The same client talks to PlusServer in front of the real Interson probe and to t
 It keeps one TCP connection, reconnects by itself when the server goes away, and turns every IMAGE
 message into a :class:`ProbeFrame` (uint8 image with rows = axial samples from the face, spacing from
 the IMAGE header in mm, acquisition time from the message header in Unix ns). Frames missed by the
-server or the network show as gaps in the header timestamps; they are counted per frame.
+server or the network show as gaps in the header timestamps; they are counted per frame. The probe
+PC's stamps scatter with its latency; each frame also gets a steady stamp, the stamps fitted by a
+line over the frame index (frame_clock.py).
 
 The socket loop is our own; message decoding is pyigtl's (``MessageBase.parse_header`` and
 ``ImageMessage.unpack``, CRC-64 checked with pyigtl's ``CRC64``). pyigtl 0.3.4's own
@@ -31,6 +33,7 @@ import numpy.typing as npt
 import pyigtl
 from pyigtl.messages import CRC64
 
+from imaging_host.probe.frame_clock import DEFAULT_FIT_FRAMES, FrameClock
 from shared_schema.errors import DeviceConnectionError
 from shared_schema.threads import Service
 
@@ -42,7 +45,6 @@ MAX_BODY_BYTES: Final = 64 * 1024 * 1024  # larger = not OpenIGTLink (or garbage
 POLL_S: Final = 0.01                    # socket read timeout: polls ~3× faster than a 30 fps stream
 BODY_TIMEOUT_S: Final = 5.0             # a message body that stalls this long breaks the connection
 DEFAULT_QUEUE_FRAMES: Final = 64
-MISSED_GAP_PERIODS: Final = 1.5         # a header-timestamp gap above this many periods = missed frames
 _HEADER: Final = struct.Struct(">H12s20sIIQQ")
 _NS_PER_S: Final = 1_000_000_000
 _FRAC_PER_S: Final = 2 ** 32
@@ -53,8 +55,10 @@ class ProbeFrame:
     """One B-mode frame as received.
 
     ``image`` rows run along the beam (axial, from the transducer face), columns across the aperture.
-    ``stamp_ns`` is the acquisition time from the OpenIGTLink header (Unix epoch ns), ``received_ns``
-    the local arrival time. ``frames_missed`` counts frames lost just before this one.
+    ``stamp_ns`` is the stamp in the OpenIGTLink header (Unix epoch ns; the frame's identity),
+    ``steady_stamp_ns`` that stamp on the stream's fitted steady clock (frame_clock.py; the header's
+    stamp while no line is fitted), ``received_ns`` the local arrival time. ``frames_missed`` counts
+    frames lost just before this one.
     """
 
     image: npt.NDArray[np.uint8]
@@ -65,6 +69,7 @@ class ProbeFrame:
     device_name: str
     seq: int
     frames_missed: int
+    steady_stamp_ns: int
 
 
 @dataclass(frozen=True)
@@ -94,8 +99,9 @@ class _ConnectionLost(Exception):
 class IgtlProbeClient(Service):
     """Receive B-mode frames from ``host:port`` (OpenIGTLink IMAGE).
 
-    ``device_name`` filters IMAGE messages (None: accept any). ``expected_fps`` (Hz) sets the frame
-    period for counting missed frames. Frames go to ``on_frame`` (called on the receiver thread: it
+    ``device_name`` filters IMAGE messages (None: accept any). ``expected_fps`` (Hz) is the nominal
+    frame rate, for counting missed frames until the stamps' own line is fitted over ``stamp_fit_frames``
+    frames (0: no line; steady stamps are the header's). Frames go to ``on_frame`` (called on the receiver thread: it
     must return quickly) and/or into a bounded queue read with :meth:`get` (the oldest frame is dropped
     when it is full, so the receiver never blocks). ``queue_size`` None means 64 without a callback and
     no queue with one; 0 means no queue. :meth:`start` raises ``DeviceConnectionError`` if nothing
@@ -104,6 +110,7 @@ class IgtlProbeClient(Service):
 
     def __init__(self, host: str = "127.0.0.1", port: int = DEFAULT_PORT, *,
                  device_name: str | None = None, expected_fps: float = 30.0,
+                 stamp_fit_frames: int = DEFAULT_FIT_FRAMES,
                  on_frame: Callable[[ProbeFrame], None] | None = None, queue_size: int | None = None,
                  connect_timeout_s: float = 3.0, retry_s: float = 0.2) -> None:
         if not expected_fps > 0.0:
@@ -111,7 +118,7 @@ class IgtlProbeClient(Service):
         super().__init__("igtl-probe")
         self._addr = (host, port)
         self._device_name = device_name
-        self._period_ns = round(_NS_PER_S / expected_fps)
+        self._clock = FrameClock(1.0 / expected_fps, stamp_fit_frames)
         self._on_frame = on_frame
         if queue_size is None:
             queue_size = 0 if on_frame is not None else DEFAULT_QUEUE_FRAMES
@@ -122,7 +129,6 @@ class IgtlProbeClient(Service):
         self._counts = dict.fromkeys(("frames_received", "frames_missed", "frames_dropped", "decode_errors",
                                       "other_messages", "callback_errors", "connects"), 0)
         self._last_error = ""
-        self._last_stamp_ns: int | None = None
         self._sock: socket.socket | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -290,23 +296,15 @@ class IgtlProbeClient(Service):
         lateral_mm = float(np.linalg.norm(matrix[:3, 0]))
         axial_mm = float(np.linalg.norm(matrix[:3, 1]))
         with self._lock:
-            missed = self._missed_before(stamp_ns)
+            clocked = self._clock.add(stamp_ns)
+            missed = clocked.missed
             seq = self._counts["frames_received"]
             self._counts["frames_received"] += 1
             self._counts["frames_missed"] += missed
         return ProbeFrame(image=np.ascontiguousarray(volume[0]), axial_spacing_mm=axial_mm,
                           lateral_spacing_mm=lateral_mm, stamp_ns=stamp_ns, received_ns=received_ns,
-                          device_name=str(fields["device_name"]), seq=seq, frames_missed=missed)
-
-    def _missed_before(self, stamp_ns: int) -> int:
-        """Frames lost between the previous frame and this one, from the header timestamps (lock held)."""
-        previous, self._last_stamp_ns = self._last_stamp_ns, stamp_ns
-        if previous is None:
-            return 0
-        gap_ns = stamp_ns - previous
-        if gap_ns <= MISSED_GAP_PERIODS * self._period_ns:
-            return 0
-        return max(1, round(gap_ns / self._period_ns) - 1)
+                          device_name=str(fields["device_name"]), seq=seq, frames_missed=missed,
+                          steady_stamp_ns=clocked.steady_ns)
 
     def _deliver(self, frame: ProbeFrame) -> None:
         if self._on_frame is not None:

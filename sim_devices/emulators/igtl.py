@@ -41,7 +41,7 @@ from sim_devices.emulators.bmode import (
 )
 from sim_devices.emulators.render_worker import FrameJob, RenderProcess
 from sim_devices.emulators.scanner import ProbeSettings
-from sim_devices.world.interfaces import BeamProfile, ImagedWorld, WorldSnapshot
+from sim_devices.world.interfaces import BeamProfile, ImagedWorld, ScanScene, WorldSnapshot
 from sim_devices.world.sensor_models import DelayLine, UsFrameTiming
 
 log = logging.getLogger(__name__)
@@ -184,6 +184,8 @@ class IgtlEmulator(Service):
         # the probe PC: frames reach it late and carry its clock's stamp (None: on time, exact)
         self._timing = timing
         self._delivery: DelayLine[bytes] = DelayLine(self._fan_out)
+        # frames acquired and not yet rendered: one rendering and one waiting at most
+        self._acquired: queue.Queue[tuple[WorldSnapshot, ScanScene, float]] = queue.Queue(maxsize=1)
 
     # ------------------------------------------------------------------ geometry
 
@@ -224,6 +226,7 @@ class IgtlEmulator(Service):
         self._listener = sock
         self._workers.start(self._accept_loop, "accept")
         self._workers.start(self._frame_loop, "frames")
+        self._workers.start(self._render_loop, "render")
         self._workers.start(self._delivery.run, "latency", self._workers.stop_event)
 
     def _release(self) -> None:
@@ -303,6 +306,12 @@ class IgtlEmulator(Service):
             client.start()
 
     def _frame_loop(self) -> None:
+        """Acquire on the frame grid: a snapshot of the world at every slot, handed to the render thread.
+
+        A probe acquires on its own clock whatever its PC is doing, so the snapshot is taken at the slot
+        and never waits for the last frame's rendering. A slot that comes while two frames are still
+        being made (one rendering, one waiting) is dropped, as a probe PC that cannot keep up drops frames.
+        """
         background_realtime()   # rendering is the probe's bulk work, not a device's timing (threads.py)
         next_s = time.monotonic()
         while not self._workers.stopping:
@@ -324,18 +333,39 @@ class IgtlEmulator(Service):
                 continue
             if not clients:
                 continue
-            latency_s = 0.0 if self._timing is None else self._timing.next_latency_s()
+            if self._acquired.full():
+                self._count("slots_skipped")   # the renderer is two frames behind: this one is not made
+                continue
             try:
-                data = self._render_message(latency_s)
-            except Exception as exc:  # a world/render bug must not end the stream silently: log, count, go on
-                text = f"{type(exc).__name__}: {exc}"
-                with self._lock:
-                    self._counts["render_errors"] += 1
-                    repeated, self._last_error = text == self._last_error, text
-                if not repeated:  # once per distinct error, not 30 tracebacks a second
-                    log.exception("IGTL frame render failed")
+                snap, scene = self._world.scan_scene()
+            except Exception as exc:  # a world bug must not end the stream silently: log, count, go on
+                self._render_failed(exc)
+                continue
+            latency_s = 0.0 if self._timing is None else self._timing.next_latency_s()
+            self._acquired.put_nowait((snap, scene, latency_s))
+
+    def _render_loop(self) -> None:
+        """Make and send the frames acquired, in order (the probe PC's processing)."""
+        background_realtime()
+        while not self._workers.stopping:
+            try:
+                snap, scene, latency_s = self._acquired.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                data = self._render_message(snap, scene, latency_s)
+            except Exception as exc:  # a render bug must not end the stream silently: log, count, go on
+                self._render_failed(exc)
                 continue
             self._delivery.push(data, time.monotonic() + latency_s)
+
+    def _render_failed(self, exc: Exception) -> None:
+        text = f"{type(exc).__name__}: {exc}"
+        with self._lock:
+            self._counts["render_errors"] += 1
+            repeated, self._last_error = text == self._last_error, text
+        if not repeated:  # once per distinct error, not 30 tracebacks a second
+            log.error("IGTL frame render failed", exc_info=exc)
 
     def _fan_out(self, data: bytes) -> None:
         """Queue one packed frame for every client connected now."""
@@ -347,10 +377,9 @@ class IgtlEmulator(Service):
             except queue.Full:
                 self._count("frames_skipped_slow")
 
-    def _render_message(self, latency_s: float = 0.0) -> bytes:
-        """Render the world as it is now and pack one IMAGE message (header timestamp = snapshot
-        time, or with a timing model the probe PC's stamp on arrival ``latency_s`` later)."""
-        snap, scene = self._world.scan_scene()
+    def _render_message(self, snap: WorldSnapshot, scene: ScanScene, latency_s: float) -> bytes:
+        """Render the world as acquired and pack one IMAGE message (header timestamp = snapshot time,
+        or with a timing model the probe PC's stamp on arrival ``latency_s`` later)."""
         stamp_s = snap.t_s if self._timing is None else self._timing.stamp_s(snap.t_s, latency_s)
         done = self._renderer.render(FrameJob(scene=scene, incidence_deg=snap.normal_error_deg or 0.0,
                                               stamp_s=stamp_s))

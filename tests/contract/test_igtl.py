@@ -15,6 +15,7 @@ import numpy as np
 import pyigtl
 import pytest
 
+from imaging_host.probe.frame_clock import MIN_STEADY_FRAMES
 from imaging_host.probe.igtl import IgtlProbeClient, ProbeFrame
 from imaging_host.thickness import measure_thickness
 from shared_schema.endpoints import IgtlEndpoint
@@ -26,9 +27,11 @@ from sim_devices.emulators.bmode import no_contact_profiles as no_contact
 from sim_devices.emulators.igtl import IgtlEmulator, image_message_bytes
 from sim_devices.emulators.scanner import FrameTruthWriter
 from sim_devices.truth import TruthLog, read_truth
+from sim_devices.world.build import UsTimingBuild
 from sim_devices.world.interfaces import FixedScene, Tissue, WorldSnapshot
 from sim_devices.world.mechanism import StaticMotors
 from sim_devices.world.model import World
+from sim_devices.world.sensor_models import UsFrameTiming
 from sim_devices.world.subject import TOP_Y_MM, draw_subject
 from sim_devices.world.tissue import DISPLAY_SPEED_M_S, SPEED_OF_SOUND_M_S
 
@@ -467,3 +470,28 @@ def test_every_received_frame_joins_its_truth_line(robot: Robot, tmp_path: Path,
             window = profile[round((depth - 0.4) / dz):round((depth + 0.4) / dz) + 1]
             assert window.max() > muscle + 40.0, depth
     assert numbers == sorted(numbers) and len(set(numbers)) == len(numbers)
+
+
+@pytest.mark.timeout(60)
+def test_the_probe_pcs_scattered_stamps_come_out_steady(world: LayeredWorld, robot: Robot,
+                                                        make_client: Callable[..., IgtlProbeClient]) -> None:
+    """A probe PC that stamps frames 40 ± 4 ms after acquisition, 2 ms off: the client's steady stamps are
+    the acquisition times plus the mean delay, the scatter fitted out (frame_clock.py)."""
+    latency_s, jitter_s, offset_s = 0.040, 0.004, 0.002
+    timing = UsFrameTiming(UsTimingBuild(latency_s=latency_s, jitter_s=jitter_s, clock_offset_s=offset_s), seed=5)
+    with IgtlEmulator(world, robot, fps=30.0, depth_mm=60.0, seed=1, timing=timing) as emu:
+        client = make_client(emu.port)
+        frames = _frames(client, 150)
+    acquired = np.array(world.stamps_ns())
+    delay_ns = (latency_s + offset_s) * 1e9
+    raw, steady = [], []
+    for f in frames[MIN_STEADY_FRAMES + 10:]:
+        # each frame's own acquisition: the snapshot nearest its stamp less the mean delay (±4 ms of a 33 ms period)
+        t = acquired[np.argmin(np.abs(acquired - (f.stamp_ns - delay_ns)))]
+        raw.append((f.stamp_ns - t - delay_ns) / 1e6)
+        steady.append((f.steady_stamp_ns - t - delay_ns) / 1e6)
+    raw_rms, steady_rms = float(np.sqrt(np.mean(np.square(raw)))), float(np.sqrt(np.mean(np.square(steady))))
+    assert raw_rms > 2.5, f"the emulator's stamps scatter by {raw_rms:.2f} ms RMS: the timing model is not in effect"
+    # what is left is the fit's own error (~1 ms) and the emulator's scheduling of its frames on a loaded machine
+    assert steady_rms < 0.6 * raw_rms, f"steady stamps {steady_rms:.2f} ms RMS against the probe's {raw_rms:.2f} ms"
+    assert sum(f.frames_missed for f in frames[1:]) <= emu.counters().slots_skipped + 1

@@ -146,7 +146,9 @@ def test_calibrate_all_then_the_paper_scan_holds_force_normal_arc_and_thickness(
     # every sweep frame tagged where the probe was when the frame was acquired, not when it was stamped
     frames = list(read_jsonl(record / "frames.jsonl"))
     delay_ns = round(sections["temporal"]["frame_delay_s"] * 1e9)
-    assert all(f["acquired_ns"] == f["stamp_ns"] - delay_ns for f in frames)
+    assert all(f["acquired_ns"] == f["steady_stamp_ns"] - delay_ns for f in frames)
+    # the steady stamps move the probe PC's ones by its scatter (σ 1–5 ms drawn), never by a frame period
+    assert all(abs(f["steady_stamp_ns"] - f["stamp_ns"]) < 25_000_000 for f in frames)
     assert built.rig.truth_log_path is not None
     tags = tag_errors(read_truth(built.rig.truth_log_path), frames)
     # at least a second of sweep frames, and 20 while θ moved (51 and 32 on a loaded machine, ci39)
