@@ -57,9 +57,13 @@ def one_run(work: Path, variation: int | None, calibrate: bool) -> list[dict[str
             if result is None:
                 raise RuntimeError("the scan gave no result")
             summary = summary_json(result.summary)
-            e = tag_errors(read_truth(rig.truth_log_path), read_jsonl(Path(result.record_dir) / "frames.jsonl"))
+            frames = list(read_jsonl(Path(result.record_dir) / "frames.jsonl"))
+            e = tag_errors(read_truth(rig.truth_log_path), frames)
             row.update({"frames": e.n, "theta_p50_deg": e.p50_deg, "theta_p99_deg": e.p99_deg,
-                        "theta_max_deg": e.max_deg, "lag_median_ms": e.lag_median_ms})
+                        "theta_max_deg": e.max_deg, "lag_median_ms": e.lag_median_ms,
+                        "acq_median_ms": e.acq_median_ms, "acq_p99_ms": e.acq_p99_ms,
+                        "state_p99_deg": e.state_p99_deg,
+                        "frames_missed": sum(int(f.get("frames_missed", 0)) for f in frames)})
             row["status"] = summary.get("status")
             out.append(row)
         build = read_truth(rig.truth_log_path).header.get("build", {})
@@ -87,9 +91,12 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append([i, r["when"], round(r["drawn_delay_s"] * 1e3, 1),
                              None if delay is None else round(delay * 1e3, 1), int(r.get("frames", 0)),
                              *(round(r[k], 3) if k in r else None
-                               for k in ("theta_p50_deg", "theta_p99_deg", "theta_max_deg", "lag_median_ms"))])
+                               for k in ("theta_p50_deg", "theta_p99_deg", "theta_max_deg", "lag_median_ms",
+                                         "acq_median_ms", "acq_p99_ms", "state_p99_deg")),
+                             r.get("frames_missed")])
     report("pose_tags", ["run", "tags", "drawn delay ms", "calibrated delay ms", "frames", "θ p50°", "θ p99°",
-                         "θ max°", "lag median ms"], rows,
+                         "θ max°", "lag median ms", "frame time median ms", "|frame time| p99 ms",
+                         "state θ p99°", "frames missed"], rows,
            {"variation": args.variation, "results": results,
             "notes": "tag = ControlState (encoders) interpolated at the frame's stamp less the calibrated delay; "
                      "truth = the frame's own truth line (acquisition); θ encoder zero taken off"})

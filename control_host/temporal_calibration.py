@@ -76,9 +76,10 @@ inside; a larger one is a clock that is not synchronised (deploy/ runs chrony), 
 MOTION_TIMEOUT_S = 10.0
 
 # The bounds a fit must meet to be stored (set on variation seeds 0–999, docs/calibration.md)
-MIN_FRAMES = 100
-"""Fewer frames than this in the window (eight periods at 30 frames/s give about 190): the probe stream
-dropped frames; the estimate would rest on too little."""
+MIN_FRAMES = 60
+"""Fewer frames than this in the window (eight periods at 30 frames/s give about 190; the simulated
+probe on a loaded 2-core machine, whose renderer then falls behind, gave 88): the probe stream dropped
+most of its frames, and the estimate would rest on fewer than 7 frames a period."""
 MIN_R_SQUARED = 0.9
 """The image must follow the push: the shift explained by r at the best delay."""
 GAIN_RANGE = (0.3, 1.5)

@@ -125,7 +125,11 @@ def read_truth(path: str | Path) -> Truth:
 class TagErrors:
     """How far recorded frames' θ tags lie from their own truth lines: |error| p50, p99, max (deg), the
     median lag (ms; positive: the tag shows where the probe was *earlier* than the frame's acquisition),
-    over ``n`` frames (``n_lag`` where θ moved faster than 1°/s, so a lag is defined)."""
+    over ``n`` frames (``n_lag`` where θ moved faster than 1°/s, so a lag is defined). The tag's error has
+    two parts, told apart: the frame's time (``acq_*_ms``: the record's ``acquired_ns``, the instant the
+    frame is tagged for, against its true acquisition; |error| p50 and p99, median signed) and the
+    control states' own (``state_*_deg``: the tag against the world's θ at that same instant — the drives'
+    stamps and the interpolation between states)."""
 
     n: int
     p50_deg: float
@@ -133,6 +137,11 @@ class TagErrors:
     max_deg: float
     lag_median_ms: float
     n_lag: int
+    acq_median_ms: float = math.nan
+    acq_p50_ms: float = math.nan
+    acq_p99_ms: float = math.nan
+    state_p50_deg: float = math.nan
+    state_p99_deg: float = math.nan
 
 
 def tag_errors(truth: Truth, frames: Iterable[Mapping[str, Any]], phase: str = "sweep") -> TagErrors:
@@ -143,23 +152,37 @@ def tag_errors(truth: Truth, frames: Iterable[Mapping[str, Any]], phase: str = "
     by_stamp = {int(f["stamp_ns"]): f for f in truth.frames}
     t = np.array([s["t_s"] for s in truth.steps], dtype=np.float64)
     rate = np.gradient(np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64), t)
+    theta = np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64)
     err: list[float] = []
     lag: list[float] = []
+    acq_ms: list[float] = []
+    state: list[float] = []
     for f in frames:
         line = by_stamp.get(int(f["stamp_ns"]))
         if f.get("phase") != phase or not f.get("pose") or line is None:
             continue
-        e = float(f["pose"]["theta_deg"]) - (float(line["theta_deg"]) + zero)
+        tagged = float(f["pose"]["theta_deg"]) - zero
+        e = tagged - float(line["theta_deg"])
         err.append(abs(e))
         w = float(np.interp(line["t_s"], t, rate))
         if abs(w) > 1.0:
             lag.append(-e / w * 1e3)
+        if f.get("acquired_ns") is not None:
+            at_s = int(f["acquired_ns"]) / 1e9
+            acq_ms.append((at_s - float(line["t_s"])) * 1e3)
+            state.append(abs(tagged - float(np.interp(at_s, t, theta))))
     if not err:
         raise ValueError(f"no {phase} frame joined its truth line")
     a = np.array(err)
+    acq = np.abs(np.array(acq_ms))
     return TagErrors(n=len(a), p50_deg=float(np.percentile(a, 50)), p99_deg=float(np.percentile(a, 99)),
                      max_deg=float(a.max()), lag_median_ms=float(np.median(lag)) if lag else math.nan,
-                     n_lag=len(lag))
+                     n_lag=len(lag),
+                     acq_median_ms=float(np.median(acq_ms)) if acq_ms else math.nan,
+                     acq_p50_ms=float(np.percentile(acq, 50)) if acq_ms else math.nan,
+                     acq_p99_ms=float(np.percentile(acq, 99)) if acq_ms else math.nan,
+                     state_p50_deg=float(np.percentile(state, 50)) if state else math.nan,
+                     state_p99_deg=float(np.percentile(state, 99)) if state else math.nan)
 
 
 class TruthLog:

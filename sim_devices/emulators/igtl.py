@@ -53,6 +53,7 @@ SEND_TIMEOUT_S: Final = 5.0              # a client that takes longer to take on
 CLIENT_QUEUE_FRAMES: Final = 2           # frames buffered per client before frames are skipped for it
 SLICE_THICKNESS_MM: Final = 1.0          # k spacing of the single-slice IMAGE (elevation, nominal)
 MAX_CATCHUP_PERIODS: Final = 2.0         # later than this → give up the missed slots instead of bursting
+ACQUIRED_FRAMES: Final = 2               # acquired frames waiting for the renderer (67 ms at 30 frames/s)
 _READ_CHUNK: Final = 65536
 _STAMP_OFFSET: Final = 34                # header: version (2), type (12), device name (20), then the timestamp
 _NS_PER_S: Final = 1_000_000_000
@@ -184,8 +185,9 @@ class IgtlEmulator(Service):
         # the probe PC: frames reach it late and carry its clock's stamp (None: on time, exact)
         self._timing = timing
         self._delivery: DelayLine[bytes] = DelayLine(self._fan_out)
-        # frames acquired and not yet rendered: one rendering and one waiting at most
-        self._acquired: queue.Queue[tuple[WorldSnapshot, ScanScene, float]] = queue.Queue(maxsize=1)
+        # frames acquired and not yet rendered (a probe PC's frame buffer): a renderer slowed by a loaded
+        # machine catches up later, one slower than the frame rate for this long loses frames
+        self._acquired: queue.Queue[tuple[WorldSnapshot, ScanScene, float]] = queue.Queue(maxsize=ACQUIRED_FRAMES)
 
     # ------------------------------------------------------------------ geometry
 
@@ -309,8 +311,8 @@ class IgtlEmulator(Service):
         """Acquire on the frame grid: a snapshot of the world at every slot, handed to the render thread.
 
         A probe acquires on its own clock whatever its PC is doing, so the snapshot is taken at the slot
-        and never waits for the last frame's rendering. A slot that comes while two frames are still
-        being made (one rendering, one waiting) is dropped, as a probe PC that cannot keep up drops frames.
+        and never waits for the last frame's rendering. A slot that comes while :data:`ACQUIRED_FRAMES`
+        frames wait to be made is dropped, as a probe PC that cannot keep up drops frames.
         """
         background_realtime()   # rendering is the probe's bulk work, not a device's timing (threads.py)
         next_s = time.monotonic()
@@ -334,7 +336,7 @@ class IgtlEmulator(Service):
             if not clients:
                 continue
             if self._acquired.full():
-                self._count("slots_skipped")   # the renderer is two frames behind: this one is not made
+                self._count("slots_skipped")   # the renderer is a buffer behind: this one is not made
                 continue
             try:
                 snap, scene = self._world.scan_scene()

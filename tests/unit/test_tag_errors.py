@@ -1,0 +1,49 @@
+"""The pose-tag judge (sim_devices.truth.tag_errors): a tag's error told apart into the frame's time and the
+control states' own."""
+
+from __future__ import annotations
+
+import pytest
+
+from sim_devices.truth import Truth, tag_errors
+
+RATE_DEG_S = 25.0
+
+
+def _truth(n_frames: int) -> Truth:
+    steps = [{"t_s": 100.0 + i * 0.004, "theta_deg": 45.0 + RATE_DEG_S * i * 0.004} for i in range(1000)]
+    frames = [{"stamp_ns": 10_000 + k, "t_s": 100.5 + k / 30, "theta_deg": 45.0 + RATE_DEG_S * (0.5 + k / 30)}
+              for k in range(n_frames)]
+    return Truth(header={"build": {"encoder_zero_deg": {"theta": 0.2}}}, steps=steps, frames=frames)
+
+
+def test_a_tag_late_by_its_frame_time_and_one_off_in_its_state_are_told_apart() -> None:
+    truth = _truth(40)
+    lines = []
+    for k, line in enumerate(truth.frames):
+        at_s = line["t_s"] + 0.003                              # tagged for 3 ms after the acquisition
+        state_err = 0.05 if k % 2 else -0.05                    # and the control states ±0.05° off
+        theta = 45.0 + RATE_DEG_S * (at_s - 100.0) + state_err + 0.2   # + the encoder's drawn zero
+        lines.append({"stamp_ns": line["stamp_ns"], "phase": "sweep", "acquired_ns": round(at_s * 1e9),
+                      "pose": {"theta_deg": theta}})
+    e = tag_errors(truth, lines)
+    assert e.n == 40
+    assert e.acq_median_ms == pytest.approx(3.0, abs=0.01)
+    assert e.acq_p99_ms == pytest.approx(3.0, abs=0.01)
+    assert e.state_p50_deg == pytest.approx(0.05, abs=1e-3) and e.state_p99_deg == pytest.approx(0.05, abs=1e-3)
+    # the whole: 3 ms at 25°/s = 0.075°, ± the states' 0.05°
+    assert e.p99_deg == pytest.approx(0.125, abs=1e-3) and e.p50_deg == pytest.approx(0.075, abs=1e-3)
+
+
+def test_records_without_acquired_times_have_no_split() -> None:
+    truth = _truth(5)
+    lines = [{"stamp_ns": f["stamp_ns"], "phase": "sweep", "pose": {"theta_deg": f["theta_deg"] + 0.2}}
+             for f in truth.frames]
+    e = tag_errors(truth, lines)
+    assert e.p99_deg == pytest.approx(0.0, abs=1e-9)
+    assert e.acq_p99_ms != e.acq_p99_ms and e.state_p99_deg != e.state_p99_deg   # NaN: not known
+
+
+def test_nothing_joined_is_an_error() -> None:
+    with pytest.raises(ValueError, match="no sweep frame"):
+        tag_errors(_truth(3), [{"stamp_ns": 1, "phase": "sweep", "pose": {"theta_deg": 0.0}}])
