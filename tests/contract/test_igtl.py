@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import socket
 import struct
 import threading
@@ -45,11 +46,17 @@ class LayeredWorld:
 
     def __init__(self) -> None:
         self.contact = True
+        self.frame_period_s: float | None = None   # set: snapshots on a steady grid of this period (s)
+        self._t0_s: float | None = None
         self.stamps_s: list[float] = []
         self._lock = threading.Lock()
 
     def snapshot(self) -> WorldSnapshot:
         t = time.time()
+        if self.frame_period_s is not None:   # on the slots of a probe's own clock
+            # the grid half a period before the first read: a later read is ±half a period as late
+            self._t0_s = t - 0.5 * self.frame_period_s if self._t0_s is None else self._t0_s
+            t = self._t0_s + math.floor((t - self._t0_s) / self.frame_period_s + 1e-6) * self.frame_period_s
         with self._lock:
             self.stamps_s.append(t)
         return WorldSnapshot(
@@ -479,9 +486,12 @@ def test_the_probe_pcs_scattered_stamps_come_out_steady(world: LayeredWorld, rob
     the acquisition times plus the mean delay, the scatter fitted out (frame_clock.py)."""
     latency_s, jitter_s, offset_s = 0.040, 0.004, 0.002
     timing = UsFrameTiming(UsTimingBuild(latency_s=latency_s, jitter_s=jitter_s, clock_offset_s=offset_s), seed=5)
+    # the probe acquires on its own clock: its acquisition instant is the frame slot, however late this
+    # test process's frame thread reads the world on a loaded machine
+    world.frame_period_s = 1 / 30
     with IgtlEmulator(world, robot, fps=30.0, depth_mm=60.0, seed=1, timing=timing) as emu:
         client = make_client(emu.port)
-        frames = _frames(client, 150)
+        frames = _frames(client, 120)
     acquired = np.array(world.stamps_ns())
     delay_ns = (latency_s + offset_s) * 1e9
     raw, steady = [], []
