@@ -45,8 +45,13 @@ DEFAULT_FIT_FRAMES = 90
 RESTART_GAP_S = 1.0
 """A silence this long (s) or a stamp going back: the stream restarted, and a new line starts."""
 AMBIGUOUS_PERIODS = 0.25
-"""A frame further than this from its nearest index on the line (in frame periods) takes, of the two indices
-it lies between, the one nearest the last frame's next: its stamp scattered, more likely than a frame lost."""
+"""A frame further than this from its nearest index on the line (in frame periods) is numbered by the
+stream's losses: where they are rare (:data:`RARE_LOSS`) it takes, of the two indices it lies between,
+the one nearest the last frame's next; where frames are often lost, the nearest."""
+RARE_LOSS = 0.05
+"""Below this share of lost frames over the line's frames, losses are rare (a probe PC keeping up; at 5 ms
+of scatter one frame in 700 is then misnumbered); above it (a busy probe PC dropping every third
+frame), preferring the next index would misnumber one in 80."""
 OFF_LINE_PERIODS = 0.35
 """A frame this far from its index on the line (in frame periods) does not enter the fit."""
 RESTART_OFF_LINE = (5, 10)
@@ -127,9 +132,9 @@ class FrameClock:
         else:
             at = (offset_s - line[0]) / line[1]
             k = round(at)
-            if abs(at - k) > AMBIGUOUS_PERIODS:
-                # near half a period off the line the nearest index is a guess: a frame this late (or early)
-                # is more likely the next one than one after a lost frame (or the last one again)
+            if abs(at - k) > AMBIGUOUS_PERIODS and self._loss_rate() < RARE_LOSS:
+                # near half a period off the line the index is a guess: where frames are seldom lost, a
+                # frame this late (or early) is more likely the next one than one after a lost frame
                 k = min(math.floor(at), math.ceil(at), key=lambda c: abs(c - self._last_k - 1))
             # a frame on the last one's index is not fitted (one of the two is misnumbered), but it is not
             # pushed on either: pushing would misnumber every frame after it
@@ -152,6 +157,13 @@ class FrameClock:
             return ClockedStamp(stamp_ns, missed, False)
         a, period = self._line
         return ClockedStamp(self._base_ns + round((a + k * period) * _NS_PER_S), missed, True)
+
+    def _loss_rate(self) -> float:
+        """The share of indices within the line's frames that no frame took (0 with fewer than two)."""
+        if len(self._index) < 2:
+            return 0.0
+        span = self._index[-1] - self._index[0] + 1
+        return max(0.0, 1.0 - len(self._index) / span)
 
     def _restart(self, stamp_ns: int) -> None:
         self.reset()

@@ -65,6 +65,22 @@ def test_lost_frames_are_counted_and_do_not_bend_the_line() -> None:
     assert np.max(np.abs(err_ms)) < 4.0
 
 
+def test_a_probe_pc_that_drops_every_third_frame_still_gets_them_numbered() -> None:
+    rng = np.random.default_rng(9)
+    lost = [i for i in range(3000) if rng.random() < 0.3]            # what a busy PC drops (the simulated rig's)
+    acquired, stamps = _stream(3000, 0.005, seed=9, drop=range(0))
+    keep = np.setdiff1d(np.arange(3000), lost)
+    acquired, stamps = acquired[keep], stamps[keep]
+    clock = FrameClock(PERIOD_S)
+    out = [clock.add(int(s)) for s in stamps]
+    fitted = np.array([c.fitted for c in out])
+    err_ms = (np.array([c.steady_ns for c in out]) - acquired) / 1e6 - MEAN_LATENCY_S * 1e3
+    assert fitted.mean() > 0.95
+    assert np.mean(np.abs(err_ms[fitted]) > 12.0) < 0.005              # misnumbered by a period: rare
+    assert np.percentile(np.abs(err_ms[fitted]), 99) < 5.0                # the probe's own: 13 ms
+    assert abs(sum(c.missed for c in out[1:]) - len(lost)) <= 0.01 * len(lost)
+
+
 def test_a_long_silence_starts_a_new_line() -> None:
     _, first = _stream(100, 0.002, seed=3)
     _, second = _stream(100, 0.002, seed=4)
