@@ -25,12 +25,13 @@ import bench
 
 NOT_BENCHES = frozenset({"common", "__main__"})
 
-ORDER = ("planner", "arcfit", "imaging", "ultrasound", "thickness", "sensors", "can", "rig", "control", "calibration",
-         "system", "fuzz")
+ORDER = ("planner", "arcfit", "frame_clock", "imaging", "ultrasound", "thickness", "sensors", "can", "rig", "control",
+         "calibration", "system", "fuzz")
 """Run order: quick in-process benches first, the ones that start whole rigs last."""
 
 SHORT_ARGS: dict[str, tuple[str, ...]] = {
     "arcfit": ("--quick",),
+    "frame_clock": ("--frames", "1000", "--seeds", "2"),
     "imaging": ("--frames", "5", "--repeats", "1", "--trials", "2"),
     "ultrasound": ("--frames", "50", "--stream-s", "2"),
     "thickness": ("--subjects", "40", "--frames", "2"),
