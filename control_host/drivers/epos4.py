@@ -78,6 +78,9 @@ from shared_schema.threads import Workers
 logger = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F
+FRAME_STAMP_MAX_AGE_S = 0.05
+"""A CAN frame's own timestamp (socketcan's kernel stamp, socketcand's) older than this when it is read, or
+newer than the read, is not on this host's clock (a gateway with its own): the read time is used."""
 """The node id under which the master produces its heartbeat (0x700 + id)."""
 SDO_TIMEOUT_S = 1.0
 NOTIFIER_CYCLE_S = 0.1
@@ -116,6 +119,22 @@ def _finite(value: float, what: str) -> float:
         raise SafetyLimitError(f"{what} must be a finite number, got {value}")
     return float(value)
 
+
+def frame_time_s(frame_epoch_s: float | None) -> float:
+    """When a received CAN frame was on the bus, on the monotonic clock (s).
+
+    The frame's own timestamp (epoch s) is taken where the bus put it — socketcan's kernel stamp at
+    reception, socketcand's as it read the bus — and is the drives' position time to within the bus's
+    transfer, whatever this host's reader thread was doing; the read time would add the reader's delay,
+    several ms on a loaded machine. A stamp that is not plausibly on this host's clock (missing, in the
+    future, or older than :data:`FRAME_STAMP_MAX_AGE_S`) gives the read time instead."""
+    now_mono, now_epoch = time.monotonic(), time.time()
+    if frame_epoch_s is None or not math.isfinite(frame_epoch_s):
+        return now_mono
+    age_s = now_epoch - frame_epoch_s
+    if not 0.0 <= age_s <= FRAME_STAMP_MAX_AGE_S:
+        return now_mono
+    return now_mono - age_s
 
 class Epos4Axis:
     """One EPOS4 drive on one joint. Joint units (mm or deg) in and out."""
@@ -255,7 +274,7 @@ class Epos4Axis:
             except ValueError:
                 self._mode_display = OpMode.NONE
             self._tpdo_count += 1
-            self._tpdo_s = time.monotonic()
+            self._tpdo_s = frame_time_s(getattr(pdo_map, "timestamp", None))
             self._cond.notify_all()
 
     def _on_heartbeat(self, state: int) -> None:

@@ -417,3 +417,25 @@ def test_positions_are_taken_at_one_instant_even_between_the_drives_tpdos(bus: E
         assert t_ref is not None and time.monotonic() - t_ref < 3 * period_s
     finally:
         emulator.set_silent("psi", False)
+
+
+@pytest.mark.timeout(60)
+def test_tpdos_read_late_keep_the_time_they_were_on_the_bus(bus: Epos4Bus, robot: Robot) -> None:
+    """The drives' positions are stamped with their frames' bus time, not with when this host's reader got
+    to them: TPDOs held back 40 ms (as a loaded machine holds a reader) and then read in a burst keep their
+    SYNC spacing and their age."""
+    period_s = robot.can.sync_period_ms / 1000.0
+    axis = bus.axis("theta")
+    _wait(lambda: axis.tpdo_time_s() is not None, what="a TPDO")
+    with axis._cond:                      # the driver's own lock: its TPDO callback waits behind it
+        held_from = time.monotonic()
+        time.sleep(0.040)
+    released = time.monotonic()
+    _wait(lambda: (axis.tpdo_time_s() or 0.0) > held_from + 0.02, what="the held TPDOs")
+    last = axis.tpdo_time_s()
+    assert last is not None
+    # the newest held frame was on the bus before the hold ended, not when the reader took it
+    assert last <= released + 0.002
+    prev = axis._prev_tpdo                 # (counts, time) of the TPDO before it, read in the same burst
+    assert prev is not None
+    assert last - prev[1] == pytest.approx(period_s, abs=0.004)
