@@ -49,14 +49,16 @@ AMBIGUOUS_PERIODS = 0.25
 stream's losses: where they are rare (:data:`RARE_LOSS`) it takes, of the two indices it lies between,
 the one nearest the last frame's next; where frames are often lost, the nearest."""
 RARE_LOSS = 0.05
-"""Below this share of lost frames over the line's frames, losses are rare (a probe PC keeping up; at 5 ms
-of scatter one frame in 700 is then misnumbered); above it (a busy probe PC dropping every third
-frame), preferring the next index would misnumber one in 80."""
+"""Below this share of lost frames over the line's frames, losses are rare (a probe PC keeping up;
+``bench.frame_clock``: 0.01 % of frames numbered a period off at 5 ms of scatter); above it (a busy probe
+PC dropping every third frame) preferring the next index numbered about 1 % wrong in drawn streams, the
+nearest 0.2 %."""
 OFF_LINE_PERIODS = 0.35
 """A frame this far from its index on the line (in frame periods) does not enter the fit."""
 RESTART_OFF_LINE = (5, 10)
-"""This many of the last frames off the line (5 of 10; by chance, with 5 ms of scatter at 30 frames/s,
-about once in 10⁶ frames): the rate or the clock changed, and a new line starts."""
+"""This many of the last frames off the line (5 of 10; by chance, with 5 ms of scatter at 30 frames/s, about
+2 % of frames are off it, so about once in 10⁶ frames, estimated): the rate or the clock changed, and a new
+line starts."""
 MAX_SCATTER_PERIODS = 0.2
 """Stamps that scatter about their line by more than this (robust SD, in periods: 6.7 ms at 30 frames/s) are
 too far apart to number: one frame in a hundred would be half a period off its line, and its index a guess. The
