@@ -88,7 +88,7 @@ class IgtlCounters:
     messages_sent: int        # IMAGE messages fully written to a client socket
     frames_skipped_slow: int  # frames not queued for a client whose queue was full
     frames_stalled: int       # frame slots not produced because of the ``igtl_stall`` fault
-    slots_skipped: int        # frame slots given up because the loop ran late
+    slots_skipped: int        # frame slots given up: the loop ran late, or the renderer was a buffer behind
     clients_connected: int    # now
     clients_total: int        # since start
     client_errors: int        # clients dropped on a send error or timeout
