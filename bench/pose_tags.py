@@ -27,7 +27,7 @@ from sarcoscan.scanning import execute_scan
 from shared_schema import messages as m
 from shared_schema.jsonl import read_jsonl
 from shared_schema.node import call
-from sim_devices.truth import read_truth, tag_errors
+from sim_devices.truth import read_truth, state_errors, tag_errors
 
 Z_MM = 105.4
 
@@ -58,11 +58,14 @@ def one_run(work: Path, variation: int | None, calibrate: bool) -> list[dict[str
                 raise RuntimeError("the scan gave no result")
             summary = summary_json(result.summary)
             frames = list(read_jsonl(Path(result.record_dir) / "frames.jsonl"))
-            e = tag_errors(read_truth(rig.truth_log_path), frames)
+            truth = read_truth(rig.truth_log_path)
+            e = tag_errors(truth, frames)
+            states = state_errors(truth, read_jsonl(Path(result.record_dir) / "control.jsonl"))
             row.update({"frames": e.n, "theta_p50_deg": e.p50_deg, "theta_p99_deg": e.p99_deg,
                         "theta_max_deg": e.max_deg, "lag_median_ms": e.lag_median_ms,
                         "acq_median_ms": e.acq_median_ms, "acq_p99_ms": e.acq_p99_ms,
-                        "state_p99_deg": e.state_p99_deg,
+                        "state_p99_deg": e.state_p99_deg, "states_own_p99_deg": states.p99_deg,
+                        "states_own_rms_deg": states.rms_deg,
                         "frames_missed": sum(int(f.get("frames_missed", 0)) for f in frames)})
             row["status"] = summary.get("status")
             out.append(row)
@@ -92,11 +95,11 @@ def main(argv: list[str] | None = None) -> int:
                              None if delay is None else round(delay * 1e3, 1), int(r.get("frames", 0)),
                              *(round(r[k], 3) if k in r else None
                                for k in ("theta_p50_deg", "theta_p99_deg", "theta_max_deg", "lag_median_ms",
-                                         "acq_median_ms", "acq_p99_ms", "state_p99_deg")),
+                                         "acq_median_ms", "acq_p99_ms", "state_p99_deg", "states_own_p99_deg")),
                              r.get("frames_missed")])
     report("pose_tags", ["run", "tags", "drawn delay ms", "calibrated delay ms", "frames", "θ p50°", "θ p99°",
                          "θ max°", "lag median ms", "frame time median ms", "|frame time| p99 ms",
-                         "state θ p99°", "frames missed"], rows,
+                         "state θ p99°", "states at their stamps p99°", "frames missed"], rows,
            {"variation": args.variation, "results": results,
             "notes": "tag = ControlState (encoders) interpolated at the frame's stamp less the calibrated delay; "
                      "truth = the frame's own truth line (acquisition); θ encoder zero taken off"})

@@ -185,6 +185,37 @@ def tag_errors(truth: Truth, frames: Iterable[Mapping[str, Any]], phase: str = "
                      state_p99_deg=float(np.percentile(state, 99)) if state else math.nan)
 
 
+@dataclass(frozen=True)
+class StateErrors:
+    """How far the control states' measured θ lies from the world's θ at their own stamps: RMS and p99 of
+    |error| (deg) over ``n`` states of a phase, and the shift of the world's time (ms) that fits best."""
+
+    n: int
+    rms_deg: float
+    p99_deg: float
+    best_shift_ms: float
+
+
+def state_errors(truth: Truth, states: Iterable[Mapping[str, Any]], phase: str = "sweep") -> StateErrors:
+    """The control states' own θ error (control.jsonl lines of ``phase``): each state's measured θ, the
+    encoder's drawn zero taken off, against the world's θ at the state's stamp — the drives' positions
+    and their stamps, without the interpolation between states a pose tag adds. ValueError if none."""
+    zero = float(truth.header.get("build", {}).get("encoder_zero_deg", {}).get("theta", 0.0))
+    t = np.array([s["t_s"] for s in truth.steps], dtype=np.float64)
+    theta = np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64)
+    picked = [(int(c["stamp_ns"]) / 1e9, float(c["measured"]["theta_deg"]) - zero) for c in states
+              if c.get("phase") == phase and c.get("measured")]
+    if not picked or len(t) < 2:
+        raise ValueError(f"no {phase} control state to judge")
+    at = np.array([p[0] for p in picked])
+    measured = np.array([p[1] for p in picked])
+    err = np.abs(measured - np.interp(at, t, theta))
+    shifts = np.arange(-10.0, 10.25, 0.5)
+    rms = [float(np.sqrt(np.mean((measured - np.interp(at + sh / 1e3, t, theta)) ** 2))) for sh in shifts]
+    return StateErrors(n=len(err), rms_deg=float(np.sqrt(np.mean(err ** 2))), p99_deg=float(np.percentile(err, 99)),
+                       best_shift_ms=float(shifts[int(np.argmin(rms))]))
+
+
 class TruthLog:
     """Appends truth records to a JSONL file from a background thread.
 

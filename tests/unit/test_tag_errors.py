@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim_devices.truth import Truth, tag_errors
+from sim_devices.truth import Truth, state_errors, tag_errors
 
 RATE_DEG_S = 25.0
 
@@ -47,3 +47,21 @@ def test_records_without_acquired_times_have_no_split() -> None:
 def test_nothing_joined_is_an_error() -> None:
     with pytest.raises(ValueError, match="no sweep frame"):
         tag_errors(_truth(3), [{"stamp_ns": 1, "phase": "sweep", "pose": {"theta_deg": 0.0}}])
+
+
+def test_the_control_states_own_error_and_the_shift_that_fits_them() -> None:
+    truth = _truth(1)
+    states = []
+    for i in range(100):
+        t_s = 100.5 + i * 0.02
+        late_s = 0.004                                    # the states' θ is 4 ms old at their stamps
+        wobble = 0.01 if i % 2 else -0.01
+        theta = 45.0 + RATE_DEG_S * (t_s - late_s - 100.0) + wobble + 0.2
+        states.append({"stamp_ns": round(t_s * 1e9), "phase": "sweep", "measured": {"theta_deg": theta}})
+    states.append({"stamp_ns": round(101.0 * 1e9), "phase": "approach", "measured": {"theta_deg": 0.0}})
+    e = state_errors(truth, states)
+    assert e.n == 100
+    assert e.best_shift_ms == pytest.approx(-4.0, abs=0.5)
+    assert e.p99_deg == pytest.approx(RATE_DEG_S * 0.004 + 0.01, abs=1e-3)
+    with pytest.raises(ValueError, match="no sweep control state"):
+        state_errors(truth, states[-1:])
