@@ -78,10 +78,10 @@ from shared_schema.threads import Workers
 logger = logging.getLogger(__name__)
 
 MASTER_NODE_ID = 0x7F
+"""The node id under which the master produces its heartbeat (0x700 + id)."""
 FRAME_STAMP_MAX_AGE_S = 0.05
 """A CAN frame's own timestamp (socketcan's kernel stamp, socketcand's) older than this when it is read, or
 newer than the read, is not on this host's clock (a gateway with its own): the read time is used."""
-"""The node id under which the master produces its heartbeat (0x700 + id)."""
 SDO_TIMEOUT_S = 1.0
 NOTIFIER_CYCLE_S = 0.1
 STATE_STEP_TIMEOUT_S = 2.0
@@ -135,6 +135,7 @@ def frame_time_s(frame_epoch_s: float | None) -> float:
     if not 0.0 <= age_s <= FRAME_STAMP_MAX_AGE_S:
         return now_mono
     return now_mono - age_s
+
 
 class Epos4Axis:
     """One EPOS4 drive on one joint. Joint units (mm or deg) in and out."""
