@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+import numpy.typing as npt
 
 from shared_schema.errors import ConfigError
 from shared_schema.jsonl import read_jsonl
@@ -144,15 +145,21 @@ class TagErrors:
     state_p99_deg: float = math.nan
 
 
+def _theta_track(truth: Truth) -> tuple[float, npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(the θ encoder's drawn zero deg, the steps' times s, the world's θ deg at them) of a truth log."""
+    zero = float(truth.header.get("build", {}).get("encoder_zero_deg", {}).get("theta", 0.0))
+    t = np.array([s["t_s"] for s in truth.steps], dtype=np.float64)
+    theta = np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64)
+    return zero, t, theta
+
+
 def tag_errors(truth: Truth, frames: Iterable[Mapping[str, Any]], phase: str = "sweep") -> TagErrors:
     """θ tag error of a record's ``frames`` (frames.jsonl lines of ``phase``, with a pose) against the frame
     truth lines they join by their IMAGE stamp (``t_s``: the acquisition). The θ encoder's drawn zero (header
     ``build.encoder_zero_deg``) is taken off: a constant offset, not a tagging error. ValueError if none joins."""
-    zero = float(truth.header.get("build", {}).get("encoder_zero_deg", {}).get("theta", 0.0))
+    zero, t, theta = _theta_track(truth)
     by_stamp = {int(f["stamp_ns"]): f for f in truth.frames}
-    t = np.array([s["t_s"] for s in truth.steps], dtype=np.float64)
-    rate = np.gradient(np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64), t)
-    theta = np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64)
+    rate = np.gradient(theta, t)
     err: list[float] = []
     lag: list[float] = []
     acq_ms: list[float] = []
@@ -200,9 +207,7 @@ def state_errors(truth: Truth, states: Iterable[Mapping[str, Any]], phase: str =
     """The control states' own θ error (control.jsonl lines of ``phase``): each state's measured θ, the
     encoder's drawn zero taken off, against the world's θ at the state's stamp — the drives' positions
     and their stamps, without the interpolation between states a pose tag adds. ValueError if none."""
-    zero = float(truth.header.get("build", {}).get("encoder_zero_deg", {}).get("theta", 0.0))
-    t = np.array([s["t_s"] for s in truth.steps], dtype=np.float64)
-    theta = np.array([s["theta_deg"] for s in truth.steps], dtype=np.float64)
+    zero, t, theta = _theta_track(truth)
     picked = [(int(c["stamp_ns"]) / 1e9, float(c["measured"]["theta_deg"]) - zero) for c in states
               if c.get("phase") == phase and c.get("measured")]
     if not picked or len(t) < 2:
