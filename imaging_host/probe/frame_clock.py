@@ -108,14 +108,6 @@ class FrameClock:
         """The fitted frame period (s), or None while no line is fitted."""
         return None if self._line is None else self._line[1]
 
-    def reset(self) -> None:
-        """Forget the stream (a new connection)."""
-        self._index.clear()
-        self._offset_s.clear()
-        self._off_line.clear()
-        self._last_ns = None
-        self._line = None
-
     def add(self, stamp_ns: int) -> ClockedStamp:
         """The next frame, stamped ``stamp_ns`` (Unix ns) by the probe: its steady stamp and the frames
         missed before it."""
@@ -168,7 +160,11 @@ class FrameClock:
         return max(0.0, 1.0 - len(self._index) / span)
 
     def _restart(self, stamp_ns: int) -> None:
-        self.reset()
+        """Start a new line at the frame stamped ``stamp_ns``, index 0, forgetting the last one."""
+        self._index.clear()
+        self._offset_s.clear()
+        self._off_line.clear()
+        self._line = None
         self._base_ns = stamp_ns
         self._last_ns = stamp_ns
         self._last_k = 0
