@@ -172,10 +172,7 @@ class FrameClock:
         self._offset_s.append(0.0)
 
     def _nominal_missed(self, gap_ns: int) -> int:
-        period_ns = self._nominal_s * _NS_PER_S
-        if gap_ns <= MISSED_GAP_PERIODS * period_ns:
-            return 0
-        return max(1, round(gap_ns / period_ns) - 1)
+        return _lost_in_gap(gap_ns / _NS_PER_S, self._nominal_s, MISSED_GAP_PERIODS)
 
     def _warmup_missed(self, offset_s: float) -> int:
         """Frames lost before a frame at ``offset_s`` while no line is fitted: from the gap against the
@@ -185,9 +182,7 @@ class FrameClock:
         if len(self._offset_s) >= 7:     # the median of fewer gaps is too easily one scattered gap
             typical_s = _median_period(np.fromiter(self._index, dtype=np.float64),
                                        np.fromiter(self._offset_s, dtype=np.float64))[0]
-        if gap_s <= WARMUP_MISSED_GAPS * typical_s:
-            return 0
-        return max(1, round(gap_s / typical_s) - 1)
+        return _lost_in_gap(gap_s, typical_s, WARMUP_MISSED_GAPS)
 
     def _refit(self) -> None:
         self._line = None
@@ -205,6 +200,14 @@ class FrameClock:
         if 0.5 * self._nominal_s < period < 2.0 * self._nominal_s and abs(period - per_frame) <= allowed:
             self._line = (float(a), float(period))
             self._scatter_s = scatter
+
+
+def _lost_in_gap(gap_s: float, period_s: float, above_periods: float) -> int:
+    """Frames lost in a gap of ``gap_s`` (s) between two frames ``period_s`` (s) apart: none up to
+    ``above_periods`` periods, else the whole periods in it less one, at least one."""
+    if gap_s <= above_periods * period_s:
+        return 0
+    return max(1, round(gap_s / period_s) - 1)
 
 
 def _median_period(k: np.ndarray, y: np.ndarray) -> tuple[float, float]:
