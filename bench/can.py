@@ -2,8 +2,9 @@
 
 The emulator runs in its own process (as the rig does), so the numbers include two processes,
 TCP on loopback and python-can's socketcand interface. Measures: SDO expedited upload round
-trip, profile-position move time against the ideal trapezoid, and under SYNC (10 ms) the
-interval between TPDOs and the CSP tracking error on a 25 °/s θ ramp.
+trip, profile-position move time against the ideal trapezoid, and, with one CSP set-point and its SYNC
+a cycle (the control loop's default period), the interval between TPDOs and the CSP tracking error on
+a 25 °/s θ ramp.
 
     python -m bench.can [--samples 500] [--seconds 5]
 """
@@ -24,6 +25,7 @@ from typing import Any
 import can
 
 from bench.common import report
+from control_host.config import ControlConfig
 from control_host.drivers.epos4 import Epos4Bus
 from shared_schema.devices.cia402 import SYNC_COB_ID, Obj, tpdo_cob_id
 from shared_schema.endpoints import CanEndpoint
@@ -95,7 +97,8 @@ def _start_emulator() -> tuple[subprocess.Popen[str], CanEndpoint]:
 def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> list[list[Any]]:
     """Run every measurement; rows of (measurement, n, p50, p99, max, unit)."""
     rows: list[list[Any]] = []
-    bus = Epos4Bus.from_endpoint(robot, endpoint)
+    cycle_s = ControlConfig().period_s
+    bus = Epos4Bus.from_endpoint(robot, endpoint, cycle_s)
     bus.connect()
     try:
         bus.enable_all()
@@ -126,19 +129,21 @@ def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> 
         speed = 25.0
         errors = []
         t0 = time.perf_counter()
+        next_s = t0
         while (elapsed := time.perf_counter() - t0) < seconds:
-            # a triangle wave of ±(speed·seconds/4) about the start, inside the limits
+            # a triangle wave of ±(speed·seconds/4) about the start, inside the limits, as the loop sends it
             phase = (elapsed * speed) % 40.0
-            sent = theta.set_target(start + (phase if phase < 20.0 else 40.0 - phase))
+            sent = bus.set_targets({"theta": start + (phase if phase < 20.0 else 40.0 - phase)})["theta"]
             errors.append(abs(theta.position() - sent))
-            time.sleep(0.005)
+            next_s += cycle_s
+            time.sleep(max(0.0, next_s - time.perf_counter()))
         sniffer.close()
         latency = sniffer.sync_to_tpdo_ms(theta.spec.node_id)
         rows.append(["SYNC -> TPDO1 at the server (drive latency)", len(latency), _pct(latency, 0.5),
                      _pct(latency, 0.99), max(latency), "ms"])
         intervals = [(b - a) * 1e3 for a, b in itertools.pairwise(arrivals)]
-        rows.append(["TPDO interval under SYNC 10 ms", len(intervals), _pct(intervals, 0.5),
-                     _pct(intervals, 0.99), max(intervals), "ms"])
+        rows.append([f"TPDO interval, a set-point and SYNC every {cycle_s * 1e3:g} ms", len(intervals),
+                     _pct(intervals, 0.5), _pct(intervals, 0.99), max(intervals), "ms"])
         rows.append(["CSP tracking error, 25 deg/s ramp", len(errors), _pct(errors, 0.5), _pct(errors, 0.99),
                      max(errors), "deg"])
         rows.append(["CSP tracking error mean", len(errors), statistics.fmean(errors), "", "", "deg"])
@@ -169,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             proc.kill()
     report("can", ["measurement", "n", "p50", "p99", "max", "unit"], rows,
            extra={"transport": "socketcand over loopback TCP, emulator in a subprocess",
-                  "sync_period_ms": robot.can.sync_period_ms,
+                  "cycle_ms": ControlConfig().period_s * 1e3,
                   "heartbeat_consumer_ms": robot.can.heartbeat_consumer_ms})
     return 0
 

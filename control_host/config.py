@@ -77,7 +77,7 @@ class ControlConfig:
     heartbeat_timeout_s: Positive = 0.400       # 4 drive heartbeat periods of 100 ms (robot.toml [can])
     imaging_lost_abort: bool = True
     retract_timeout_s: Positive = 6.0           # longest safety retract before a quick stop
-    # a drive's position (TPDO) older than this is lost: 25 SYNC periods, long enough for the
+    # a drive's position (TPDO) older than this is lost: 12 bus cycles at 50 Hz, long enough for the
     # scheduling stalls of a loaded PC (as the 400 ms heartbeat timeout), short against the retract
     tpdo_stale_s: Positive = 0.250
 

@@ -85,7 +85,7 @@ class HardwareRig:
         self.robot = robot
         self._closed = False
         self._lock = threading.Lock()
-        self.bus = Epos4Bus(robot, config.can.bus_kwargs())
+        self.bus = Epos4Bus(robot, config.can.bus_kwargs(), config.control.period_s)  # the bus cycle is the loop's
         self.netft: NetFtDriver | None = None
         self.ahrs: AhrsDriver | None = None
         self._stop_generation = 0

@@ -135,7 +135,6 @@ class CanSpec:
     """CAN bus timing shared by the master and the drives."""
 
     bitrate: PositiveInt
-    sync_period_ms: Positive
     heartbeat_producer_ms: NonNegativeInt   # 0: off (CiA 301)
     master_heartbeat_ms: NonNegativeInt
     heartbeat_consumer_ms: NonNegativeInt

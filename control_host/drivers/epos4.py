@@ -9,9 +9,11 @@ One :class:`Epos4Bus` owns the ``canopen.Network`` (any python-can interface: ``
 
 (the mode is written by SDO: a second RPDO carrying the controlword would send a stale copy of
 it — docs/library-notes.md §3), writes the rig's values from the robot description (limits, ramps,
-periods: :data:`shared_schema.devices.epos4.RIG_OBJECTS`), the drives' heartbeat producer (0x1017) and consumer of
-the master's heartbeat (0x1016), starts the master heartbeat and the SYNC producer, and puts the
-drives in OPERATIONAL. Positions on the wire are increments; the API speaks joint units (mm, deg).
+heartbeat: :data:`shared_schema.devices.epos4.RIG_OBJECTS`), the bus cycle (SYNC and CSP interpolation
+periods, the control loop's period: :data:`~shared_schema.devices.epos4.CYCLE_OBJECTS`), the drives' heartbeat
+producer (0x1017) and consumer of the master's heartbeat (0x1016), starts the master heartbeat and the
+SYNC producer, and puts the drives in OPERATIONAL. Positions on the wire are increments; the API speaks
+joint units (mm, deg).
 
 Master liveness: the master heartbeat is not a free-running periodic sender. A watchdog thread
 (:class:`MasterHeartbeat`) sends it only while the code driving the rig feeds it — every read of
@@ -24,8 +26,9 @@ A quick stop is confirmed from the statusword; a drive that does not confirm it 
 the robot description says it can be held (``holds_without_power``): powered off if it holds
 without power, else halted and held powered — never unpowered so that gravity moves it.
 
-The control loop calls :meth:`Epos4Axis.set_target` for every axis each cycle; it only packs one
-RPDO and never waits for the bus. Blocking calls (enable, ``move_to``) wait on TPDOs with timeouts.
+The control loop calls :meth:`Epos4Bus.set_targets` each cycle; it packs one RPDO an axis and then the
+SYNC that latches them (:mod:`control_host.drivers.canopen_sync`), and never waits for the bus. Blocking
+calls (enable, ``move_to``) wait on TPDOs with timeouts.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ import canopen
 from canopen import SdoAbortedError, SdoCommunicationError
 from canopen.emcy import EmcyError
 
+from control_host.drivers.canopen_sync import SyncProducer
 from control_host.drivers.cia402 import emcy_text
 from control_host.loop_timer import READER_PRIORITY_OFFSET, realtime_thread
 from shared_schema.devices.cia402 import (
@@ -63,7 +67,7 @@ from shared_schema.devices.cia402 import (
     rpdo_cob_id,
     tpdo_cob_id,
 )
-from shared_schema.devices.epos4 import rig_defaults, rig_od, velocity_rpm
+from shared_schema.devices.epos4 import cycle_values, rig_defaults, rig_od, velocity_rpm
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.errors import (
     DeviceConnectionError,
@@ -193,11 +197,11 @@ class Epos4Axis:
                          "serial_number": int(self._sdo_read(Obj.IDENTITY, IDENTITY_SERIAL_SUB))}
         return self.identity
 
-    def configure(self, consumer_ms: int) -> None:
+    def configure(self, consumer_ms: int, cycle_s: float) -> None:
         """In PRE-OPERATIONAL: map RPDO1/TPDO1, download the rig's values (limits, profile ramps,
-        SYNC and CSP interpolation periods, heartbeat producer time — the defaults of
-        :data:`~shared_schema.devices.epos4.RIG_OBJECTS` in this axis's dictionary, in that order) and make the
-        drive watch the master's heartbeat with ``consumer_ms`` (ms), all by SDO."""
+        heartbeat producer time — the defaults of :data:`~shared_schema.devices.epos4.RIG_OBJECTS` in this
+        axis's dictionary, in that order), then the bus cycle ``cycle_s`` (s) as SYNC and CSP interpolation
+        periods, and make the drive watch the master's heartbeat with ``consumer_ms`` (ms), all by SDO."""
         node = self.node
         for n in range(1, N_PDO + 1):
             rpdo = node.rpdo[n]
@@ -225,6 +229,8 @@ class Epos4Axis:
         for (index, subindex), value in rig.items():
             self._sdo_write(index, value, subindex if subindex else None)
         self._profile_velocity_rpm = rig[Obj.PROFILE_VELOCITY, 0]
+        for (index, subindex), value in cycle_values(cycle_s).items():
+            self._sdo_write(index, value, subindex if subindex else None)
         self._sdo_write(Obj.HEARTBEAT_CONSUMER, (MASTER_NODE_ID << 16) | consumer_ms, 1)
         self._target_inc = self._sdo_read(Obj.POSITION_ACTUAL)
         self._position_inc = self._target_inc
@@ -626,16 +632,21 @@ class MasterHeartbeat:
 class Epos4Bus:
     """The CAN bus with the four EPOS4 drives, driven as a CANopen master."""
 
-    def __init__(self, robot: Robot, can_kwargs: Mapping[str, Any], joints: Iterable[str] = JOINT_NAMES,
-                 heartbeat_timeout_s: float | None = None) -> None:
+    def __init__(self, robot: Robot, can_kwargs: Mapping[str, Any], cycle_period_s: float,
+                 joints: Iterable[str] = JOINT_NAMES, heartbeat_timeout_s: float | None = None) -> None:
         """``can_kwargs`` go to ``can.Bus`` (interface, channel, bitrate, host, port, …);
+        ``cycle_period_s`` is the bus cycle (s): the control loop's period, the SYNC period and the
+        drives' CSP interpolation period (ConfigError if 0x60C2 cannot hold it);
         ``heartbeat_timeout_s`` is how long a drive may be silent before it counts as lost
         (default: six of its heartbeat periods, at least the drives' own consumer timeout)."""
+        cycle_values(cycle_period_s)  # refused here, not at connect, if the drives cannot take it
         self.robot = robot
         self.can_kwargs = dict(can_kwargs)
         self.can_kwargs.setdefault("bitrate", robot.can.bitrate)  # ignored by socketcand / virtual
         self.network = canopen.Network()
         self.network.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        self.cycle_period_s = cycle_period_s
+        self.sync = SyncProducer(self.network, cycle_period_s)
         self.axes: dict[str, Epos4Axis] = {name: Epos4Axis(self, robot.joint(name)) for name in joints}
         self.heartbeat_timeout_s = heartbeat_timeout_s if heartbeat_timeout_s is not None else max(
             HEARTBEAT_LOSS_FACTOR * robot.can.heartbeat_producer_ms, robot.can.heartbeat_consumer_ms) / 1000.0
@@ -644,11 +655,12 @@ class Epos4Bus:
         self._closed = False
 
     @classmethod
-    def from_endpoint(cls, robot: Robot, endpoint: CanEndpoint, heartbeat_timeout_s: float | None = None,
-                      **kwargs: Any) -> Epos4Bus:
-        """A bus for the rig's endpoints-file entry (``interface``, ``host``, ``port``, ``channel``);
-        ``kwargs`` are extra ``can.Bus`` arguments."""
-        return cls(robot, {**endpoint.bus_kwargs(), **kwargs}, heartbeat_timeout_s=heartbeat_timeout_s)
+    def from_endpoint(cls, robot: Robot, endpoint: CanEndpoint, cycle_period_s: float,
+                      heartbeat_timeout_s: float | None = None, **kwargs: Any) -> Epos4Bus:
+        """A bus for the rig's endpoints-file entry (``interface``, ``host``, ``port``, ``channel``) with a
+        cycle of ``cycle_period_s`` (s); ``kwargs`` are extra ``can.Bus`` arguments."""
+        return cls(robot, {**endpoint.bus_kwargs(), **kwargs}, cycle_period_s,
+                   heartbeat_timeout_s=heartbeat_timeout_s)
 
     def axis(self, joint: str) -> Epos4Axis:
         """The axis of ``joint``."""
@@ -686,8 +698,8 @@ class Epos4Bus:
             # The master's heartbeat runs before any drive is told to watch it.
             self.watchdog.start()
             for ax in self.axes.values():
-                ax.configure(can_spec.heartbeat_consumer_ms)
-            self.network.sync.start(can_spec.sync_period_ms / 1000.0)
+                ax.configure(can_spec.heartbeat_consumer_ms, self.cycle_period_s)
+            self.sync.start()
             for ax in self.axes.values():
                 ax.node.nmt.state = "OPERATIONAL"
             for ax in self.axes.values():
@@ -739,7 +751,7 @@ class Epos4Bus:
         known = [t for t in times.values() if t is not None]
         if not known:
             return {name: ax.position() for name, ax in self.axes.items()}, None
-        window_s = 1.5 * self.robot.can.sync_period_ms / 1000.0
+        window_s = 1.5 * self.cycle_period_s
         newest = max(known)
         t_ref = min(t for t in known if t >= newest - window_s)
         return {name: ax.position_at(t_ref) for name, ax in self.axes.items()}, t_ref
@@ -753,12 +765,14 @@ class Epos4Bus:
         return self.axis(joint).heartbeat_age_s()
 
     def set_targets(self, targets: Mapping[str, float]) -> dict[str, float]:
-        """CSP: send a target to each named axis (non-blocking); returns what was sent.
+        """CSP: send a target to each named axis, then the SYNC that latches them all (non-blocking);
+        returns what was sent. One call a cycle: the drives move toward these targets for one cycle.
 
         Arms and feeds the master-heartbeat watchdog (a CSP set-point comes from the loop)."""
         self.watchdog.arm()
         self.watchdog.feed()
-        return {joint: self.axis(joint).set_target(value) for joint, value in targets.items()}
+        with self.sync.cycle():
+            return {joint: self.axis(joint).set_target(value) for joint, value in targets.items()}
 
     def quick_stop_all(self, confirm_s: float = QUICK_STOP_CONFIRM_S) -> None:
         """Quick-stop every drive, confirm it from the statusword within ``confirm_s`` (s), escalate.
@@ -829,7 +843,7 @@ class Epos4Bus:
                     ax.stop_watching_master()
                 except DeviceError as exc:
                     logger.warning("shutdown: %s", exc)
-        self.network.sync.stop()  # type: ignore[no-untyped-call]
+        self.sync.stop()
         self.watchdog.stop()
         try:
             self.network.disconnect()

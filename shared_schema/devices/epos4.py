@@ -4,9 +4,12 @@
 type, access right and a neutral default. :func:`load_od` reads it with ``canopen.import_od`` for
 one node id; :func:`rig_od` also writes the values that depend on the robot description
 (software position limits, velocity and acceleration limits converted from joint units through
-the gear ratio and encoder counts, heartbeat and SYNC periods) into the loaded dictionary. The
-driver downloads exactly those values by SDO at start-up (:data:`RIG_OBJECTS`); the emulator
-boots with them as a commissioned drive would. docs/protocols.md §3.
+the gear ratio and encoder counts, the heartbeat period) into the loaded dictionary. The driver
+downloads exactly those values by SDO at start-up (:data:`RIG_OBJECTS`); the emulator boots with
+them as a commissioned drive would. The bus cycle (SYNC and CSP interpolation periods,
+:data:`CYCLE_OBJECTS`) is not the robot's: it is the master's control period, which the driver
+writes after them (:func:`cycle_values`); a drive boots with the dictionary's defaults for it.
+docs/protocols.md §3.
 """
 
 from __future__ import annotations
@@ -34,13 +37,17 @@ RIG_OBJECTS: tuple[tuple[int, int], ...] = (
     (Obj.PROFILE_DECEL, 0),
     (Obj.QUICK_STOP_DECEL, 0),
     (Obj.HEARTBEAT_PRODUCER, 0),
-    (Obj.SYNC_PERIOD, 0),
-    (Obj.INTERPOLATION_PERIOD, 1),
-    (Obj.INTERPOLATION_PERIOD, 2),
 )
 """(index, sub-index) of every object whose value comes from the robot description, in the order
 the driver downloads them (limits first: the drive's own limit stops a bad command even if the
 master dies mid-configuration)."""
+CYCLE_OBJECTS: tuple[tuple[int, int], ...] = (
+    (Obj.SYNC_PERIOD, 0),
+    (Obj.INTERPOLATION_PERIOD, 1),
+    (Obj.INTERPOLATION_PERIOD, 2),
+)
+"""(index, sub-index) of the bus cycle's objects: the communication cycle period (0x1006) and the CSP
+interpolation period (0x60C2), both the master's SYNC period, written by the driver after :data:`RIG_OBJECTS`."""
 
 
 @functools.cache
@@ -91,10 +98,6 @@ def rig_values(spec: JointSpec, can_spec: CanSpec) -> dict[tuple[int, int], int]
     Limits in increments; velocities in rpm, accelerations in rpm/s; the default profile
     velocity is half the joint's maximum; the quick-stop ramp brakes twice as hard as the profile.
     """
-    try:
-        interp_value, interp_index = interpolation_period(can_spec.sync_period_ms)
-    except ValueError as exc:
-        raise ConfigError(f"can.sync_period_ms: {exc}") from exc
     return {
         (Obj.SOFTWARE_LIMITS, 1): spec.to_counts(spec.min),
         (Obj.SOFTWARE_LIMITS, 2): spec.to_counts(spec.max),
@@ -104,7 +107,21 @@ def rig_values(spec: JointSpec, can_spec: CanSpec) -> dict[tuple[int, int], int]
         (Obj.PROFILE_DECEL, 0): velocity_rpm(spec, spec.max_accel),
         (Obj.QUICK_STOP_DECEL, 0): velocity_rpm(spec, 2.0 * spec.max_accel),
         (Obj.HEARTBEAT_PRODUCER, 0): can_spec.heartbeat_producer_ms,
-        (Obj.SYNC_PERIOD, 0): round(can_spec.sync_period_ms * 1000.0),
+    }
+
+
+def cycle_values(cycle_s: float) -> dict[tuple[int, int], int]:
+    """The value of each of :data:`CYCLE_OBJECTS` for a bus cycle of ``cycle_s`` (s): 0x1006 in µs, 0x60C2
+    as value × 10^index s. In CSP a drive reaches each target within one interpolation period after the
+    SYNC that latches it; with the period equal to the master's cycle it moves all the cycle long rather
+    than in bursts. ConfigError if 0x60C2 cannot hold the period."""
+    period_ms = cycle_s * 1000.0
+    try:
+        interp_value, interp_index = interpolation_period(period_ms)
+    except ValueError as exc:
+        raise ConfigError(f"the bus cycle: {exc}") from exc
+    return {
+        (Obj.SYNC_PERIOD, 0): round(period_ms * 1000.0),
         (Obj.INTERPOLATION_PERIOD, 1): interp_value,
         (Obj.INTERPOLATION_PERIOD, 2): interp_index,
     }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import signal
@@ -16,9 +17,10 @@ from dataclasses import replace
 import can
 import pytest
 
+from control_host.config import ControlConfig
 from control_host.drivers.cia402 import emcy_text
 from control_host.drivers.epos4 import Epos4Bus
-from shared_schema.devices.cia402 import DriveState, EmcyCode, OpMode
+from shared_schema.devices.cia402 import SYNC_COB_ID, DriveState, EmcyCode, OpMode, rpdo_cob_id
 from shared_schema.endpoints import CanEndpoint
 from shared_schema.errors import DeviceError, DeviceTimeoutError, DriveFaultError, SafetyLimitError
 from shared_schema.robot import JOINT_NAMES, Robot, load_robot
@@ -26,6 +28,7 @@ from sim_devices.emulators.epos4 import DriveBusEmulator, State
 from sim_devices.emulators.socketcand import BusHub, SocketcandServer
 
 HEARTBEAT_TIMEOUT_S = 1.0  # generous: the test machine is shared and loaded
+CYCLE_S = ControlConfig().period_s  # the bus cycle the control host runs: its loop period
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +40,7 @@ def robot() -> Robot:
 
 @pytest.fixture
 def bus(emulator: DriveBusEmulator, robot: Robot) -> Iterator[Epos4Bus]:
-    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), CYCLE_S, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
     try:
         drives.connect()
         drives.enable_all()
@@ -89,9 +92,12 @@ def test_all_four_enabled_at_home(bus: Epos4Bus, emulator: DriveBusEmulator, rob
     assert bus.faults() == []
     # the driver asked every drive to watch the master's heartbeat
     assert all(d.heartbeat.producer == 0x7F for d in emulator.drives.values())
-    # and gave them the CSP interpolation period (0x60C2) = the SYNC period
+    # and gave them its cycle, the loop's period, as SYNC period (0x1006, µs) and CSP interpolation period
+    # (0x60C2): the emulated drives boot with the dictionary's 0 and 1 ms
     assert all(d.node.get_data(0x60C2, 1)[0] * 10.0 ** int.from_bytes(d.node.get_data(0x60C2, 2), "little",
-                                                                       signed=True) == pytest.approx(0.01)
+                                                                       signed=True) == pytest.approx(CYCLE_S)
+               for d in emulator.drives.values())
+    assert all(int.from_bytes(d.node.get_data(0x1006, 0), "little") == round(CYCLE_S * 1e6)
                for d in emulator.drives.values())
 
 
@@ -160,6 +166,57 @@ def test_csp_tracks_a_ramp(bus: Epos4Bus, robot: Robot) -> None:
 
 
 @pytest.mark.timeout(60)
+def test_one_set_point_a_sync_keeps_the_joint_moving_all_the_cycle(bus: Epos4Bus, emulator: DriveBusEmulator,
+                                                                  robot: Robot, wire: list[can.Message]) -> None:
+    """Each cycle's set-points go out with the SYNC that latches them, and the drives interpolate over the
+    cycle: a joint ramped at the sweep's 25 °/s moves all the time. With a SYNC at half the loop's period the
+    same ramp moved in bursts, stopped half of each cycle (docs/control.md)."""
+    spec = robot.joint("theta")
+    theta = bus.axis("theta")
+    theta.enter_csp()
+    start, speed_deg_s = theta.position(), 25.0
+    samples: list[tuple[float, float]] = []
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            samples.append((time.monotonic(), emulator.motor_positions()["theta"]))
+            time.sleep(0.004)
+
+    sampler = threading.Thread(target=sample, name="test-theta-sampler", daemon=True)
+    _wait(lambda: len(wire) > 0, what="the wire's listener to hear the bus")
+    loop_before, free_before = bus.sync.sent_by_loop, bus.sync.sent_free
+    first_frame = len(wire)
+    sampler.start()
+    t0 = next_s = time.monotonic()
+    cycles = 0
+    try:
+        while (now := time.monotonic() - t0) < 1.2:
+            bus.set_targets({"theta": min(spec.max, start + speed_deg_s * now)})
+            cycles += 1
+            next_s += CYCLE_S
+            time.sleep(max(0.0, next_s - time.monotonic()))
+    finally:
+        stop.set()
+        sampler.join(2.0)
+    assert bus.sync.sent_by_loop - loop_before == cycles
+    # the producer's own SYNC only after a cycle 1.5 periods late: rare even on a loaded machine
+    assert bus.sync.sent_free - free_before <= max(3, cycles // 10)
+    time.sleep(0.1)     # the wire's listener catches up
+    # on the wire no θ set-point is followed by another before a SYNC latched it
+    ids = [m.arbitration_id for m in wire[first_frame:]
+           if m.arbitration_id in (SYNC_COB_ID, rpdo_cob_id(1, spec.node_id))]
+    assert ids.count(rpdo_cob_id(1, spec.node_id)) >= cycles - 1
+    assert all(not (a == b == rpdo_cob_id(1, spec.node_id)) for a, b in itertools.pairwise(ids))
+    # the joint moves between every two samples of the steady ramp (4 ms apart: two of the drive's steps)
+    steady = [(t, p) for t, p in samples if t0 + 0.2 < t < t0 + 1.1]
+    rates = [(p2 - p1) / (t2 - t1) for (t1, p1), (t2, p2) in itertools.pairwise(steady) if t2 - t1 > 0.003]
+    stopped = sum(rate < 0.3 * speed_deg_s for rate in rates) / len(rates)
+    assert len(rates) > 50
+    assert stopped < 0.15, f"θ stood still in {stopped:.0%} of the 4 ms windows"
+
+
+@pytest.mark.timeout(60)
 def test_drive_fault_becomes_drive_fault_error(bus: Epos4Bus, emulator: DriveBusEmulator) -> None:
     emulator.inject_drive_fault("r", 0x8611)
     _wait(lambda: any(f.code == EmcyCode.FOLLOWING_ERROR for f in bus.faults()), what="EMCY")
@@ -192,7 +249,7 @@ def test_heartbeat_loss_detected_both_ways(bus: Epos4Bus, emulator: DriveBusEmul
 
 @pytest.mark.timeout(60)
 def test_shutdown_twice_leaves_drives_disabled(emulator: DriveBusEmulator, robot: Robot) -> None:
-    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), CYCLE_S, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
     drives.connect()
     drives.enable_all()
     drives.axis("z").move_to(10.0)
@@ -212,7 +269,7 @@ def test_no_drive_on_the_bus_is_a_clear_timeout(robot: Robot) -> None:
     server.start()
     try:
         drives = Epos4Bus(robot, {"interface": "socketcand", "host": "127.0.0.1", "port": server.port,
-                                  "channel": "can0"}, joints=("theta",))
+                                  "channel": "can0"}, CYCLE_S, joints=("theta",))
         with pytest.raises(DeviceTimeoutError, match="theta drive"):
             drives.connect()
         drives.shutdown()
@@ -235,7 +292,7 @@ def test_driver_against_the_emulator_in_its_own_process(robot: Robot) -> None:
         assert proc.stdout is not None
         endpoint = CanEndpoint(**json.loads(proc.stdout.readline()))
         assert endpoint.interface == "socketcand" and endpoint.node_ids == {"z": 1, "theta": 2, "r": 3, "psi": 4}
-        drives = Epos4Bus.from_endpoint(robot, endpoint, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+        drives = Epos4Bus.from_endpoint(robot, endpoint, CYCLE_S, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
         try:
             drives.connect()
             drives.enable_all()
@@ -270,7 +327,7 @@ def test_driver_frames_match_the_specifications(emulator: DriveBusEmulator, wire
     # The bytes the driver puts on the wire, typed from the specifications (docs/protocols.md §3),
     # not from the project's own vocabulary.
     time.sleep(0.1)  # the listener is connected before the master starts
-    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
+    drives = Epos4Bus.from_endpoint(robot, emulator.endpoint(), CYCLE_S, heartbeat_timeout_s=HEARTBEAT_TIMEOUT_S)
     try:
         drives.connect()
         drives.enable_all()
@@ -391,7 +448,7 @@ def test_positions_are_taken_at_one_instant_even_between_the_drives_tpdos(bus: E
     """Read while θ ramps: the instant is the oldest of the drives' last TPDOs (within 1.5 SYNC periods
     of the newest), and θ is the value its encoder had then — between its last two TPDOs, never beyond.
     A silent drive does not hold the others' instant back."""
-    period_s = robot.can.sync_period_ms / 1000.0
+    period_s = bus.cycle_period_s
     bus.axis("theta").enter_csp()
     start = robot.joint("theta").home
     t0 = time.monotonic()
@@ -422,16 +479,16 @@ def test_positions_are_taken_at_one_instant_even_between_the_drives_tpdos(bus: E
 @pytest.mark.timeout(60)
 def test_tpdos_read_late_keep_the_time_they_were_on_the_bus(bus: Epos4Bus, robot: Robot) -> None:
     """The drives' positions are stamped with their frames' bus time, not with when this host's reader got
-    to them: TPDOs held back 40 ms (as a loaded machine holds a reader) and then read in a burst keep their
-    SYNC spacing and their age."""
-    period_s = robot.can.sync_period_ms / 1000.0
+    to them: TPDOs held back two and a half cycles (as a loaded machine holds a reader) and then read in a
+    burst keep their SYNC spacing and their age."""
+    period_s = bus.cycle_period_s
     axis = bus.axis("theta")
     _wait(lambda: axis.tpdo_time_s() is not None, what="a TPDO")
     with axis._cond:                      # the driver's own lock: its TPDO callback waits behind it
         held_from = time.monotonic()
-        time.sleep(0.040)
+        time.sleep(2.5 * period_s)
     released = time.monotonic()
-    _wait(lambda: (axis.tpdo_time_s() or 0.0) > held_from + 0.02, what="the held TPDOs")
+    _wait(lambda: (axis.tpdo_time_s() or 0.0) > held_from + period_s, what="the held TPDOs")
     last = axis.tpdo_time_s()
     assert last is not None
     # the newest held frame was on the bus before the hold ended, not when the reader took it
