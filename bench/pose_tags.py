@@ -66,6 +66,7 @@ def one_run(work: Path, variation: int | None, calibrate: bool) -> list[dict[str
                         "acq_median_ms": e.acq_median_ms, "acq_p99_ms": e.acq_p99_ms,
                         "state_p99_deg": e.state_p99_deg, "states_own_p99_deg": states.p99_deg,
                         "states_own_rms_deg": states.rms_deg,
+                        "theta_rate_deg_s": [states.rate_p1_deg_s, states.rate_p50_deg_s, states.rate_p99_deg_s],
                         "frames_missed": sum(int(f.get("frames_missed", 0)) for f in frames)})
             row["status"] = summary.get("status")
             out.append(row)
@@ -96,10 +97,12 @@ def main(argv: list[str] | None = None) -> int:
                              *(round(r[k], 3) if k in r else None
                                for k in ("theta_p50_deg", "theta_p99_deg", "theta_max_deg", "lag_median_ms",
                                          "acq_median_ms", "acq_p99_ms", "state_p99_deg", "states_own_p99_deg")),
+                             "/".join(f"{v:.1f}" for v in r["theta_rate_deg_s"]) if "theta_rate_deg_s" in r else None,
                              r.get("frames_missed")])
     report("pose_tags", ["run", "tags", "drawn delay ms", "calibrated delay ms", "frames", "θ p50°", "θ p99°",
                          "θ max°", "lag median ms", "frame time median ms", "|frame time| p99 ms",
-                         "state θ p99°", "states at their stamps p99°", "frames missed"], rows,
+                         "state θ p99°", "states at their stamps p99°", "world θ rate p1/p50/p99 °/s",
+                         "frames missed"], rows,
            {"variation": args.variation, "results": results,
             "notes": "tag = ControlState (encoders) interpolated at the frame's stamp less the calibrated delay; "
                      "truth = the frame's own truth line (acquisition); θ encoder zero taken off"})

@@ -195,12 +195,18 @@ def tag_errors(truth: Truth, frames: Iterable[Mapping[str, Any]], phase: str = "
 @dataclass(frozen=True)
 class StateErrors:
     """How far the control states' measured θ lies from the world's θ at their own stamps: RMS and p99 of
-    |error| (deg) over ``n`` states of a phase, and the shift of the world's time (ms) that fits best."""
+    |error| (deg) over ``n`` states of a phase, and the shift of the world's time (ms) that fits best. Beside
+    it, how smoothly the world's θ moved in the middle 80 % of the phase: its |rate| at p1, p50 and p99
+    (deg/s, between the world's steps) — a joint moving in bursts shows a p1 near 0 and a p99 far above
+    the p50."""
 
     n: int
     rms_deg: float
     p99_deg: float
     best_shift_ms: float
+    rate_p1_deg_s: float = math.nan
+    rate_p50_deg_s: float = math.nan
+    rate_p99_deg_s: float = math.nan
 
 
 def state_errors(truth: Truth, states: Iterable[Mapping[str, Any]], phase: str = "sweep") -> StateErrors:
@@ -217,8 +223,15 @@ def state_errors(truth: Truth, states: Iterable[Mapping[str, Any]], phase: str =
     err = np.abs(measured - np.interp(at, t, theta))
     shifts = np.arange(-10.0, 10.25, 0.5)
     rms = [float(np.sqrt(np.mean((measured - np.interp(at + sh / 1e3, t, theta)) ** 2))) for sh in shifts]
+    span = at.max() - at.min()
+    middle = (t >= at.min() + 0.1 * span) & (t <= at.max() - 0.1 * span)
+    tm, thm = t[middle], theta[middle]
+    moving = np.diff(tm) > 0.0
+    rates = np.abs(np.diff(thm)[moving] / np.diff(tm)[moving]) if len(tm) > 1 else np.array([])
+    pct = [float(np.percentile(rates, q)) for q in (1, 50, 99)] if len(rates) else [math.nan] * 3
     return StateErrors(n=len(err), rms_deg=float(np.sqrt(np.mean(err ** 2))), p99_deg=float(np.percentile(err, 99)),
-                       best_shift_ms=float(shifts[int(np.argmin(rms))]))
+                       best_shift_ms=float(shifts[int(np.argmin(rms))]), rate_p1_deg_s=pct[0], rate_p50_deg_s=pct[1],
+                       rate_p99_deg_s=pct[2])
 
 
 class TruthLog:

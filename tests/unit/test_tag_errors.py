@@ -65,3 +65,23 @@ def test_the_control_states_own_error_and_the_shift_that_fits_them() -> None:
     assert e.p99_deg == pytest.approx(RATE_DEG_S * 0.004 + 0.01, abs=1e-3)
     with pytest.raises(ValueError, match="no sweep control state"):
         state_errors(truth, states[-1:])
+
+
+def test_the_worlds_theta_rate_shows_a_joint_moving_in_bursts() -> None:
+    """A joint covering each 20 ms step in 10 ms and then standing has a p1 rate of 0 and a p99 of twice the
+    mean; a steady one has all three at the mean."""
+    def states(truth: Truth) -> list[dict[str, object]]:
+        return [{"stamp_ns": round((100.5 + i * 0.02) * 1e9), "phase": "sweep",
+                 "measured": {"theta_deg": 0.0}} for i in range(100)]
+    steady = _truth(1)
+    e = state_errors(steady, states(steady))
+    assert (e.rate_p1_deg_s, e.rate_p50_deg_s, e.rate_p99_deg_s) == pytest.approx((RATE_DEG_S,) * 3, rel=1e-6)
+    bursts = []
+    for i in range(1000):
+        t_s = i * 0.004
+        cycle, into = divmod(t_s, 0.02)
+        bursts.append({"t_s": 100.0 + t_s, "theta_deg": 45.0 + RATE_DEG_S * (cycle * 0.02 + 2.0 * min(into, 0.01))})
+    jerky = Truth(header={}, steps=bursts, frames=[])
+    e = state_errors(jerky, states(jerky))
+    assert e.rate_p1_deg_s == pytest.approx(0.0, abs=1e-6)
+    assert e.rate_p99_deg_s == pytest.approx(2.0 * RATE_DEG_S, rel=1e-6)
