@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 
 from control_host.config import ControlConfig
 from control_host.rig_io import Measurements
+from shared_schema.messages import JointPose
 
 STANDARD_GRAVITY_M_S2 = 9.80665
 
@@ -76,7 +77,9 @@ class Feedback:
 
     ``force_axial_n``: the raw axial F/T reading (N, pressing positive); ``force_comp_n``: the
     gravity-compensated radial force F_r (N); ``psi_ahrs_deg``: ψ from the AHRS, roll + 90° − θ
-    (deg); ``axis_deg``: the probe-axis angle used for compensation (deg).
+    (deg), with the encoders' θ at the AHRS sample's instant; ``axis_deg``: the probe-axis angle used for
+    compensation (deg); ``joints_at_ahrs``: the encoders at the AHRS sample's instant (what ψ_ahrs is
+    compared with: the cable offset).
     """
 
     force_axial_n: float | None
@@ -85,6 +88,7 @@ class Feedback:
     axis_deg: float | None
     ft_age_s: float
     ahrs_age_s: float
+    joints_at_ahrs: JointPose | None = None
 
 
 @dataclass(frozen=True)
@@ -118,11 +122,13 @@ class FeedbackModel:
         """F_r (N) and ψ_ahrs (deg) from one cycle's measurements; stale streams give None.
 
         The probe-axis angle for gravity is the AHRS's (the true frame tilt, after the ψ cable, less
-        its calibrated bias) when it is fresh, else the encoders' θ + ψ. A non-finite value counts as missing (never
-        raises, never yields NaN): the safety supervisor trips on the missing stream.
+        its calibrated bias) when it is fresh, else the encoders' θ + ψ at the F/T sample's instant. The
+        AHRS is set against the encoders at its own sample's instant (:meth:`Measurements.joints_at_age`).
+        A non-finite value counts as missing (never raises, never yields NaN): the safety supervisor trips
+        on the missing stream.
         """
-        joints = meas.joints
-        theta_deg = joints.theta_deg if joints is not None and math.isfinite(joints.theta_deg) else None
+        at_ahrs = meas.joints_at_age(meas.ahrs_age_s)
+        theta_deg = at_ahrs.theta_deg if at_ahrs is not None and math.isfinite(at_ahrs.theta_deg) else None
         psi_ahrs: float | None = None
         axis: float | None = None
         roll = meas.ahrs_roll_deg
@@ -130,6 +136,7 @@ class FeedbackModel:
             axis = roll - self.ahrs_roll_bias_deg + AHRS_LEVEL_OFFSET_DEG
             if theta_deg is not None:
                 psi_ahrs = axis - theta_deg
+        joints = meas.joints_at_age(meas.ft_age_s)
         if axis is None and joints is not None:
             encoder_axis = probe_axis_deg(joints.theta_deg, joints.psi_deg)
             axis = encoder_axis if math.isfinite(encoder_axis) else None
@@ -142,4 +149,4 @@ class FeedbackModel:
                 value = self.gravity.compensate(axial, axis)
                 comp = value if math.isfinite(value) else None
         return Feedback(force_axial_n=axial, force_comp_n=comp, psi_ahrs_deg=psi_ahrs, axis_deg=axis,
-                        ft_age_s=meas.ft_age_s, ahrs_age_s=meas.ahrs_age_s)
+                        ft_age_s=meas.ft_age_s, ahrs_age_s=meas.ahrs_age_s, joints_at_ahrs=at_ahrs)

@@ -120,6 +120,8 @@ class HardwareRig:
             joints=JointPose.from_joints(positions),
             positions_valid=True,
             joints_epoch_ns=joints_epoch_ns,
+            joints_rate=JointPose.from_joints(self.bus.velocities()),
+            joints_age_s=now_ns / 1e9 - sampled_s if sampled_s is not None else 0.0,
             ft=ft_sample.wrench if ft_sample else None,
             ft_age_s=(now_ns - ft_sample.recv_monotonic_ns) / 1e9 if ft_sample else NEVER_S,
             ahrs_roll_deg=ahrs_sample.roll_deg if ahrs_sample else None,

@@ -19,6 +19,9 @@ from shared_schema.errors import DeviceError, DeviceTimeoutError
 from shared_schema.messages import JointPose
 
 NEVER_S = math.inf
+MAX_JOINT_SHIFT_S = 0.05
+"""The joints are moved on at their rate to another stream's instant by at most this (s): 2.5 cycles at
+50 Hz, so a stalled drive's old rate never carries its position far."""
 """The age of a stream that never delivered anything, seconds."""
 
 
@@ -94,6 +97,22 @@ class Measurements:
     # when the positions were received (the drives' TPDOs, sampled at the SYNC before), Unix ns;
     # None: unknown (the cycle's own clock stands in). Pose tags are stamped with it.
     joints_epoch_ns: int | None = None
+    # how fast each joint moved between the drives' last two TPDOs (mm/s, deg/s); None: not known
+    joints_rate: JointPose | None = None
+    # the positions' instant, s before the read (as the ages of the other streams)
+    joints_age_s: float = 0.0
+
+    def joints_at_age(self, age_s: float) -> JointPose | None:
+        """The joint positions as they were ``age_s`` (s) before the read: moved on at ``joints_rate`` from
+        their own instant (by at most :data:`MAX_JOINT_SHIFT_S`), so another stream's sample (the AHRS's)
+        is compared with the encoders at its own time. The drives send their positions once a cycle, at
+        the SYNC after the loop's set-points, so at the read they are about a cycle old: at the sweep's
+        25 °/s, 0.5° of θ behind a fresh AHRS sample. ``joints`` as they are when the rate is not known."""
+        if self.joints is None or self.joints_rate is None or not math.isfinite(age_s):
+            return self.joints
+        shift_s = min(MAX_JOINT_SHIFT_S, max(-MAX_JOINT_SHIFT_S, self.joints_age_s - age_s))
+        rate = self.joints_rate.joints()
+        return JointPose.from_joints({j: v + rate[j] * shift_s for j, v in self.joints.joints().items()})
 
     def drive(self, joint: str) -> DriveHealth | None:
         """The health of ``joint``'s drive, or None if the rig did not report it."""

@@ -125,9 +125,10 @@ class ScanController(PhasedController):
     def _update_psi_offset(self, dt_s: float, meas: Measurements, fb: Feedback) -> None:
         # The AHRS sees the roll frame; the encoder sees the motor. Their difference is the cable
         # offset; comparing AHRS to encoder (not to the plan) keeps servo lag out of the estimate.
-        if fb.psi_ahrs_deg is None or meas.joints is None:
+        # Both at the AHRS sample's instant: the encoders' positions are about a cycle older than it.
+        if fb.psi_ahrs_deg is None or fb.joints_at_ahrs is None:
             return
-        err = fb.psi_ahrs_deg - meas.joints.psi_deg
+        err = fb.psi_ahrs_deg - fb.joints_at_ahrs.psi_deg
         gain = min(1.0, dt_s / self._cfg.psi_correction_time_constant_s)
         lim = self._cfg.psi_correction_limit_deg
         self._psi_off = clamp(self._psi_off + gain * (err - self._psi_off), -lim, lim)
@@ -274,9 +275,9 @@ class ScanController(PhasedController):
             if st.theta_first_deg is None:
                 st.theta_first_deg = meas.joints.theta_deg
             st.theta_last_deg = meas.joints.theta_deg
-            if fb.psi_ahrs_deg is not None and self._corr is not None:
-                # against the ψ the loop aims at there: the plan's, turned for the depth pressed
-                _, psi_aim = self._track.pressed(meas.joints.theta_deg, self._corr)
+            if fb.psi_ahrs_deg is not None and fb.joints_at_ahrs is not None and self._corr is not None:
+                # against the ψ the loop aims at there (θ at the AHRS sample): the plan's, turned for the depth pressed
+                _, psi_aim = self._track.pressed(fb.joints_at_ahrs.theta_deg, self._corr)
                 st.psi_error_deg.append(fb.psi_ahrs_deg - psi_aim)
 
     def _check_sweep_end(self, t_s: float, meas: Measurements) -> None:

@@ -341,6 +341,14 @@ class Epos4Axis:
         w = max(0.0, (t_s - t0) / (t_last - t0))
         return (p0 + w * (last - p0)) / self.spec.counts_per_unit
 
+    def velocity(self) -> float:
+        """How fast the joint moved between the last two TPDOs (mm/s or deg/s; 0 before two came)."""
+        with self._cond:
+            last, t_last, prev = self._position_inc, self._tpdo_s, self._prev_tpdo
+        if t_last is None or prev is None or t_last <= prev[1]:
+            return 0.0
+        return (last - prev[0]) / self.spec.counts_per_unit / (t_last - prev[1])
+
     def position_counts(self) -> int:
         """Position actual, increments, from the last TPDO."""
         with self._cond:
@@ -755,6 +763,10 @@ class Epos4Bus:
         newest = max(known)
         t_ref = min(t for t in known if t >= newest - window_s)
         return {name: ax.position_at(t_ref) for name, ax in self.axes.items()}, t_ref
+
+    def velocities(self) -> dict[str, float]:
+        """Every joint's speed between its last two TPDOs, mm/s or deg/s (:meth:`Epos4Axis.velocity`)."""
+        return {name: ax.velocity() for name, ax in self.axes.items()}
 
     def faults(self) -> list[DriveFaultError]:
         """Every active fault on the bus (EMCY, FAULT state, lost heartbeat)."""

@@ -190,16 +190,21 @@ def test_one_set_point_a_sync_keeps_the_joint_moving_all_the_cycle(bus: Epos4Bus
     sampler.start()
     t0 = next_s = time.monotonic()
     cycles = 0
+    rates: list[float] = []
     try:
         while (now := time.monotonic() - t0) < 1.2:
             bus.set_targets({"theta": min(spec.max, start + speed_deg_s * now)})
             cycles += 1
+            if now > 0.2:
+                rates.append(bus.velocities()["theta"])
             next_s += CYCLE_S
             time.sleep(max(0.0, next_s - time.monotonic()))
     finally:
         stop.set()
         sampler.join(2.0)
     assert bus.sync.sent_by_loop - loop_before == cycles
+    # the speed between the last two TPDOs (what moves the encoders on to another stream's instant)
+    assert sorted(rates)[len(rates) // 2] == pytest.approx(speed_deg_s, abs=2.0)
     # the producer's own SYNC only after a cycle 1.5 periods late: rare even on a loaded machine
     assert bus.sync.sent_free - free_before <= max(3, cycles // 10)
     time.sleep(0.1)     # the wire's listener catches up
@@ -210,9 +215,9 @@ def test_one_set_point_a_sync_keeps_the_joint_moving_all_the_cycle(bus: Epos4Bus
     assert all(not (a == b == rpdo_cob_id(1, spec.node_id)) for a, b in itertools.pairwise(ids))
     # the joint moves between every two samples of the steady ramp (4 ms apart: two of the drive's steps)
     steady = [(t, p) for t, p in samples if t0 + 0.2 < t < t0 + 1.1]
-    rates = [(p2 - p1) / (t2 - t1) for (t1, p1), (t2, p2) in itertools.pairwise(steady) if t2 - t1 > 0.003]
-    stopped = sum(rate < 0.3 * speed_deg_s for rate in rates) / len(rates)
-    assert len(rates) > 50
+    moving = [(p2 - p1) / (t2 - t1) for (t1, p1), (t2, p2) in itertools.pairwise(steady) if t2 - t1 > 0.003]
+    stopped = sum(rate < 0.3 * speed_deg_s for rate in moving) / len(moving)
+    assert len(moving) > 50
     assert stopped < 0.15, f"θ stood still in {stopped:.0%} of the 4 ms windows"
 
 

@@ -213,6 +213,22 @@ def test_feedback_takes_psi_from_the_ahrs_and_drops_stale_streams() -> None:
     assert tared.gravity == model.tared_at(85.0) and tared.ft_stale_s == feedback.ft_stale_s
 
 
+def test_the_ahrs_is_set_against_the_encoders_at_its_own_instant() -> None:
+    """The drives' positions are a cycle older than a fresh AHRS sample: θ moving at 25 °/s is moved on to
+    the AHRS's instant before ψ_ahrs = roll + 90° − θ, so a 20 ms age difference is no 0.5° error in ψ."""
+    rate = JointPose(z_mm=0.0, theta_deg=25.0, r_mm=-2.0, psi_deg=5.0)
+    meas = dataclasses.replace(_meas(0.001, 0.002), joints_rate=rate, joints_age_s=0.022)
+    fb = FeedbackModel.from_config(ControlConfig(), GravityModel(0.15)).derive(meas)
+    assert fb.joints_at_ahrs is not None
+    assert fb.joints_at_ahrs.joints() == pytest.approx({"z": 0.0, "theta": 80.5, "r": 39.96, "psi": 4.1})
+    assert fb.psi_ahrs_deg == pytest.approx(-5.0 + 90.0 - 80.5)
+    # no rate known: the encoders as they are; a stalled drive's rate carries them 50 ms at most
+    assert dataclasses.replace(meas, joints_rate=None).joints_at_age(0.002) == meas.joints
+    far = dataclasses.replace(meas, joints_age_s=0.5).joints_at_age(0.0)
+    assert far is not None
+    assert far.joints() == pytest.approx({"z": 0.0, "theta": 81.25, "r": 39.9, "psi": 4.25})
+
+
 def test_control_config_loads_a_control_table_and_validates(tmp_path: Path) -> None:
     path = tmp_path / "control.toml"
     path.write_text('[control]\nloop_rate_hz = 200\nforce_limit_n = 7.0\nhoming = "always"\n'
