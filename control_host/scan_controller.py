@@ -43,6 +43,9 @@ GAIN_SCALE_LIMITS = (1.0, 3.0)
 one they were tuned on: raised on softer tissue (2.5× at 0.27 N/mm, the softest of the paper's Table 2),
 never lowered. Lowered on stiff tissue they would follow a changing surface worse: on the unit-test plant
 at 0.9 N/mm, 0.77× gains gave a force SD of 0.031 N against 0.025 N with the tuned ones."""
+MAX_OBLIQUE_DEG = 60.0
+"""The depth carried along the sweep (:meth:`ScanController._carry_depth`) takes the probe's angle to the ray as
+at most this: a plan never tilts the probe so far (ψ's stroke is ±30°), a bad one must not blow the factor up."""
 MIN_STIFFNESS_SAMPLES = 10        # approach cycles in contact the stiffness is fitted on, at least
 MIN_STIFFNESS_SPAN_MM = 1.0       # … over at least this much of the push
 
@@ -150,6 +153,28 @@ class ScanController(PhasedController):
             self._integ = new - kp * err  # back-calculation anti-windup
         self._corr = new
 
+    def _along_r_per_normal_mm(self, theta_deg: float) -> float:
+        """How far along r (mm) the probe goes to press the skin 1 mm along its normal at ``theta_deg``: 1/cos ψ,
+        ψ the plan's angle between the probe axis (along the arc's normal) and the ray at θ."""
+        _, psi = self._track.at(theta_deg)
+        return 1.0 / math.cos(math.radians(min(abs(psi), MAX_OBLIQUE_DEG)))
+
+    def _carry_depth(self, theta_before_deg: float) -> None:
+        """Feed-forward of the sweep's geometry: the correction (and the PI's integral with it) is rescaled
+        as θ moves so that the depth along the normal, which the force depends on, stays what it was.
+
+        The force loop presses along r, and the skin's normal turns against the ray by the plan's ψ (up to
+        ±30° across a thigh): the same normal depth takes 1/cos ψ as much along r, 13 % more at 28° than at
+        the top. Left to the PI, that change is a ramp it follows a step behind, by the ramp's rate over
+        Ki: on a soft, fat-rich thigh (subject 1000, 0.33 N/mm, 7.7–8.6 mm pressed) the force ran from
+        2.55 N to 2.46 N over the sweep (docs/control.md). The PI's own step each cycle is rate-limited from
+        the carried correction; the carried one stays within ±``force_correction_limit_mm``."""
+        assert self._corr is not None
+        ratio = self._along_r_per_normal_mm(self._theta) / self._along_r_per_normal_mm(theta_before_deg)
+        lim = self._cfg.force_correction_limit_mm
+        self._corr = clamp(self._corr * ratio, -lim, lim)
+        self._integ *= ratio
+
     def _advance_theta(self, dt_s: float) -> None:
         remaining = abs(self._track.theta_end_deg - self._theta)
         v_brake = math.sqrt(2.0 * self._theta_accel * remaining)
@@ -182,7 +207,9 @@ class ScanController(PhasedController):
             self._force_pi(dt, force)
             self._settle(t_s, force)
         elif self._phase is ControlPhase.SWEEP:
+            theta_before = self._theta
             self._advance_theta(dt)
+            self._carry_depth(theta_before)
             planned = self.planned_at(self._theta)
             self._force_pi(dt, force)
             self._record(meas, feedback)

@@ -182,7 +182,10 @@ def test_correction_is_bounded_and_rate_limited_when_the_tissue_softens() -> Non
     run = run_scan(cfg, stiffen=(6.0, 0.0, 0.2))
     closed = [r.command for r in run.reports if r.command.phase in (ControlPhase.SETTLE, ControlPhase.SWEEP)]
     assert max(abs(c.correction_mm) for c in closed) <= cfg.force_correction_limit_mm + 1e-9
-    deltas = [abs(b.correction_mm - a.correction_mm) for a, b in itertools.pairwise(closed)]
+    # the PI's own step: from the correction carried to the new θ (the normal depth kept), rate-limited
+    carry = run.controller._along_r_per_normal_mm
+    deltas = [abs(b.correction_mm - a.correction_mm * carry(b.pose.theta_deg) / carry(a.pose.theta_deg))
+              for a, b in itertools.pairwise(closed)]
     assert max(deltas) <= cfg.force_correction_rate_mm_s * cfg.period_s + 1e-9
     assert max(deltas) == pytest.approx(cfg.force_correction_rate_mm_s * cfg.period_s)  # the limit was reached
     h = ROBOT.probe_offset_mm
@@ -320,6 +323,21 @@ def test_psi_never_leaves_its_stroke_when_the_plan_runs_along_its_end() -> None:
 
 
 @pytest.mark.timeout(60)
+def test_the_depth_along_the_normal_is_carried_along_the_sweep() -> None:
+    """The skin's normal turns against the ray by the plan's ψ (−8.5° to +15° on the phantom plan), so the
+    same depth along the normal takes 1/cos ψ as much along r: the correction is carried by that factor as
+    θ moves, and the PI is left no ramp to follow. Measured on the plant at 0.3 N/mm, on the plan's own
+    surface: sweep force SD 0.0036 N, 0.0076 N without the carry."""
+    run = run_scan(params=dataclasses.replace(REALISTIC, stiffness_n_per_mm=0.3, cable_offset_deg=0.0))
+    assert run.end.completed
+    force = [f for phase, f in run.true_force_n if phase is ControlPhase.SWEEP]
+    assert statistics.pstdev(force) < 0.0055
+    ctl = run.controller
+    top, side = ctl._along_r_per_normal_mm(90.0), ctl._along_r_per_normal_mm(ctl._track.theta_start_deg)
+    assert side / top == pytest.approx(math.cos(math.radians(ctl.planned_at(90.0).psi_deg))
+                                       / math.cos(math.radians(ctl.planned_at(ctl._track.theta_start_deg).psi_deg)))
+
+
 def test_the_gains_are_raised_by_the_stiffness_the_approach_measures() -> None:
     """Eq. 20 on the approach's push: the plant's stiffness within 10 %; on soft tissue (0.3 N/mm) the gains
     rise by the tuned stiffness over it and the force follows a surface that is not the plan's (a 1.5 mm
