@@ -25,14 +25,15 @@ import bench
 
 NOT_BENCHES = frozenset({"common", "__main__"})
 
-ORDER = ("planner", "arcfit", "frame_clock", "imaging", "ultrasound", "thickness", "sensors", "can", "rig", "control",
-         "calibration", "system", "fuzz")
+ORDER = ("planner", "arcfit", "frame_clock", "imaging", "arc_normals", "ultrasound", "thickness", "sensors", "can",
+         "rig", "control", "calibration", "system", "fuzz")
 """Run order: quick in-process benches first, the ones that start whole rigs last."""
 
 SHORT_ARGS: dict[str, tuple[str, ...]] = {
     "arcfit": ("--quick",),
     "frame_clock": ("--frames", "1000", "--seeds", "2"),
     "imaging": ("--frames", "5", "--repeats", "1", "--trials", "2"),
+    "arc_normals": ("--seeds", "0,1,2", "--trials", "2"),
     "ultrasound": ("--frames", "50", "--stream-s", "2"),
     "thickness": ("--subjects", "40", "--frames", "2"),
     "sensors": ("--seconds", "2"),
