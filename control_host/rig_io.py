@@ -19,10 +19,10 @@ from shared_schema.errors import DeviceError, DeviceTimeoutError
 from shared_schema.messages import JointPose
 
 NEVER_S = math.inf
+"""The age of a stream that never delivered anything, seconds."""
 MAX_JOINT_SHIFT_S = 0.05
 """The joints are moved on at their rate to another stream's instant by at most this (s): 2.5 cycles at
 50 Hz, so a stalled drive's old rate never carries its position far."""
-"""The age of a stream that never delivered anything, seconds."""
 
 
 @dataclass(frozen=True)
