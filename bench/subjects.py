@@ -27,10 +27,11 @@ DEFAULT_SEEDS = tuple(range(1000, 1020))
 F_REF_N = 2.5
 
 
-def run_seed(seed: int, arcs: str = "auto") -> dict[str, Any]:
+def run_seed(seed: int, arcs: str = "auto", keep: bool = False) -> dict[str, Any]:
     """One thigh scan of subject ``seed`` on a fresh rig (``arcs`` per slice: "N" or "auto"); its quality
-    by the truth log."""
-    with (work_folder(f"bench-subject-{seed}-") as tmp,
+    by the truth log. ``keep``: the work folder (the scan's record, the truth log, the processes' logs)
+    stays, its path on stderr."""
+    with (work_folder(f"bench-subject-{seed}-", keep=keep) as tmp,
           rig_and_hosts(tmp, f"subject{seed}", ("--subject-seed", str(seed))) as (rig, session, conn)):
         assert rig.truth_log_path is not None
         drawn = read_truth(rig.truth_log_path).header["subject"]
@@ -54,11 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.subjects", description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=seed_list, default=list(DEFAULT_SEEDS), help="comma-separated subject seeds")
     ap.add_argument("--arcs", default="auto", help='arcs per slice: "N" or "auto" (default auto, the scan\'s default)')
+    ap.add_argument("--keep", action="store_true",
+                    help="keep each subject's work folder (record, truth log, logs) to look at an odd scan")
     args = ap.parse_args(argv)
     results, rows = [], []
     for seed in args.seeds:
         print(f"bench.subjects: subject {seed}", file=sys.stderr, flush=True)
-        r = run_seed(seed, args.arcs)
+        r = run_seed(seed, args.arcs, args.keep)
         results.append(r)
         tmt_err = (r["tmt_0n_mm"] - r["truth_tmt_mm"]) if r.get("tmt_0n_mm") is not None else None
         rows.append([seed, r.get("status"), rounded(r, "stiffness_n_per_mm", 2), rounded(r, "fat_mm", 1),
