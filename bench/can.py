@@ -94,10 +94,9 @@ def _start_emulator() -> tuple[subprocess.Popen[str], CanEndpoint]:
     return proc, CanEndpoint(**data)
 
 
-def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float) -> list[list[Any]]:
-    """Run every measurement; rows of (measurement, n, p50, p99, max, unit)."""
+def bench(robot: Robot, endpoint: CanEndpoint, samples: int, seconds: float, cycle_s: float) -> list[list[Any]]:
+    """Run every measurement with a bus cycle of ``cycle_s`` (s); rows of (measurement, n, p50, p99, max, unit)."""
     rows: list[list[Any]] = []
-    cycle_s = ControlConfig().period_s
     bus = Epos4Bus.from_endpoint(robot, endpoint, cycle_s)
     bus.connect()
     try:
@@ -163,9 +162,10 @@ def main(argv: list[str] | None = None) -> int:
     # the bench measures the bus, so it gives the watchdog room.
     robot = replace(shipped, can=replace(shipped.can, heartbeat_consumer_ms=max(
         shipped.can.heartbeat_consumer_ms, BENCH_CONSUMER_MS)))
+    cycle_s = ControlConfig().period_s   # the loop's bus cycle
     proc, endpoint = _start_emulator()
     try:
-        rows = bench(robot, endpoint, args.samples, args.seconds)
+        rows = bench(robot, endpoint, args.samples, args.seconds, cycle_s)
     finally:
         proc.terminate()
         try:
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
             proc.kill()
     report("can", ["measurement", "n", "p50", "p99", "max", "unit"], rows,
            extra={"transport": "socketcand over loopback TCP, emulator in a subprocess",
-                  "cycle_ms": ControlConfig().period_s * 1e3,
+                  "cycle_ms": cycle_s * 1e3,
                   "heartbeat_consumer_ms": robot.can.heartbeat_consumer_ms})
     return 0
 

@@ -50,7 +50,6 @@ class SyncProducer:
         self._cob_id = cob_id
         self._lock = threading.Lock()
         self._due_s = time.monotonic()
-        self._last_s: float | None = None
         self.sent_by_loop = 0        # SYNCs that followed the loop's set-points
         self.sent_free = 0           # SYNCs of the producer's own thread
         self.failed = 0
@@ -66,11 +65,6 @@ class SyncProducer:
     def stop(self) -> None:
         """No more SYNC from the thread (shutdown)."""
         self._workers.stop()
-
-    @property
-    def last_sent_s(self) -> float | None:
-        """When the last SYNC was sent (monotonic s), None before the first."""
-        return self._last_s
 
     @contextmanager
     def cycle(self) -> Iterator[None]:
@@ -96,7 +90,6 @@ class SyncProducer:
                 logger.warning("SYNC not sent: %s", exc)
             self.failed += 1
             return
-        self._last_s = time.monotonic()
         if by_loop:
             self.sent_by_loop += 1
         else:

@@ -226,11 +226,9 @@ class Epos4Axis:
         tpdo1.add_callback(self._on_tpdo)
         # The drive's own limit stops a bad command even if this process dies mid-move.
         rig = rig_defaults(self.od)
-        for (index, subindex), value in rig.items():
+        for (index, subindex), value in (*rig.items(), *cycle_values(cycle_s).items()):
             self._sdo_write(index, value, subindex if subindex else None)
         self._profile_velocity_rpm = rig[Obj.PROFILE_VELOCITY, 0]
-        for (index, subindex), value in cycle_values(cycle_s).items():
-            self._sdo_write(index, value, subindex if subindex else None)
         self._sdo_write(Obj.HEARTBEAT_CONSUMER, (MASTER_NODE_ID << 16) | consumer_ms, 1)
         self._target_inc = self._sdo_read(Obj.POSITION_ACTUAL)
         self._position_inc = self._target_inc
@@ -329,25 +327,33 @@ class Epos4Axis:
         with self._cond:
             return self._tpdo_s
 
+    def _last_two_tpdos(self) -> tuple[int, tuple[int, float, int, float] | None]:
+        """(the last TPDO's position inc, and (inc, s) of the one before and of the last — None unless two
+        came, the later one later)."""
+        with self._cond:
+            last, t_last, prev = self._position_inc, self._tpdo_s, self._prev_tpdo
+        if t_last is None or prev is None or t_last <= prev[1]:
+            return last, None
+        return last, (prev[0], prev[1], last, t_last)
+
     def position_at(self, t_s: float) -> float:
         """Position actual (joint units) at monotonic ``t_s``, interpolated between the last two TPDOs
         (held at either end: never extrapolated), so positions of drives whose TPDOs arrived at slightly
         different times can be taken at one instant."""
-        with self._cond:
-            last, t_last, prev = self._position_inc, self._tpdo_s, self._prev_tpdo
-        if t_last is None or prev is None or t_s >= t_last or t_last <= prev[1]:
+        last, pair = self._last_two_tpdos()
+        if pair is None or t_s >= pair[3]:
             return self.spec.from_counts(last)
-        p0, t0 = prev
-        w = max(0.0, (t_s - t0) / (t_last - t0))
-        return (p0 + w * (last - p0)) / self.spec.counts_per_unit
+        p0, t0, p1, t1 = pair
+        w = max(0.0, (t_s - t0) / (t1 - t0))
+        return (p0 + w * (p1 - p0)) / self.spec.counts_per_unit
 
     def velocity(self) -> float:
         """How fast the joint moved between the last two TPDOs (mm/s or deg/s; 0 before two came)."""
-        with self._cond:
-            last, t_last, prev = self._position_inc, self._tpdo_s, self._prev_tpdo
-        if t_last is None or prev is None or t_last <= prev[1]:
+        _, pair = self._last_two_tpdos()
+        if pair is None:
             return 0.0
-        return (last - prev[0]) / self.spec.counts_per_unit / (t_last - prev[1])
+        p0, t0, p1, t1 = pair
+        return (p1 - p0) / self.spec.counts_per_unit / (t1 - t0)
 
     def position_counts(self) -> int:
         """Position actual, increments, from the last TPDO."""
