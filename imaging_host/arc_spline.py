@@ -65,9 +65,7 @@ def _start(points_mm: FloatArray, runs: Sequence[tuple[int, int]],
     projected on the first circle, each arc's curvature signed by its sweep, and its length."""
     curvatures, lengths = [], []
     for (first, last), (cx, cy, radius) in zip(runs, circles, strict=True):
-        v0 = points_mm[first] - (cx, cy)
-        v1 = points_mm[last] - (cx, cy)
-        sweep = math.atan2(v0[0] * v1[1] - v0[1] * v1[0], float(v0 @ v1))
+        sweep = _points_sweep_rad(points_mm[first], points_mm[last], cx, cy)
         if sweep == 0.0 or radius <= 0.0:
             return None
         curvatures.append(math.copysign(1.0 / radius, sweep))
@@ -88,8 +86,9 @@ def join_tangent(points_mm: FloatArray, runs: Sequence[tuple[int, int]],
     """Refit the runs (first, last row, inclusive; in surface order) of ``points_mm`` (n × 2, mm) as one
     tangent-continuous chain of arcs, started from their independent circles (cx, cy, R mm).
 
-    None when the chain cannot be used: the solve fails, an arc's radius exceeds ``max_radius_mm``,
-    or the RMS residual is more than :data:`MAX_RMS_RATIO` times the independent circles'."""
+    None when the chain cannot be used: the solve fails, an arc's radius exceeds ``max_radius_mm``, an
+    arc runs against its own points, or the RMS residual is more than :data:`MAX_RMS_RATIO` times the
+    independent circles'. Each arc's ``to_deg − from_deg`` is within half a turn."""
     n = len(runs)
     if n < 2:
         return None
@@ -118,10 +117,28 @@ def join_tangent(points_mm: FloatArray, runs: Sequence[tuple[int, int]],
     if rms_chain > MAX_RMS_RATIO * max(rms_independent, 1e-9):
         return None
     out = []
-    for cx, cy, radius, start, end in _chain(sol.x, n):
+    for (first, last), (cx, cy, radius, start, end) in zip(runs, _chain(sol.x, n), strict=True):
         if abs(radius) > max_radius_mm:
+            return None
+        # The residuals are periodic in each arc's length: a whole turn more brings its end, and the rest
+        # of the chain, back where it was. So the solve knows each sweep only modulo a turn, and on about
+        # one fit in twenty of the simulated camera's views of drawn subjects it came back some turns long
+        # (−15 871° for a 61° arc), which the planner, ordering arcs by their middles and handing over at
+        # their ends, took for another arc. The arc through the points is the one under half a turn.
+        sweep = math.remainder(end - start, 2.0 * math.pi)
+        if sweep * _points_sweep_rad(points_mm[first], points_mm[last], cx, cy) <= 0.0:
+            # the chain runs against its own points there (seen once: an arc turning back 52° through
+            # the thigh's top): not a curve of these arcs
             return None
         # polar angle about the centre of the point at tangent angle α: S − C = R·(sin α, −cos α)
         from_deg = math.degrees(math.atan2(-radius * math.cos(start), radius * math.sin(start)))
-        out.append(ChainArc(cx, cy, abs(radius), from_deg, from_deg + math.degrees(end - start)))
+        out.append(ChainArc(cx, cy, abs(radius), from_deg, from_deg + math.degrees(sweep)))
     return out
+
+
+def _points_sweep_rad(first_mm: FloatArray, last_mm: FloatArray, cx_mm: float, cy_mm: float) -> float:
+    """The signed angle (rad, counter-clockwise positive, within half a turn) from a run's first point to
+    its last about the centre (cx, cy) (mm)."""
+    v0 = first_mm - (cx_mm, cy_mm)
+    v1 = last_mm - (cx_mm, cy_mm)
+    return math.atan2(float(v0[0] * v1[1] - v0[1] * v1[0]), float(v0 @ v1))

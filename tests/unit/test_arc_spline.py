@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from control_host.planner import plan_sweep
 from imaging_host import arcfit as af
 from shared_schema.errors import InputError
 from shared_schema.messages import Arc
+from shared_schema.robot import load_robot
 
 
 def _ellipse_points(semi_x_mm: float, semi_y_mm: float, noise_mm: float, seed: int, n: int = 90) -> np.ndarray:
@@ -94,3 +98,42 @@ def test_an_unknown_join_is_an_input_error() -> None:
 def test_one_arc_is_never_joined() -> None:
     fit = af.fit_arcs(_ellipse_points(88.0, 80.0, 0.3, 0), arcs=1, join="tangent")
     assert not fit.joined and len(fit.arcs) == 1
+
+
+
+def _surface(name: str) -> np.ndarray:
+    """Surface points the project's simulated depth camera gave of a drawn subject (tests/data)."""
+    data = json.loads((Path(__file__).parent.parent / "data" / f"surface_{name}.json").read_text())
+    return np.asarray(data["points_mm"], dtype=np.float64)
+
+
+def _distance_to_polyline_mm(point: np.ndarray, pts: np.ndarray) -> float:
+    a, ab = pts[:-1], np.diff(pts, axis=0)
+    t = np.clip(((point - a) * ab).sum(axis=1) / (ab * ab).sum(axis=1), 0.0, 1.0)
+    return float(np.min(np.hypot(*(a + t[:, None] * ab - point).T)))
+
+
+@pytest.mark.parametrize("name", ["subject1013", "subject1006"])
+def test_each_arc_sweeps_its_own_points_way_within_half_a_turn(name: str) -> None:
+    """The chain's residuals repeat when an arc grows by a whole turn, so its solve knows each sweep only
+    modulo 360°: on subject 1013's points it once gave a first arc of −1 685° for 37° of points. On
+    1006's it gave an arc running back 52° against its own. Whatever the chain, or the independent arcs
+    that replace a refused one, ``to_deg − from_deg`` is within half a turn and has the sign of the way its
+    points run (the planner's contract)."""
+    pts = _surface(name)
+    fit = af.fit_arcs(pts, arcs="auto", join="tangent")
+    assert len(fit.arcs) >= 2
+    for arc in fit.arcs:
+        sweep = arc.to_deg - arc.from_deg
+        own = pts[arc.first_index:arc.last_index + 1] - (arc.center_x_mm, arc.center_y_mm)
+        points_way = math.atan2(own[0, 0] * own[-1, 1] - own[0, 1] * own[-1, 0], float(own[0] @ own[-1]))
+        assert abs(sweep) < 180.0 and sweep * points_way > 0.0, (arc, math.degrees(points_way))
+
+
+def test_the_plan_along_the_arcs_stays_on_the_surface_they_were_fitted_to() -> None:
+    """On subject 1006's points the chain with an arc run backwards put the planned contact 6.8 mm off the
+    surface, and the probe up to 8.5° off the skin's normal by the truth (bench.arc_normals); refused, the
+    independent arcs keep every planned contact within 0.33 mm of the points' polyline (measured)."""
+    pts = _surface("subject1006")
+    plan = plan_sweep(af.fit_arcs(pts, arcs="auto", join="tangent").arcs, 45.0, 127.0, 1.0, robot=load_robot())
+    assert max(_distance_to_polyline_mm(np.array([p.x_mm, p.y_mm]), pts) for p in plan.poses) < 1.0
