@@ -29,10 +29,11 @@ class ImagingConfig:
     records_dir: str = "scans"
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     camera_source: Annotated[str, OneOf("rig", "astra")] = "rig"   # the simulated rig's stream | OpenNI2
-    # depth frames averaged per surface extraction: 10, chosen on development subjects 0–19 with
-    # bench.arc_normals (the arcs' normal error p95 over the sweep: median / p90 0.214 / 0.367° with 5 frames,
-    # 0.194 / 0.319° with 10, 0.186 / 0.301° with 15, for a grab half as long again); docs/paper-notes.md
-    camera_frames_per_fit: Annotated[int, Range(ge=1)] = 10
+    # depth frames averaged per surface extraction: 15, chosen on development subjects 0–19 with
+    # bench.arc_normals (the planned probe axis against the skin's normal, p95 over the sweep: median / p90 /
+    # max over 100 fits 0.228 / 0.402 / 1.354° with 5 frames, 0.206 / 0.324 / 1.001° with 10, 0.193 / 0.302 /
+    # 0.402° with 15, for a grab of 0.5 s); docs/paper-notes.md
+    camera_frames_per_fit: Annotated[int, Range(ge=1)] = 15
     depth_preview_hz: Annotated[float, Range(gt=0, le=30)] = 5.0  # throttled DepthFrame on imaging/depth
     probe_host: str = "127.0.0.1"         # the ultrasound's OpenIGTLink server (see ``probe``)
     probe_port: Port = 18944
