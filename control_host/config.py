@@ -56,8 +56,12 @@ class ControlConfig:
     ft_axis: Annotated[int, OneOf(0, 1, 2)] = 2  # sensor component along the probe axis (0=x,1=y,2=z)
     ft_axis_sign: Annotated[float, OneOf(1.0, -1.0)] = 1.0  # +1: pressing the probe onto tissue reads positive
 
-    # ψ correction from the AHRS (cable compliance between ψ motor and roll frame)
-    psi_correction_time_constant_s: Positive = 0.3
+    # ψ correction from the AHRS (the cable's play and stretch between ψ motor and roll frame). τ 0.05 s,
+    # chosen on development subjects 0–9 with bench.subjects (normal p95 median 0.66° at 0.3 s, 0.47° at
+    # 0.1 s, 0.37° at 0.05 s): the sweep's start reverses ψ and steps the offset by the cable's play, which
+    # the estimate has to catch (docs/control.md, "ψ: AHRS correction"); the AHRS's 0.1° noise comes
+    # through it as about 0.05° RMS
+    psi_correction_time_constant_s: Positive = 0.05
     psi_correction_limit_deg: NonNegative = 3.0
 
     # approach, settle, lift-off, retract

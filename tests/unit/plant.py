@@ -2,8 +2,9 @@
 
 Joints follow their set-points with a first-order lag; a cylinder of stiffness k pushes back
 with k·indentation along its normal; the roll frame sits a fixed cable offset away from the ψ
-motor; the F/T sensor feels the contact force along the probe axis plus the probe's weight
-plus an offset, with seeded noise; the AHRS reads the roll frame's tilt. It implements
+motor, with an optional play in the cable (the roll follows once the motor has taken up the
+slack); the F/T sensor feels the contact force along the probe axis plus the probe's weight plus an
+offset, with seeded noise; the AHRS reads the roll frame's tilt. It implements
 ``control_host.rig_io.RigIO`` against a ``ManualClock``: it integrates itself up to the
 clock's time whenever it is read or commanded. Faults are injected by setting attributes.
 
@@ -44,7 +45,8 @@ class PlantParams:
     ft_offset_n: float = 0.3            # sensor offset before any tare
     ft_lateral_offset_n: float = -0.1   # the in-plane lateral axis's offset (never tared here)
     ft_noise_n: float = 0.004
-    cable_offset_deg: float = 1.0       # true roll − ψ motor
+    cable_offset_deg: float = 1.0       # true roll − ψ motor (with the play's slack in the middle)
+    cable_play_deg: float = 0.0         # the cable's total play: a reversal of the motor crosses it first
     ahrs_bias_deg: float = 0.0          # AHRS roll reading − true roll
     lag_s: float = 0.02                 # joint time constant
     seed: int = 1
@@ -67,6 +69,7 @@ class Plant:
     def __post_init__(self) -> None:
         home = {j: self.robot.joint(j).home for j in JOINT_NAMES}
         self.pos = dict(home)
+        self._slack_psi_deg = self.pos["psi"]   # where the roll sits inside the cable's play (motor side)
         self.target = dict(home)
         self.t_s = self.clock.now_s()
         self.csp = False
@@ -113,13 +116,16 @@ class Plant:
             if j in self.drive_faults or self.quick_stopped:
                 continue  # a faulted or quick-stopped drive holds still
             self.pos[j] = self.target[j] + (self.pos[j] - self.target[j]) * decay
+        # the play operator; exact here since a first-order joint moves one way between two reads
+        half = 0.5 * self.params.cable_play_deg
+        self._slack_psi_deg = min(max(self._slack_psi_deg, self.pos["psi"] - half), self.pos["psi"] + half)
         self.t_s = now
         self.max_true_force_n = max(self.max_true_force_n, self.contact_force_n())
 
     @property
     def true_psi_deg(self) -> float:
-        """Roll of the probe frame (deg): motor ψ plus the cable offset."""
-        return self.pos["psi"] + self.params.cable_offset_deg
+        """Roll of the probe frame (deg): motor ψ as the cable's play lets it through, plus the cable offset."""
+        return self._slack_psi_deg + self.params.cable_offset_deg
 
     def probe_point(self) -> tuple[float, float, float]:
         """(x, y, axis angle) of the probe face centre P (mm, mm, deg), Eq. 3."""

@@ -160,6 +160,28 @@ def test_the_probe_stays_on_the_normal_despite_a_one_degree_cable_offset() -> No
     assert statistics.fmean(abs(e) for e in uncorrected.normal_true_error_deg) == pytest.approx(tilt, abs=0.1)
 
 
+def _p95(values: list[float]) -> float:
+    ordered = sorted(abs(v) for v in values)
+    return ordered[min(len(ordered) - 1, math.ceil(0.95 * len(ordered)) - 1)]
+
+
+@pytest.mark.timeout(60)
+def test_the_probe_stays_on_the_normal_as_the_sweep_takes_up_the_cable_play() -> None:
+    """The ψ cable has play (0.9° here, as the simulated rig's). Pressing turns ψ one way in the approach,
+    the sweep turns it back, and the roll stands still while the motor crosses the slack: a step of the
+    play in the AHRS − encoder offset at the sweep's start. The offset estimate catches it within a few
+    cycles at the default τ (p95 of the true normal error over the sweep 0.20° at 0.05 s, measured); at the
+    0.3 s it had first it took a fifth of the sweep (0.78°)."""
+    played = dataclasses.replace(REALISTIC, cable_play_deg=0.9)
+    run = run_scan(params=played)
+    assert run.end.completed
+    assert _p95(run.normal_true_error_deg) < 0.4
+    slow = run_scan(ControlConfig(psi_correction_time_constant_s=0.3), params=played)
+    assert _p95(slow.normal_true_error_deg) > 0.6
+    # without play the estimate's speed changes nothing (the control experiment's other half)
+    assert _p95(run_scan(ControlConfig(psi_correction_time_constant_s=0.3)).normal_true_error_deg) < 0.15
+
+
 def test_pressed_deep_into_soft_tissue_the_probe_turns_to_stay_normal() -> None:
     """On the softest thigh of the paper's Table 2 (0.27 N/mm: about 9 mm deep at 2.5 N) the probe is
     turned as it is pressed along r so that it stays on the normal through the contact point; with ψ as
