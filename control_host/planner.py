@@ -145,11 +145,21 @@ def _ccw_end_rad(arc: Arc) -> float:
     return b if b >= a else a
 
 
+def _angle_about_o_rad(x_mm: float, y_mm: float) -> float:
+    """The angle (rad) of a point seen from O, in [−π/2, 3π/2): cut straight down, under the table, so that
+    the thigh's upper surface (θ about 0…180°, its edges a little below the axis) is never split. With
+    atan2's cut at ±180° an arc whose middle sat a hair below the axis at the thigh's left edge sorted
+    first instead of last, and the sweep was planned on its circle (17° off on one of 400 fits of the
+    development subjects, bench.arc_normals)."""
+    a = math.atan2(y_mm, x_mm)
+    return a + 2.0 * math.pi if a < -0.5 * math.pi else a
+
+
 def _arc_sort_key(arc: Arc) -> float:
     # Arcs ordered by where their middle point sits as seen from O: the joint θ that reaches it.
     mid = math.radians(0.5 * (arc.from_deg + arc.to_deg))
-    return math.atan2(arc.center_y_mm + arc.radius_mm * math.sin(mid),
-                      arc.center_x_mm + arc.radius_mm * math.cos(mid))
+    return _angle_about_o_rad(arc.center_x_mm + arc.radius_mm * math.cos(mid),
+                              arc.center_y_mm + arc.radius_mm * math.sin(mid))
 
 
 def _handover_theta_rad(geoms: Sequence[_ArcGeom], offset_mm: float) -> list[float]:
@@ -161,7 +171,7 @@ def _handover_theta_rad(geoms: Sequence[_ArcGeom], offset_mm: float) -> list[flo
     for g in geoms[:-1]:
         ox = g.cx + (g.radius + offset_mm) * math.cos(g.end_rad)
         oy = g.cy + (g.radius + offset_mm) * math.sin(g.end_rad)
-        out.append(math.atan2(oy, ox))
+        out.append(_angle_about_o_rad(ox, oy))
     return out
 
 

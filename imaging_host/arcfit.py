@@ -478,8 +478,9 @@ def fit_arcs(points_mm: npt.ArrayLike, *, labels: npt.ArrayLike | None = None,
     ``"auto"`` (N chosen by :func:`imaging_host.arc_clustering.choose_arc_count`). Default:
     the labels if given, else one arc. With labels, ``arcs`` may only repeat their count.
     ``join`` = ``tangent``: two or more arcs are then refitted as one tangent-continuous chain
-    (:func:`imaging_host.arc_spline.join_tangent`); where that chain is refused the independent
-    arcs stay (``ArcFitResult.joined`` says which).
+    (:func:`imaging_host.arc_spline.join_tangent`). Where that chain is refused, ``auto`` takes the
+    best partition into fewer arcs whose chain holds (one arc at the last); a count or labels keep
+    their arcs, independent (``ArcFitResult.joined`` says which).
     """
     m = parse_method(method)
     try:
@@ -495,8 +496,30 @@ def fit_arcs(points_mm: npt.ArrayLike, *, labels: npt.ArrayLike | None = None,
         if arcs is not None and arcs != len(runs):
             raise InputError(f"the labels define {len(runs)} arcs but {arcs} arcs were asked for: "
                              "drop the labels or the arc count")
+    elif arcs == "auto" and join is ArcJoin.TANGENT:
+        # a chain refused (its points are no tangent-continuous curve of these arcs) falls back on the best
+        # partition into fewer arcs, chained, down to one arc; only then on the chosen arcs left free. On
+        # development subjects 0–19 the free arcs of a refused chain were worse than one arc on 7 of 7
+        # (docs/paper-notes.md, "Arc chain").
+        candidates = _auto_candidates(pts)
+        chosen = _fit_runs(pts, candidates[0], m, join)   # its FitError is the fit's
+        if chosen.joined or len(candidates[0]) == 1:
+            return chosen
+        for candidate in candidates[1:]:
+            try:
+                result = _fit_runs(pts, candidate, m, join)
+            except FitError:
+                continue   # a fallback that cannot be fitted is no fallback
+            if result.joined or len(candidate) == 1:
+                return result
+        return chosen
     else:
         runs = _partition(pts, 1 if arcs is None else arcs)
+    return _fit_runs(pts, runs, m, join)
+
+
+def _fit_runs(pts: FloatArray, runs: Sequence[tuple[int, int]], m: FitMethod, join: ArcJoin) -> ArcFitResult:
+    """One circle per run (rows first..last), then with ``join`` = tangent the chain of them where it holds."""
     fits: list[tuple[int, int, CircleFit]] = []
     for k, (first, last) in enumerate(runs):
         seg = pts[first:last + 1]
@@ -534,16 +557,24 @@ def _partition(pts: FloatArray, arcs: int | Literal["auto"]) -> list[tuple[int, 
 
 def _partition_auto(pts: FloatArray) -> list[tuple[int, int]]:
     """Runs of the N (1..AUTO_MAX_ARCS, arcs ≥ AUTO_MIN_POINTS_PER_ARC points) with the lowest BIC."""
+    return _auto_candidates(pts)[0]
+
+
+def _auto_candidates(pts: FloatArray) -> list[list[tuple[int, int]]]:
+    """The runs of the N :func:`choose_arc_count` chooses, then of each smaller feasible N down to one arc."""
     n = len(pts)
     limit = min(AUTO_MAX_ARCS, n // AUTO_MIN_POINTS_PER_ARC)
     if limit <= 1:
-        return [(0, n - 1)]  # too few points to consider a split; fit_circle checks the rest
+        return [[(0, n - 1)]]  # too few points to consider a split; fit_circle checks the rest
     partitions = best_partitions(segment_cost_matrix(pts, AUTO_MIN_POINTS_PER_ARC), limit)
     feasible = {k: p for k, p in partitions.items() if math.isfinite(p.cost)}
     if not feasible:
-        return [(0, n - 1)]  # every candidate run is flat: let the one-arc fit say why
+        return [[(0, n - 1)]]  # every candidate run is flat: let the one-arc fit say why
     chosen = choose_arc_count({k: p.cost for k, p in feasible.items()}, n)
-    return list(feasible[chosen].runs)
+    out = [list(feasible[k].runs) for k in sorted(feasible, reverse=True) if k <= chosen]
+    if len(out[-1]) > 1:
+        out.append([(0, n - 1)])
+    return out
 
 
 def _result(pts: FloatArray, arcs: Sequence[Arc], method: FitMethod, joined: bool = False) -> ArcFitResult:

@@ -15,6 +15,7 @@ from imaging_host import arcfit as af
 from shared_schema.errors import InputError
 from shared_schema.messages import Arc
 from shared_schema.robot import load_robot
+from sim_devices.world.subject import draw_subject
 
 
 def _ellipse_points(semi_x_mm: float, semi_y_mm: float, noise_mm: float, seed: int, n: int = 90) -> np.ndarray:
@@ -137,3 +138,28 @@ def test_the_plan_along_the_arcs_stays_on_the_surface_they_were_fitted_to() -> N
     pts = _surface("subject1006")
     plan = plan_sweep(af.fit_arcs(pts, arcs="auto", join="tangent").arcs, 45.0, 127.0, 1.0, robot=load_robot())
     assert max(_distance_to_polyline_mm(np.array([p.x_mm, p.y_mm]), pts) for p in plan.poses) < 1.0
+
+
+def test_auto_falls_back_on_fewer_arcs_where_the_chain_is_refused() -> None:
+    """On these points of development subject 7 the chain of the two `auto` arcs is refused (its RMS over
+    1.5× the free arcs'). Left free, the two arcs' normals differ at their joint and the plan's probe axis
+    jumps there: 1.32° between two poses 1° apart, where it turns 0.60° a step elsewhere, and the normal
+    error p95 by the subject's true skin was 1.23°. `auto` now falls back on the best partition into
+    fewer arcs whose chain holds, here one arc: no jump, p95 0.68° (measured)."""
+    pts = _surface("subject7")
+    fit = af.fit_arcs(pts, arcs="auto", join="tangent")
+    assert fit.joined or len(fit.arcs) == 1
+    plan = plan_sweep(fit.arcs, 45.0, 127.0, 1.0, robot=load_robot())
+    axis = np.array([p.theta_deg + p.psi_deg for p in plan.poses])
+    steps = np.abs(np.diff(axis))
+    assert steps.max() - np.median(steps) < 0.25
+    skin = draw_subject(7).phantom()
+    errors = [abs((a - math.degrees(math.atan2(*skin.normal_at(p.x_mm, p.y_mm)[::-1])) + 180.0) % 360.0 - 180.0)
+              for a, p in zip(axis, plan.poses, strict=True)]
+    assert float(np.percentile(errors, 95)) < 0.9
+    # the control experiment: the same arcs left free
+    free = af.fit_arcs(pts, arcs="auto", join="none")
+    assert len(free.arcs) == 2
+    free_axis = np.array([p.theta_deg + p.psi_deg for p in plan_sweep(free.arcs, 45.0, 127.0, 1.0,
+                                                                       robot=load_robot()).poses])
+    assert np.abs(np.diff(free_axis)).max() - np.median(np.abs(np.diff(free_axis))) > 0.5

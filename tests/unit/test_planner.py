@@ -127,6 +127,22 @@ def test_exact_plan_hands_over_between_arcs() -> None:
     assert math.hypot(a.x_mm - end[0], a.y_mm - end[1]) < 0.6
 
 
+def test_an_arc_at_the_thighs_left_edge_below_the_axis_is_ordered_last() -> None:
+    """A tangent chain fitted on development subject 19 (15 frames, bench.arc_normals): a short arc at the
+    thigh's left edge whose middle sits 0.2 mm below the X axis, then the long arc over the top. Seen from
+    O through atan2, that middle was at −179.8°, so the edge arc sorted first, and the whole sweep was
+    planned on its 53 mm circle (17° off the skin's normal by the truth). Ordered with the angle's cut
+    straight down, the sweep is all on the long arc, on its circle, along its normal."""
+    edge = Arc(center_x_mm=-12.981889314627736, center_y_mm=-29.143770867766996, radius_mm=52.76272822902871,
+               n_points=6, first_index=0, last_index=5, from_deg=151.13950463630434, to_deg=142.50743414910033)
+    top = Arc(center_x_mm=-0.028603573958882578, center_y_mm=-39.08050659481565, radius_mm=69.08836231743766,
+              n_points=34, first_index=6, last_index=39, from_deg=142.5074341491003, to_deg=33.84434705229218)
+    plan = plan_sweep([edge, top], 45.0, 127.0, 1.0, robot=ROBOT)
+    assert {p.arc for p in plan.poses} == {1}
+    dist, angle = deviation(plan, [edge, top])
+    assert dist.max() < 0.01 and angle.max() < 0.01
+
+
 def test_arc_order_and_point_direction_do_not_matter() -> None:
     a0, a1 = _two_arcs()
     plan = plan_sweep([a0, a1], 40.0, 140.0, 0.5, robot=ROBOT)
