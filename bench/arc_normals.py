@@ -8,7 +8,7 @@ for each count of depth frames in ``--frames`` (``extract_surface`` then ``fit_a
 join="tangent")``, what a scan runs; ``--join none`` for the arcs left apart), then the plan along them
 (``control_host.planner.plan_sweep``, as the control host plans, θ 1° apart over the paper's sweep
 45°…127°) and at each planned pose the angle between the probe axis and the skin's true normal under
-the probe face. Per frame count: the p95 of that angle over a fit's rays, its median / p90 / max over the fits,
+the probe face. Per frame count: the p95 of that angle over a fit's poses, its median / p90 / max over the fits,
 and how many fits have p95 > 1°.
 
     python -m bench.arc_normals [--seeds 0,1,…] [--frames 5,10,15] [--trials 5]
@@ -34,13 +34,10 @@ from shared_schema.errors import PlanningError
 from shared_schema.robot import Robot, load_robot
 from sim_devices.world.phantom import Phantom
 from sim_devices.world.subject import draw_subject
+from sim_devices.world.tissue import contact_geometry
 
 SWEEP_DEG = (45.0, 127.0)
-"""The paper's sweep: the rays the normal is judged along (deg, about the θ axis)."""
-
-
-def _wrap_deg(angle_deg: float) -> float:
-    return abs((angle_deg + 180.0) % 360.0 - 180.0)
+"""The paper's sweep, where the plan is judged (θ, deg)."""
 
 
 def plan_p95_deg(result: ArcFitResult, p: Phantom, robot: Robot) -> float:
@@ -51,10 +48,8 @@ def plan_p95_deg(result: ArcFitResult, p: Phantom, robot: Robot) -> float:
         plan = plan_sweep(result.arcs, SWEEP_DEG[0], SWEEP_DEG[1], 1.0, robot=robot)
     except PlanningError:
         return math.inf
-    errors = []
-    for pose in plan.poses:
-        nx, ny = p.normal_at(pose.x_mm, pose.y_mm)
-        errors.append(_wrap_deg(pose.theta_deg + pose.psi_deg - math.degrees(math.atan2(ny, nx))))
+    errors = [contact_geometry(p, p.z_center_mm, pose.x_mm, pose.y_mm, pose.theta_deg + pose.psi_deg).normal_error_deg
+              for pose in plan.poses]
     return float(np.percentile(errors, 95))
 
 

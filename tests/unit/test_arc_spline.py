@@ -16,6 +16,7 @@ from shared_schema.errors import InputError
 from shared_schema.messages import Arc
 from shared_schema.robot import load_robot
 from sim_devices.world.subject import draw_subject
+from sim_devices.world.tissue import contact_geometry
 
 
 def _ellipse_points(semi_x_mm: float, semi_y_mm: float, noise_mm: float, seed: int, n: int = 90) -> np.ndarray:
@@ -101,7 +102,6 @@ def test_one_arc_is_never_joined() -> None:
     assert not fit.joined and len(fit.arcs) == 1
 
 
-
 def _surface(name: str) -> np.ndarray:
     """Surface points the project's simulated depth camera gave of a drawn subject (tests/data)."""
     data = json.loads((Path(__file__).parent.parent / "data" / f"surface_{name}.json").read_text())
@@ -154,7 +154,7 @@ def test_auto_falls_back_on_fewer_arcs_where_the_chain_is_refused() -> None:
     steps = np.abs(np.diff(axis))
     assert steps.max() - np.median(steps) < 0.25
     skin = draw_subject(7).phantom()
-    errors = [abs((a - math.degrees(math.atan2(*skin.normal_at(p.x_mm, p.y_mm)[::-1])) + 180.0) % 360.0 - 180.0)
+    errors = [contact_geometry(skin, skin.z_center_mm, p.x_mm, p.y_mm, a).normal_error_deg
               for a, p in zip(axis, plan.poses, strict=True)]
     assert float(np.percentile(errors, 95)) < 0.9
     # the control experiment: the same arcs left free
